@@ -1,0 +1,1 @@
+"""caveflow engine."""

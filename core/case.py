@@ -1,0 +1,251 @@
+"""A case: its `case.toml`, resolved against defaults, and its validated tables.
+
+`load_case(path)` reads the TOML, rejects unknown keys (a typo must not silently fall back to
+a default), reads and validates the tables through `tables`, infers the grid through `grid`,
+and checks references across tables (schedule rows naming drawpoints, drawpoints inside the
+block model, dilution materials present in it). Every problem is a `CaseError` naming the
+file, row and column. `Case.config` is the resolved configuration that `run.json` records.
+
+The keys of `case.toml` (all optional except `[tables]`)::
+
+    name, description, seed
+    dilution_materials = ["waste"]         # materials that count as dilution
+    [tables]      block_model, drawpoints, schedule, recorded   (relative paths)
+    [columns.block_model]  x = "XC", grade = "CU", ...           (contract name = file column)
+    [grid]        cell_size = [dx, dy, dz] (m), default_density (t/m3)
+    [flow]        n (exponent of the climb weights), drawpoint_width (m), influence_radius (m)
+    [shifts]      hours (length of a shift, for time stamps when the schedule has no date)
+    [dilution_entry]  threshold_pct, window_shifts
+    [shut_off]    cutoff_grade, dilution_limit_pct, max_pct_column, window_shifts, min_pct_column
+    [rules.NAME]  enabled = true/false, and the rule's parameters
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .errors import CaseError
+from .grid import AIR_MATERIAL, SOLID_MATERIAL, GridGeometry, infer_geometry
+from .tables import (
+    ROW,
+    check_references,
+    read_block_model,
+    read_drawpoints,
+    read_recorded,
+    read_schedule,
+    source_column,
+)
+
+DEFAULTS: dict[str, Any] = {
+    "name": "",
+    "description": "",
+    "seed": 0,
+    "dilution_materials": [],
+    "tables": {"block_model": None, "drawpoints": None, "schedule": None, "recorded": None},
+    "columns": {"block_model": {}, "drawpoints": {}, "schedule": {}, "recorded": {}},
+    "grid": {"cell_size": None, "default_density": 2.0},
+    "flow": {"n": 4.0, "drawpoint_width": None, "influence_radius": None},
+    "shifts": {"hours": 8.0},
+    "dilution_entry": {"threshold_pct": 10.0, "window_shifts": 1},
+    "shut_off": {"cutoff_grade": None, "dilution_limit_pct": None, "max_pct_column": None,
+                 "window_shifts": 1, "min_pct_column": 0.0},
+    "rules": {},
+}
+REQUIRED_TABLES = ("block_model", "drawpoints", "schedule")
+
+
+@dataclass
+class Case:
+    """A validated case: configuration, tables (contract column names) and grid geometry."""
+
+    path: Path
+    config: dict[str, Any]
+    block_model: pd.DataFrame
+    drawpoints: pd.DataFrame
+    schedule: pd.DataFrame
+    recorded: pd.DataFrame | None
+    geometry: GridGeometry
+    cell_index: np.ndarray  # (n_rows, 3) grid index of every block-model row
+
+    @property
+    def folder(self) -> Path:
+        return self.path.parent
+
+    @property
+    def name(self) -> str:
+        return self.config["name"] or self.folder.name
+
+    def table_path(self, key: str) -> Path:
+        return self.folder / self.config["tables"][key]
+
+
+FREE_FORM = ("columns", "rules")  # checked later: by the table readers and by the rule registry
+
+
+def _merge(path: Path, given: Mapping[str, Any]) -> dict[str, Any]:
+    """`DEFAULTS` updated with `given`; an unknown key anywhere but under FREE_FORM is an error."""
+    out = copy.deepcopy(DEFAULTS)
+    for key, value in given.items():
+        if key not in DEFAULTS:
+            raise CaseError(path, f"unknown key '{key}'; known keys: {sorted(DEFAULTS)}", column=key)
+        if not isinstance(DEFAULTS[key], dict):
+            out[key] = value
+            continue
+        if not isinstance(value, dict):
+            raise CaseError(path, f"'{key}' must be a table ([{key}])", column=key)
+        for sub, v in value.items():
+            if key != "rules" and sub not in DEFAULTS[key]:
+                raise CaseError(path, f"unknown key '{key}.{sub}'; known keys of [{key}]: "
+                                f"{sorted(DEFAULTS[key])}", column=f"{key}.{sub}")
+            if key in FREE_FORM and not isinstance(v, dict):
+                raise CaseError(path, f"'{key}.{sub}' must be a table ([{key}.{sub}])",
+                                column=f"{key}.{sub}")
+            out[key][sub] = dict(v) if key in FREE_FORM else v
+    return out
+
+
+def apply_overrides(path: Path, raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply `section.key=value` overrides (TOML values) from the command line to the raw TOML."""
+    raw = copy.deepcopy(raw)
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise CaseError(path, f"override '{item}' must look like section.key=value")
+        try:
+            parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            parsed = value.strip()
+        node = raw
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise CaseError(path, f"override '{item}': '{p}' is not a table")
+        node[parts[-1]] = parsed
+    return raw
+
+
+def resolve_config(path: Path, raw: Mapping[str, Any]) -> dict[str, Any]:
+    """Merge the TOML with `DEFAULTS`, checking keys and value types."""
+    config = _merge(path, raw)
+    for key in REQUIRED_TABLES:
+        if not config["tables"].get(key):
+            raise CaseError(path, f"[tables] must name the {key} file, e.g. {key} = \"{key}.csv\"",
+                            column=f"tables.{key}")
+
+    def number(section: str, key: str, lo: float | None = None, hi: float | None = None,
+               optional: bool = False) -> None:
+        v = config[section][key]
+        if v is None and optional:
+            return
+        if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
+            raise CaseError(path, f"{section}.{key} must be a number, got {v!r}", column=f"{section}.{key}")
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise CaseError(path, f"{section}.{key} = {v} is outside [{lo}, {hi}]", column=f"{section}.{key}")
+
+    number("grid", "default_density", 0.1, 10)
+    number("flow", "n", 0, 50)
+    number("flow", "drawpoint_width", 0.01, 1e4, optional=True)
+    number("flow", "influence_radius", 0.01, 1e6, optional=True)
+    number("shifts", "hours", 0.01, 1e4)
+    number("dilution_entry", "threshold_pct", 0, 100)
+    number("dilution_entry", "window_shifts", 1, 1e6)
+    number("shut_off", "cutoff_grade", 0, None, optional=True)
+    number("shut_off", "dilution_limit_pct", 0, 100, optional=True)
+    number("shut_off", "max_pct_column", 0, None, optional=True)
+    number("shut_off", "window_shifts", 1, 1e6)
+    number("shut_off", "min_pct_column", 0, None)
+    cs = config["grid"]["cell_size"]
+    if cs is not None and (not isinstance(cs, list) or len(cs) != 3
+                           or not all(isinstance(c, int | float) and c > 0 for c in cs)):
+        raise CaseError(path, f"grid.cell_size must be [dx, dy, dz] in metres, got {cs!r}",
+                        column="grid.cell_size")
+    if not isinstance(config["seed"], int) or isinstance(config["seed"], bool) or config["seed"] < 0:
+        raise CaseError(path, f"seed must be a whole number >= 0, got {config['seed']!r}", column="seed")
+    dm = config["dilution_materials"]
+    if not isinstance(dm, list) or not all(isinstance(m, str) for m in dm):
+        raise CaseError(path, f"dilution_materials must be a list of material names, got {dm!r}",
+                        column="dilution_materials")
+    return config
+
+
+def find_case_file(path: str | Path) -> Path:
+    p = Path(path)
+    if p.is_dir():
+        p = p / "case.toml"
+    if not p.exists():
+        raise CaseError(p, "no case here: expected a case folder holding case.toml, or the case.toml itself")
+    return p
+
+
+def load_case(path: str | Path, overrides: list[str] | None = None) -> Case:
+    """Read, resolve and validate the case at `path` (a folder or its case.toml)."""
+    toml_path = find_case_file(path)
+    try:
+        raw = tomllib.loads(toml_path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise CaseError(toml_path, f"not valid TOML: {exc}") from exc
+    raw = apply_overrides(toml_path, raw, overrides or [])
+    config = resolve_config(toml_path, raw)
+    folder = toml_path.parent
+    cols = config["columns"]
+    bm_path = folder / config["tables"]["block_model"]
+    bm = read_block_model(bm_path, cols["block_model"])
+    cell_size = tuple(config["grid"]["cell_size"]) if config["grid"]["cell_size"] else None
+    geometry, ijk = infer_geometry(bm_path, bm, cell_size)
+
+    materials = set(bm["material"])
+    for m in config["dilution_materials"]:
+        if m not in materials:
+            raise CaseError(toml_path, f"dilution material '{m}' does not occur in the block model "
+                            f"(its materials: {sorted(materials)})", column="dilution_materials")
+        if m in (AIR_MATERIAL, SOLID_MATERIAL):
+            raise CaseError(toml_path, f"'{m}' is a cell state, not a dilution material",
+                            column="dilution_materials")
+
+    dp_path = folder / config["tables"]["drawpoints"]
+    dps = read_drawpoints(dp_path, cols["drawpoints"])
+    check_drawpoints_inside(dp_path, dps, geometry)
+
+    sched_path = folder / config["tables"]["schedule"]
+    schedule = read_schedule(sched_path, cols["schedule"])
+    check_references(sched_path, schedule, "drawpoint", set(dps["id"]), "drawpoint")
+
+    recorded = None
+    if config["tables"].get("recorded"):
+        rec_path = folder / config["tables"]["recorded"]
+        recorded = read_recorded(rec_path, cols["recorded"])
+        check_references(rec_path, recorded, "drawpoint", set(dps["id"]), "drawpoint")
+    return Case(toml_path, config, bm, dps, schedule, recorded, geometry, ijk)
+
+
+def load_recorded(case: Case, path: str | Path) -> pd.DataFrame:
+    """Read a recordings file given on the command line, checked against the case's drawpoints."""
+    p = Path(path)
+    rec = read_recorded(p, case.config["columns"]["recorded"])
+    check_references(p, rec, "drawpoint", set(case.drawpoints["id"]), "drawpoint")
+    return rec
+
+
+def check_drawpoints_inside(path: Path, dps: pd.DataFrame, geometry: GridGeometry) -> None:
+    """Each drawpoint's centre lies in the block model's plan extent, its level within its height."""
+    for axis, name in enumerate("xyz"):
+        lo, hi = geometry.lower_edge(axis), geometry.upper_edge(axis)
+        v = dps[name].to_numpy(float)
+        tol = 1e-6 * geometry.cell_size[axis]
+        outside = (v < lo - tol) | (v > hi - (geometry.cell_size[axis] if axis == 2 else 0) + tol)
+        if outside.any():
+            r = int(np.flatnonzero(outside)[0])
+            span = f"[{lo:g}, {hi:g}]" if axis < 2 else f"[{lo:g}, {hi - geometry.cell_size[2]:g}] (the " \
+                   "extraction level is the bottom of a cell)"
+            raise CaseError(path, f"drawpoint '{dps['id'].iloc[r]}' at {name} = {v[r]:g} is outside the "
+                            f"block model, which spans {name} in {span}",
+                            row=int(dps[ROW].iloc[r]), column=source_column(dps, name))

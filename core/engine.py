@@ -1,0 +1,322 @@
+"""The one entry point that replays a draw schedule: `simulate(case) -> RunResult`.
+
+The command line and every analysis call this; none re-implements stepping. Per shift:
+
+1. rules' `before_shift`;
+2. each open drawpoint's scheduled tonnes are added to what it owes (the fraction of a cell
+   left over from earlier shifts is carried, so cumulative tonnes drawn stay within half a
+   cell of the schedule);
+3. concurrent draw, interleaved: drawpoint d owing about n_d cells draws at times
+   (m + phase_d) / n_d, m = 0..n_d-1, within the shift, all drawpoints merged by time (a
+   random phase per drawpoint and shift breaks ties), so drawpoints drawn at different rates
+   share the shift evenly instead of one after the other; then each tops up to within half a
+   cell (kernel: `kernel_template.draw_shift`);
+4. tallies per drawpoint from the logged in-situ origins: tonnes, mass-weighted grade,
+   dilution % (mass of dilution materials), cumulative tonnes, % of ore column;
+5. events: `dilution_entry`, `shut_off`, `hang_up` (nothing drawable: the shortfall is not
+   drawn and not carried), `arch_broken` (stalled voids at the opening released);
+6. rules' `after_shift` (surface flow), then observers (`caveflow_shift_finished`).
+At the end, `not_drawn` events give each shut drawpoint's scheduled tonnes it did not draw.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from .case import Case
+from .errors import CaseError, PluginError
+from .flow_probabilities import climb_probabilities
+from .footprint import Footprint, build_footprint
+from .grid import GridState
+from .kernel_builder import load_kernel
+from .registry import Registry, load_registry
+from .rules import RuleSet
+from .shutoff import DrawRules
+
+STREAM_ORDER = 1  # random-stream purposes, see DESIGN: one stream per purpose
+STATUS = ("open", "diluting", "shut", "hung_up")
+OPEN, DILUTING, SHUT, HUNG_UP = range(4)
+
+
+@dataclass
+class RunContext:
+    """What rules and observers see of a run in progress."""
+
+    case: Case
+    config: dict[str, Any]
+    grid: GridState
+    footprint: Footprint
+    seed: int
+    rules: list[RuleSet]
+    dilution_codes: np.ndarray
+    shift: int = -1
+
+    def rule(self, name: str) -> RuleSet | None:
+        return next((r for r in self.rules if r.name == name), None)
+
+
+@dataclass
+class ShiftTally:
+    """One shift's figures per drawpoint (arrays index-aligned with `RunContext.footprint.ids`)."""
+
+    shift: int
+    scheduled: np.ndarray
+    tonnes: np.ndarray
+    grade: np.ndarray
+    dilution_pct: np.ndarray
+    cum_tonnes: np.ndarray
+    pct_column: np.ndarray
+    status: np.ndarray
+
+
+@dataclass
+class RunResult:
+    """Everything a run produced; `draw` and `events` follow the contract's tables."""
+
+    draw: pd.DataFrame
+    events: pd.DataFrame
+    extraction: pd.DataFrame       # one row per drawn cell: shift, drawpoint index, origin
+    context: RunContext
+    wall_s: float
+    void_steps: int
+    rules: list[dict[str, Any]] = field(default_factory=list)
+
+
+def instantiate_rules(case: Case, registry: Registry) -> list[RuleSet]:
+    """The rule sets a case switches on, with their parameters checked against declarations."""
+    wanted = case.config["rules"]
+    for name in wanted:
+        if name not in registry.rule_sets:
+            raise CaseError(case.path, f"unknown rule set '{name}'; available: "
+                            f"{sorted(registry.rule_sets)}", column=f"rules.{name}")
+    active = []
+    for name, cls in registry.rule_sets.items():
+        given = dict(wanted.get(name, {}))
+        enabled = given.pop("enabled", cls.enabled_by_default)
+        if not isinstance(enabled, bool):
+            raise CaseError(case.path, f"rules.{name}.enabled must be true or false",
+                            column=f"rules.{name}.enabled")
+        if not enabled:
+            continue
+        try:
+            active.append(cls(given))
+        except ValueError as exc:
+            raise CaseError(case.path, f"rule '{name}': {exc}", column=f"rules.{name}") from exc
+    return active
+
+
+def interleave(counts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Drawpoint indices in draw order for one shift (see step 3 of the module docstring)."""
+    counts = np.asarray(counts, np.int64)
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros(0, np.int64)
+    idx = np.repeat(np.arange(len(counts)), counts)
+    starts = np.cumsum(counts) - counts
+    within = np.arange(total) - np.repeat(starts, counts)
+    phase = rng.random(len(counts))
+    times = (within + phase[idx]) / counts[idx]
+    return idx[np.argsort(times, kind="stable")]
+
+
+def _call(rule: RuleSet, hook: str, *args: Any) -> None:
+    try:
+        getattr(rule, hook)(*args)
+    except CaseError:
+        raise
+    except Exception as exc:
+        raise PluginError(f"rule set '{rule.name}' failed in {hook}: {exc!r}") from exc
+
+
+def simulate(case: Case, *, seed: int | None = None, registry: Registry | None = None,
+             progress: bool | None = False) -> RunResult:
+    """Replay `case`'s schedule; `seed` overrides the case's. `progress=None` shows a bar on a TTY."""
+    t0 = time.perf_counter()
+    registry = registry or load_registry()
+    seed = int(case.config["seed"] if seed is None else seed)
+    config = case.config
+    grid = GridState.from_block_model(case.geometry, case.cell_index, case.block_model,
+                                      config["grid"]["default_density"])
+    dilution_codes = np.array([grid.material_code(m) for m in config["dilution_materials"]], np.int64)
+    is_dilution = np.zeros(len(grid.materials), bool)
+    is_dilution[dilution_codes] = True
+    fp = build_footprint(case, grid, dilution_codes)
+    rules = instantiate_rules(case, registry)
+    ctx = RunContext(case, config, grid, fp, seed, rules, dilution_codes)
+
+    gates = [r for r in rules if r.kernel_gate]
+    kernel = load_kernel([r.kernel_gate for r in gates])
+    n_par = max([len(r.parameters) for r in gates] + [1])
+    rule_params = np.zeros((max(len(gates), 1), n_par))
+    for g, r in enumerate(gates):
+        rule_params[g, : len(r.parameters)] = r.kernel_params()
+    queued = np.zeros(grid.geometry.shape if gates else (1, 1, 1), np.uint8)
+    dx, dy, dz = grid.geometry.cell_size
+    weights = climb_probabilities(config["flow"]["n"], dx, dy, dz).table()
+
+    for r in rules:
+        _call(r, "setup", ctx)
+    registry.manager.hook.caveflow_run_started(run=ctx)
+
+    n_dp = fp.n
+    dp_index = {d: i for i, d in enumerate(fp.ids)}
+    sched = case.schedule
+    shifts = sched["shift"].to_numpy()
+    sched_dp = sched["drawpoint"].map(dp_index).to_numpy(np.int64)
+    sched_t = sched["tonnes"].to_numpy(float)
+    bounds = np.flatnonzero(np.diff(shifts)) + 1
+    starts = np.concatenate([[0], bounds])
+    ends = np.concatenate([bounds, [len(shifts)]])
+
+    owed = np.zeros(n_dp)
+    draw_count = np.zeros(n_dp, np.int64)
+    cum = np.zeros(n_dp)
+    status = np.full(n_dp, OPEN, np.int64)
+    entered = np.zeros(n_dp, bool)
+    not_drawn_after_shut = np.zeros(n_dp)
+    window = DrawRules(config, n_dp)
+    mass = grid.insitu_mass.astype(np.float64)
+    grade = grid.insitu_grade.astype(np.float64)
+    dil_of_origin = is_dilution[grid.insitu_material]
+    ore_col = np.where(fp.ore_column_t > 0, fp.ore_column_t, np.nan)
+
+    rows: list[dict[str, np.ndarray]] = []
+    events: list[tuple[int, int, str, float, str]] = []
+    ext_shift, ext_dp, ext_origin = [], [], []
+    steps_total = 0
+    bar = None if progress is False else tqdm(total=len(starts), unit="shift", desc=case.name,
+                                              leave=False, disable=None if progress is None else False)
+
+    for a, b in zip(starts, ends, strict=True):
+        shift = int(shifts[a])
+        ctx.shift = shift
+        for r in rules:
+            _call(r, "before_shift", ctx, shift)
+        scheduled = np.zeros(n_dp)
+        listed = np.zeros(n_dp, bool)
+        scheduled[sched_dp[a:b]] = sched_t[a:b]
+        listed[sched_dp[a:b]] = True
+        shut = status == SHUT
+        not_drawn_after_shut[shut] += scheduled[shut]
+        owed[~shut] += scheduled[~shut]
+        want = np.where(~shut & (owed > 0), np.floor(owed / fp.nominal_cell_t + 0.5), 0)
+        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, STREAM_ORDER, shift])))
+        order = interleave(want.astype(np.int64), rng)
+        releases = np.zeros(n_dp, np.int64)
+        blocked = np.zeros(n_dp, np.uint8)
+        logs_dp, logs_origin = [], []
+        while True:
+            cap = len(order) + 4 * n_dp + 64
+            log_dp = np.empty(cap, np.int32)
+            log_origin = np.empty(cap, np.int32)
+            n, steps, full = kernel.draw_shift(grid.state, grid.origin, grid.insitu_mass, weights,
+                                               fp.openings, order, owed, draw_count, np.uint64(seed),
+                                               rule_params, queued, log_dp, log_origin, releases,
+                                               blocked)
+            steps_total += steps
+            logs_dp.append(log_dp[:n])
+            logs_origin.append(log_origin[:n])
+            if not full:
+                break
+            order = np.zeros(0, np.int64)  # the interleaved part is done; finish the top-ups
+        d_log = np.concatenate(logs_dp).astype(np.int64)
+        o_log = np.concatenate(logs_origin).astype(np.int64)
+        ext_shift.append(np.full(len(d_log), shift, np.int32))
+        ext_dp.append(d_log.astype(np.int32))
+        ext_origin.append(o_log.astype(np.int32))
+
+        tonnes = np.bincount(d_log, weights=mass[o_log], minlength=n_dp)
+        metal = np.bincount(d_log, weights=mass[o_log] * grade[o_log], minlength=n_dp)
+        dil_t = np.bincount(d_log, weights=mass[o_log] * dil_of_origin[o_log], minlength=n_dp)
+        drew = tonnes > 0
+        cum += tonnes
+        pct = 100 * cum / ore_col
+        shift_grade = np.divide(metal, tonnes, out=np.full(n_dp, np.nan), where=drew)
+        shift_dil = np.divide(100 * dil_t, tonnes, out=np.full(n_dp, np.nan), where=drew)
+
+        hung = blocked == 1
+        for d in np.flatnonzero(hung):
+            events.append((shift, d, "hang_up", float(max(owed[d], 0.0)),
+                           "nothing drawable at the opening: tonnes not drawn this shift"))
+        owed[hung] = 0.0
+        for d in np.flatnonzero(releases > 0):
+            events.append((shift, d, "arch_broken", float(releases[d]),
+                           "opening bridged by stalled voids; arch released to draw"))
+
+        window.update(drew, tonnes, metal, dil_t)
+        reached, dil_window = window.entry_reached()
+        new_entry = reached & ~entered & drew
+        for d in np.flatnonzero(new_entry):
+            events.append((shift, d, "dilution_entry", float(pct[d]),
+                           f"dilution {dil_window[d]:.1f} % >= {config['dilution_entry']['threshold_pct']:g} % "
+                           f"(window {config['dilution_entry']['window_shifts']} shifts)"))
+        entered |= new_entry
+        status[(status != SHUT) & entered] = DILUTING
+        decision = window.shut_off(status != SHUT, pct)
+        for d in np.flatnonzero(decision.shut):
+            events.append((shift, d, "shut_off", float(pct[d]), decision.reason[d]))
+            owed[d] = 0.0
+        row_status = status.copy()
+        row_status[hung & (status != SHUT)] = HUNG_UP
+        status[decision.shut] = SHUT
+        row_status[decision.shut] = SHUT
+
+        emit = listed | drew
+        idx = np.flatnonzero(emit)
+        rows.append({"shift": np.full(len(idx), shift, np.int64), "dp": idx,
+                     "scheduled_tonnes": scheduled[idx], "tonnes": tonnes[idx],
+                     "grade": shift_grade[idx], "dilution_pct": shift_dil[idx],
+                     "cum_tonnes": cum[idx].copy(), "pct_column": pct[idx],
+                     "status": row_status[idx]})
+        for r in rules:
+            _call(r, "after_shift", ctx, shift)
+        registry.manager.hook.caveflow_shift_finished(
+            run=ctx, tally=ShiftTally(shift, scheduled, tonnes, shift_grade, shift_dil, cum.copy(),
+                                      pct, row_status))
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+
+    last_shift = int(shifts[-1])
+    for d in np.flatnonzero(not_drawn_after_shut > 0):
+        events.append((last_shift, d, "not_drawn", float(not_drawn_after_shut[d]),
+                       "scheduled tonnes after shut-off, not drawn"))
+
+    draw = _draw_table(rows, fp, case)
+    ev = pd.DataFrame(events, columns=["shift", "dp", "kind", "value", "detail"])
+    ev.insert(1, "drawpoint", pd.Series([fp.ids[d] for d in ev["dp"]], dtype=object))
+    ev = ev.drop(columns="dp").astype({"shift": np.int64, "value": np.float64})
+    extraction = pd.DataFrame({"shift": np.concatenate(ext_shift), "dp": np.concatenate(ext_dp),
+                               "origin": np.concatenate(ext_origin)})
+    info = [{"name": r.name, "origin": registry.origins.get(r.name, ""), "parameters": r.values,
+             "kernel_gate": r.kernel_gate} for r in rules]
+    result = RunResult(draw, ev, extraction, ctx, time.perf_counter() - t0, steps_total, info)
+    registry.manager.hook.caveflow_run_finished(run=ctx, result=result)
+    return result
+
+
+def _draw_table(rows: list[dict[str, np.ndarray]], fp: Footprint, case: Case) -> pd.DataFrame:
+    cols = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]} if rows else {}
+    ids = np.array(fp.ids, dtype=object)
+    out = pd.DataFrame({
+        "shift": cols["shift"],
+        "drawpoint": ids[cols["dp"]],
+        "tonnes": cols["tonnes"],
+        "grade": cols["grade"],
+        "dilution_pct": cols["dilution_pct"],
+        "cum_tonnes": cols["cum_tonnes"],
+        "pct_column": cols["pct_column"],
+        "status": np.array(STATUS, dtype=object)[cols["status"]],
+        "scheduled_tonnes": cols["scheduled_tonnes"],
+    })
+    if "date" in case.schedule:
+        dates = case.schedule.groupby("shift")["date"].first()
+        out["date"] = out["shift"].map(dates)
+    return out

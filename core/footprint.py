@@ -1,0 +1,96 @@
+"""Where each drawpoint draws from, and the in-situ ore column it is measured against.
+
+* Opening: the cells of the drawpoint's extraction level (the cell whose bottom is at the
+  drawpoint's z) whose centres lie within a square of side `width` centred on the drawpoint
+  in plan, or the one cell under its centre when the opening is narrower than a cell.
+  Width comes from the drawpoints table, else `flow.drawpoint_width`, else one cell.
+* Area of influence: every grid column belongs to its nearest drawpoint in plan (its
+  Voronoi cell on the footprint), optionally only within `flow.influence_radius` metres.
+* Ore column: the mass (t) of the cells at or above a drawpoint's extraction level, in its
+  area of influence, whose material is neither dilution nor air. `pct_column` in the outputs
+  is cumulative tonnes drawn as a percentage of it (the seed's PED basis).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .case import Case
+from .grid import AIR_MATERIAL, GridState
+
+
+@dataclass
+class Footprint:
+    """Openings, levels and areas of influence of the drawpoints, index-aligned with `ids`."""
+
+    ids: list[str]
+    clusters: list[str]
+    level: np.ndarray          # (n_dp,) k of the extraction level
+    openings: np.ndarray       # (n_dp, max_cells) flat cell indices, -1 padded
+    influence: np.ndarray      # (nx, ny) drawpoint index owning each column, -1 for none
+    ore_column_t: np.ndarray   # (n_dp,) in-situ ore tonnes above each drawpoint's area
+    nominal_cell_t: np.ndarray  # (n_dp,) mean mass of an opening cell (t), to plan a shift
+
+    @property
+    def n(self) -> int:
+        return len(self.ids)
+
+
+def build_footprint(case: Case, grid: GridState, dilution_codes: np.ndarray) -> Footprint:
+    geom = grid.geometry
+    nx, ny, nz = geom.shape
+    dx, dy, dz = geom.cell_size
+    dps = case.drawpoints
+    n_dp = len(dps)
+    default_width = case.config["flow"]["drawpoint_width"] or min(dx, dy)
+    widths = dps["width"].to_numpy(float) if "width" in dps else np.full(n_dp, default_width)
+    xs, ys, zs = (dps[c].to_numpy(float) for c in ("x", "y", "z"))
+    cx, cy = geom.centres(0), geom.centres(1)
+    level = np.clip(np.round((zs - geom.lower_edge(2)) / dz).astype(np.int64), 0, nz - 1)
+
+    cells_per_dp = []
+    for d in range(n_dp):
+        half = 0.5 * widths[d] + 1e-6 * min(dx, dy)
+        ii = np.flatnonzero(np.abs(cx - xs[d]) <= half)
+        jj = np.flatnonzero(np.abs(cy - ys[d]) <= half)
+        if len(ii) == 0:
+            ii = np.array([np.clip(int(np.floor((xs[d] - geom.lower_edge(0)) / dx)), 0, nx - 1)])
+        if len(jj) == 0:
+            jj = np.array([np.clip(int(np.floor((ys[d] - geom.lower_edge(1)) / dy)), 0, ny - 1)])
+        I, J = np.meshgrid(ii, jj, indexing="ij")
+        cells_per_dp.append(geom.flat_index(I.ravel(), J.ravel(), np.full(I.size, level[d])))
+    width = max(len(c) for c in cells_per_dp)
+    openings = np.full((n_dp, width), -1, np.int64)
+    for d, c in enumerate(cells_per_dp):
+        openings[d, : len(c)] = c
+
+    influence = np.full((nx, ny), -1, np.int64)
+    radius = case.config["flow"]["influence_radius"]
+    for i in range(nx):  # one x-slice at a time keeps memory at ny * n_dp
+        d2 = (cx[i] - xs[None, :]) ** 2 + (cy[:, None] - ys[None, :]) ** 2
+        nearest = np.argmin(d2, axis=1)
+        if radius is not None:
+            nearest = np.where(d2[np.arange(ny), nearest] <= radius * radius, nearest, -1)
+        influence[i] = nearest
+
+    not_ore = np.zeros(len(grid.materials), bool)
+    not_ore[dilution_codes] = True
+    if AIR_MATERIAL in grid.materials:
+        not_ore[grid.material_code(AIR_MATERIAL)] = True
+    ore_mass = np.where(not_ore[grid.insitu_material], 0.0, grid.insitu_mass.astype(np.float64))
+    ore_mass = ore_mass.reshape(geom.shape)
+    ore_column = np.zeros(n_dp)
+    k = np.arange(nz)
+    for i in range(nx):
+        owner = influence[i]
+        valid = owner >= 0
+        above = k[None, :] >= level[np.where(valid, owner, 0)][:, None]
+        col_t = np.where(above, ore_mass[i], 0.0).sum(axis=1)
+        np.add.at(ore_column, owner[valid], col_t[valid])
+    # at set-up every cell holds its own in-situ rock, so a flat index is also an origin
+    nominal = np.array([grid.insitu_mass[c[c >= 0]].mean() for c in openings])
+    clusters = dps["cluster"].tolist() if "cluster" in dps else [""] * n_dp
+    return Footprint(dps["id"].tolist(), clusters, level, openings, influence, ore_column,
+                     nominal.astype(np.float64))

@@ -1,0 +1,241 @@
+"""The grid of cells and the state of the caved rock on it.
+
+`GridGeometry` is the regular grid inferred from the block model's centroids (origin, cell
+size dx, dy, dz in metres, counts nx, ny, nz; z up, index k = 0 at the bottom).
+`GridState` is the one object holding the automaton's named fields, declared in `FIELDS`
+with dtype, units and meaning (after Landlab's grid fields), so rules can say what they read
+and write:
+
+* cell fields, shape (nx, ny, nz): `state` (seed eq. 1: 0 granular, 1 void, -1 solid) and
+  `origin` (flat index of the in-situ cell whose rock now sits here, -1 in a void);
+* in-situ fields, one value per in-situ cell (indexed by `origin`): `insitu_material`,
+  `insitu_grade`, `insitu_mass`. Rock carries its in-situ identity as it moves, so its
+  material, grade and mass are looked up, never copied; mixing and recovery come from it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .errors import CaseError
+from .tables import ROW, source_column
+
+GRANULAR = np.int8(0)
+VOID = np.int8(1)
+SOLID = np.int8(-1)
+
+AIR_MATERIAL = "air"
+SOLID_MATERIAL = "solid"
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """Declaration of a grid field: dtype, units, where it lives (`cell` or `insitu`), meaning."""
+
+    dtype: type
+    units: str
+    at: str
+    doc: str
+
+
+FIELDS: dict[str, FieldSpec] = {
+    "state": FieldSpec(np.int8, "-", "cell", "cell state, seed eq. 1: 0 granular, 1 void, -1 solid"),
+    "origin": FieldSpec(np.int32, "-", "cell",
+                        "flat in-situ index of the rock in this cell; -1 where the cell is void"),
+    "insitu_material": FieldSpec(np.uint8, "-", "insitu",
+                                 "material code of each in-situ cell (index into `materials`)"),
+    "insitu_grade": FieldSpec(np.float32, "grade units (e.g. % Cu)", "insitu",
+                              "in-situ grade of each cell"),
+    "insitu_mass": FieldSpec(np.float32, "t", "insitu",
+                             "broken mass of each in-situ cell: density x dx dy dz"),
+}
+
+
+@dataclass(frozen=True)
+class GridGeometry:
+    """A regular grid: `origin` is the centroid of cell (0, 0, 0); sizes in metres."""
+
+    origin: tuple[float, float, float]
+    cell_size: tuple[float, float, float]
+    shape: tuple[int, int, int]
+
+    @property
+    def n_cells(self) -> int:
+        nx, ny, nz = self.shape
+        return nx * ny * nz
+
+    @property
+    def cell_volume(self) -> float:
+        dx, dy, dz = self.cell_size
+        return dx * dy * dz
+
+    def centres(self, axis: int) -> np.ndarray:
+        """Cell-centre coordinates (m) along `axis` (0 = x, 1 = y, 2 = z)."""
+        return self.origin[axis] + self.cell_size[axis] * np.arange(self.shape[axis])
+
+    def lower_edge(self, axis: int) -> float:
+        return self.origin[axis] - 0.5 * self.cell_size[axis]
+
+    def upper_edge(self, axis: int) -> float:
+        return self.lower_edge(axis) + self.cell_size[axis] * self.shape[axis]
+
+    def flat_index(self, i: np.ndarray, j: np.ndarray, k: np.ndarray) -> np.ndarray:
+        _, ny, nz = self.shape
+        return (np.asarray(i, np.int64) * ny + j) * nz + k
+
+
+def infer_geometry(path: Path, bm: pd.DataFrame,
+                   cell_size: tuple[float, float, float] | None) -> tuple[GridGeometry, np.ndarray]:
+    """Infer the grid from block-model centroids; return it and each row's (i, j, k).
+
+    Spacing along an axis is the smallest gap between distinct centroid coordinates unless
+    `cell_size` is given. A centroid off that lattice, a repeated cell, or a cell missing from
+    the bounding box is a `CaseError` naming the first offending row (or the missing centroid).
+    """
+    origin, sizes, counts, index = [], [], [], []
+    for axis, name in enumerate("xyz"):
+        values = bm[name].to_numpy(float)
+        unique = np.unique(values)
+        if cell_size is not None:
+            d = float(cell_size[axis])
+        elif len(unique) > 1:
+            d = float(np.min(np.diff(unique)))
+        else:
+            raise CaseError(path, f"one layer of cells along {name}: the cell size cannot be inferred; "
+                            "give grid.cell_size = [dx, dy, dz] in case.toml", column=source_column(bm, name))
+        lo = float(unique[0])
+        steps = (values - lo) / d
+        idx = np.round(steps)
+        off = np.abs(steps - idx) > 1e-3
+        if off.any():
+            r = int(np.flatnonzero(off)[0])
+            raise CaseError(path, f"centroid {name} = {values[r]} is off the grid (cells start at "
+                            f"{lo} with spacing {d} m): the grid must be regular",
+                            row=int(bm[ROW].iloc[r]), column=source_column(bm, name))
+        origin.append(lo)
+        sizes.append(d)
+        counts.append(int(idx.max()) + 1)
+        index.append(idx.astype(np.int64))
+    geom = GridGeometry(tuple(origin), tuple(sizes), tuple(counts))
+    ijk = np.column_stack(index)
+    flat = geom.flat_index(ijk[:, 0], ijk[:, 1], ijk[:, 2])
+    order = np.argsort(flat, kind="stable")
+    sorted_flat = flat[order]
+    dup = np.flatnonzero(sorted_flat[1:] == sorted_flat[:-1])
+    if len(dup):
+        rows = bm[ROW].to_numpy()
+        pairs = [(order[d], order[d + 1]) for d in dup]
+        first, second = min(pairs, key=lambda p: max(p))
+        a, b = sorted((int(rows[first]), int(rows[second])))
+        r = first if rows[first] == b else second
+        raise CaseError(path, f"duplicate cell: the centroid ({bm['x'].iloc[r]}, {bm['y'].iloc[r]}, "
+                        f"{bm['z'].iloc[r]}) is also given in row {a}", row=b)
+    if len(flat) != geom.n_cells:
+        present = np.zeros(geom.n_cells, bool)
+        present[flat] = True
+        miss = int(np.flatnonzero(~present)[0])
+        nx, ny, nz = geom.shape
+        i, rem = divmod(miss, ny * nz)
+        j, k = divmod(rem, nz)
+        xyz = [geom.origin[a] + geom.cell_size[a] * v for a, v in enumerate((i, j, k))]
+        raise CaseError(path, f"the grid is incomplete: no row for the cell centred at "
+                        f"x={xyz[0]:g}, y={xyz[1]:g}, z={xyz[2]:g}; a {nx} x {ny} x {nz} grid over the "
+                        f"bounding box needs {geom.n_cells} rows, found {len(flat)}")
+    return geom, ijk
+
+
+class GridState:
+    """The automaton's state: the fields declared in `FIELDS`, plus the material names.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> g = GridState.empty(GridGeometry((0, 0, 0), (1, 1, 1), (2, 2, 3)), ["ore"])
+    >>> g.state.shape, int(g.state.sum())
+    ((2, 2, 3), 0)
+    """
+
+    def __init__(self, geometry: GridGeometry, materials: list[str], state: np.ndarray,
+                 origin: np.ndarray, insitu_material: np.ndarray, insitu_grade: np.ndarray,
+                 insitu_mass: np.ndarray) -> None:
+        self.geometry = geometry
+        self.materials = list(materials)
+        self.state = state
+        self.origin = origin
+        self.insitu_material = insitu_material
+        self.insitu_grade = insitu_grade
+        self.insitu_mass = insitu_mass
+        self.check_fields()
+
+    def check_fields(self) -> None:
+        """Every declared field exists with its declared dtype and shape."""
+        for name, spec in FIELDS.items():
+            arr = getattr(self, name)
+            want = self.geometry.shape if spec.at == "cell" else (self.geometry.n_cells,)
+            if arr.dtype != spec.dtype or arr.shape != want:
+                raise TypeError(f"field {name}: {arr.dtype}{arr.shape}, declared {spec.dtype.__name__}{want}")
+
+    @classmethod
+    def empty(cls, geometry: GridGeometry, materials: list[str], mass: float = 1.0) -> GridState:
+        """A grid of granular cells of material 0, each in its in-situ place (for tests)."""
+        n = geometry.n_cells
+        return cls(geometry, materials,
+                   np.zeros(geometry.shape, np.int8),
+                   np.arange(n, dtype=np.int32).reshape(geometry.shape),
+                   np.zeros(n, np.uint8), np.zeros(n, np.float32), np.full(n, mass, np.float32))
+
+    @classmethod
+    def from_block_model(cls, geometry: GridGeometry, ijk: np.ndarray, bm: pd.DataFrame,
+                         default_density: float) -> GridState:
+        """Lay the block model on the grid: `air` cells are void, `solid` cells solid."""
+        materials = sorted(set(bm["material"]))
+        if len(materials) > 255:
+            raise CaseError("block model", f"{len(materials)} materials: at most 255 are supported")
+        code = {m: c for c, m in enumerate(materials)}
+        flat = geometry.flat_index(ijk[:, 0], ijk[:, 1], ijk[:, 2])
+        n = geometry.n_cells
+        mat = np.zeros(n, np.uint8)
+        mat[flat] = bm["material"].map(code).to_numpy(np.uint8)
+        grade = np.zeros(n, np.float32)
+        grade[flat] = bm["grade"].to_numpy(np.float32)
+        density = bm["density"].to_numpy(float) if "density" in bm else np.full(len(bm), default_density)
+        mass = np.zeros(n, np.float32)
+        mass[flat] = (density * geometry.cell_volume).astype(np.float32)
+        state = np.zeros(n, np.int8)
+        origin = np.arange(n, dtype=np.int32)
+        if AIR_MATERIAL in code:
+            air = mat == code[AIR_MATERIAL]
+            state[air] = VOID
+            origin[air] = -1
+        if SOLID_MATERIAL in code:
+            state[mat == code[SOLID_MATERIAL]] = SOLID
+        return cls(geometry, materials, state.reshape(geometry.shape), origin.reshape(geometry.shape),
+                   mat, grade, mass)
+
+    def material_code(self, name: str) -> int:
+        return self.materials.index(name)
+
+    def rock_mass(self) -> float:
+        """Total mass (t) of rock in the grid (granular and solid cells)."""
+        o = self.origin[self.origin >= 0]
+        return float(self.insitu_mass[o].astype(np.float64).sum())
+
+    def column_tops(self) -> np.ndarray:
+        """Index of the first cell above the broken pile in each column, shape (nx, ny).
+
+        That is 1 + the index of the column's highest granular cell (0 where it has none):
+        voids above it are the air gap; the surface-flow rule works on these heights.
+        """
+        return pile_tops(self.state)
+
+
+def pile_tops(state: np.ndarray) -> np.ndarray:
+    """Pile height of every column in cells: 1 + index of its highest granular cell, 0 if none."""
+    nz = state.shape[2]
+    granular = state == GRANULAR
+    top = np.where(granular.any(axis=2), nz - np.argmax(granular[:, :, ::-1], axis=2), 0)
+    return top.astype(np.int64)

@@ -1,0 +1,86 @@
+"""Composing in-kernel rules into the compiled void walk, and caching the result.
+
+numba caches a compiled function by its source file, so a kernel put together at run time
+from a closure would compile afresh in every process (several seconds). Instead, for each
+combination of kernel gates this module writes a small Python module into the cache folder:
+the source of `kernel_template` followed by imports of the gates and a `climb_gate` that
+calls them in turn (a void may climb only if every gate allows it). The file name carries a
+hash of the template, of each gate's module source and of the numba version, so a change to
+any of them makes a new file; numba then caches it like any module.
+
+The cache folder is ``$CAVEFLOW_CACHE_DIR`` or ``~/.cache/caveflow``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import inspect
+import os
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import numba
+
+from . import kernel_template
+from .rules import resolve_gate
+
+_loaded: dict[str, ModuleType] = {}
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("CAVEFLOW_CACHE_DIR") or Path.home() / ".cache" / "caveflow"
+    return Path(root) / "kernels"
+
+
+def _module_source(obj: object) -> str:
+    module = inspect.getmodule(obj)
+    try:
+        return inspect.getsource(module) if module is not None else ""
+    except (OSError, TypeError):
+        return repr(obj)
+
+
+def composed_source(gates: list[str]) -> str:
+    """The source of a kernel with `gates` ("module:function" paths) compiled in."""
+    src = inspect.getsource(kernel_template)
+    if not gates:
+        return src
+    lines = ["", "", "# ---- composed by caveflow.core.kernel_builder ----"]
+    for r, path in enumerate(gates):
+        module_name, _, func = path.partition(":")
+        lines.append(f"from {module_name} import {func} as _gate_{r}")
+    lines += ["", "HAS_GATE_RULES = True", "", "",
+              "@numba.njit(cache=True)",
+              "def climb_gate(state, origin, i, j, k, rule_params):  # noqa: F811",
+              '    """Every composed gate must allow the climb."""']
+    for r in range(len(gates)):
+        lines += [f"    if not _gate_{r}(state, origin, i, j, k, rule_params[{r}]):",
+                  "        return False"]
+    lines.append("    return True")
+    return src + "\n".join(lines) + "\n"
+
+
+def load_kernel(gates: list[str]) -> ModuleType:
+    """Return the kernel module for `gates`, writing and importing it on first use."""
+    key_material = [composed_source(gates), numba.__version__, sys.version]
+    key_material += [_module_source(resolve_gate(g)) for g in gates]
+    digest = hashlib.sha256("\0".join(key_material).encode()).hexdigest()[:16]
+    name = f"caveflow_kernel_{digest}"
+    if name in _loaded:
+        return _loaded[name]
+    folder = cache_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{name}.py"
+    if not path.exists():
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(composed_source(gates))
+        os.replace(tmp, path)  # atomic: concurrent processes never see half a file
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # numba's cache reloads the module by name
+    spec.loader.exec_module(module)
+    _loaded[name] = module
+    return module

@@ -1,0 +1,160 @@
+"""What a flow rule set is: its declared parameters, the grid fields it touches, where it acts.
+
+A rule set is a class derived from `RuleSet`. It declares, as class data, its `name`, a
+one-line `summary`, the `source` of its physics, its `parameters` (units, bounds, default,
+a doc line, and whether calibration and diagnosis may fit it), the grid fields it `reads`
+and `writes` (names from `grid.FIELDS`), and optionally a `kernel_gate`: the import path
+("package.module:function") of a numba function compiled into the void walk.
+
+Rules act at four points: `setup` (once, after the grid is laid), `before_shift`,
+`after_shift` (whole-array work between shifts, e.g. surface flow) and inside the kernel via
+the gate, which decides whether a void may climb:
+
+    @numba.njit(cache=True)
+    def gate(state, origin, i, j, k, params) -> bool
+
+`params` holds the rule's parameter values in declared order (float64). `check_rule_set`
+lists what is wrong with a declaration; the registry skips rule sets that fail it, and the
+contract test runs it over every registered rule set.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from .grid import FIELDS
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .engine import RunContext
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """A declared parameter of a rule set.
+
+    `lower` and `upper` bound the values a user or a fit may give; `fittable` says whether
+    calibration and diagnosis may vary it; `integer` parameters take whole values.
+    """
+
+    name: str
+    units: str
+    default: float
+    lower: float
+    upper: float
+    doc: str
+    fittable: bool = False
+    integer: bool = False
+
+    def check(self, value: Any) -> float:
+        """Return `value` as float if it is a number within bounds, else raise ValueError."""
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{self.name} must be a number ({self.units}), got {value!r}")
+        v = float(value)
+        if not np.isfinite(v) or v < self.lower or v > self.upper:
+            raise ValueError(f"{self.name} = {value} is outside [{self.lower}, {self.upper}] {self.units}")
+        if self.integer and v != round(v):
+            raise ValueError(f"{self.name} must be a whole number, got {value}")
+        return v
+
+
+class RuleSet:
+    """Base class of flow rule sets; see the module docstring for the declaration."""
+
+    name: ClassVar[str] = ""
+    summary: ClassVar[str] = ""
+    source: ClassVar[str] = ""
+    parameters: ClassVar[tuple[Parameter, ...]] = ()
+    reads: ClassVar[tuple[str, ...]] = ()
+    writes: ClassVar[tuple[str, ...]] = ()
+    kernel_gate: ClassVar[str | None] = None
+    enabled_by_default: ClassVar[bool] = False
+
+    def __init__(self, values: Mapping[str, Any] | None = None) -> None:
+        values = dict(values or {})
+        known = {p.name for p in self.parameters}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown parameter(s) {unknown} for rule '{self.name}'; "
+                             f"it takes {sorted(known) or 'none'}")
+        self.values: dict[str, float] = {p.name: p.check(values.get(p.name, p.default))
+                                         for p in self.parameters}
+
+    def __getitem__(self, name: str) -> float:
+        return self.values[name]
+
+    def kernel_params(self) -> np.ndarray:
+        """Parameter values in declared order, as passed to the kernel gate."""
+        return np.array([self.values[p.name] for p in self.parameters], dtype=np.float64)
+
+    def setup(self, run: RunContext) -> None:
+        """Called once after the grid is laid and before the first shift."""
+
+    def before_shift(self, run: RunContext, shift: int) -> None:
+        """Called before the draw of each shift."""
+
+    def after_shift(self, run: RunContext, shift: int) -> None:
+        """Called after the draw of each shift (whole-array rules act here)."""
+
+
+def resolve_gate(path: str) -> Any:
+    """Import "package.module:function" and return the function."""
+    module_name, _, func = path.partition(":")
+    if not module_name or not func:
+        raise ValueError(f"kernel_gate '{path}' must look like 'package.module:function'")
+    return getattr(importlib.import_module(module_name), func)
+
+
+@dataclass
+class RuleCheck:
+    """The problems found in one rule set's declaration (empty when it is sound)."""
+
+    name: str
+    problems: list[str] = field(default_factory=list)
+
+
+def check_rule_set(cls: Any) -> RuleCheck:
+    """Check a rule-set class against the declaration contract of this module."""
+    check = RuleCheck(getattr(cls, "name", repr(cls)) or repr(cls))
+    p = check.problems
+    if not (isinstance(cls, type) and issubclass(cls, RuleSet)):
+        p.append("is not a subclass of caveflow.core.rules.RuleSet")
+        return check
+    if not cls.name or not cls.name.isidentifier():
+        p.append(f"name {cls.name!r} must be a non-empty identifier")
+    if not cls.summary.strip():
+        p.append("has no summary line")
+    if not cls.source.strip():
+        p.append("does not state the source of its physics")
+    if not (cls.__doc__ or "").strip():
+        p.append("has no docstring")
+    seen = set()
+    for par in cls.parameters:
+        if not isinstance(par, Parameter):
+            p.append(f"parameter {par!r} is not a Parameter")
+            continue
+        if par.name in seen:
+            p.append(f"parameter {par.name} is declared twice")
+        seen.add(par.name)
+        if not par.units.strip() or not par.doc.strip():
+            p.append(f"parameter {par.name} lacks units or a doc line")
+        if not par.lower <= par.default <= par.upper:
+            p.append(f"parameter {par.name}: default {par.default} outside [{par.lower}, {par.upper}]")
+        if par.name == "enabled":
+            p.append("'enabled' is reserved for switching the rule on and off")
+    for f in (*cls.reads, *cls.writes):
+        if f not in FIELDS:
+            p.append(f"reads or writes unknown grid field '{f}' (known: {sorted(FIELDS)})")
+    if cls.kernel_gate is not None:
+        try:
+            gate = resolve_gate(cls.kernel_gate)
+        except Exception as exc:  # noqa: BLE001 - any import failure is a declaration problem
+            p.append(f"kernel_gate {cls.kernel_gate!r} cannot be imported: {exc}")
+        else:
+            if not hasattr(gate, "py_func"):
+                p.append(f"kernel_gate {cls.kernel_gate!r} is not a numba-compiled function")
+    return check

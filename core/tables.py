@@ -1,0 +1,250 @@
+"""Readers and validators for the tables of a case (block model, drawpoints, schedule, recordings).
+
+Each reader takes a CSV or Parquet file (chosen by extension), renames the file's columns to
+the contract names through an optional mapping from `case.toml` (real exports say `XC`, `CU`,
+`ROCK`, ...), checks types and values, and returns a `pandas.DataFrame` with contract column
+names and a `_row` column holding the 1-based data row of the file, so later checks (grid
+completeness, cross-table references) can still name the offending row. Every problem raises
+`CaseError` naming file, row and column. The contract is `shared/CONTRACT.md`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .errors import CaseError
+
+ROW = "_row"
+
+
+@dataclass(frozen=True)
+class ColumnSpec:
+    """A contract column: its name, kind (`float`, `int`, `str`, `date`) and whether required."""
+
+    name: str
+    kind: str
+    required: bool = True
+
+
+BLOCK_MODEL_COLUMNS = (
+    ColumnSpec("x", "float"),
+    ColumnSpec("y", "float"),
+    ColumnSpec("z", "float"),
+    ColumnSpec("grade", "float"),
+    ColumnSpec("material", "str"),
+    ColumnSpec("density", "float", required=False),
+)
+DRAWPOINT_COLUMNS = (
+    ColumnSpec("id", "str"),
+    ColumnSpec("x", "float"),
+    ColumnSpec("y", "float"),
+    ColumnSpec("z", "float"),
+    ColumnSpec("width", "float", required=False),
+    ColumnSpec("cluster", "str", required=False),
+)
+SCHEDULE_COLUMNS = (
+    ColumnSpec("shift", "int"),
+    ColumnSpec("drawpoint", "str"),
+    ColumnSpec("tonnes", "float"),
+    ColumnSpec("date", "date", required=False),
+)
+RECORDED_COLUMNS = (
+    ColumnSpec("shift", "int"),
+    ColumnSpec("drawpoint", "str"),
+    ColumnSpec("grade", "float", required=False),
+    ColumnSpec("dilution_pct", "float", required=False),
+    ColumnSpec("tonnes", "float", required=False),
+)
+
+
+def read_raw(path: Path) -> pd.DataFrame:
+    """Read a CSV or Parquet file as it is, every CSV column as text (types are checked later)."""
+    if not path.exists():
+        raise CaseError(path, "file not found (named in case.toml)")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".csv":
+            return pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
+        if suffix in (".parquet", ".pq"):
+            return pd.read_parquet(path)
+    except (ValueError, OSError, pd.errors.ParserError) as exc:
+        raise CaseError(path, f"cannot be read as {suffix[1:].upper()}: {exc}") from exc
+    raise CaseError(path, f"unknown table format '{suffix}': expected .csv or .parquet")
+
+
+def _first_bad(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask)[0])
+
+
+def _coerce(path: Path, raw: pd.Series, spec: ColumnSpec, shown: str) -> pd.Series:
+    """Convert one column to its contract type; name the first row that does not convert."""
+    if spec.kind == "str":
+        values = raw.astype(str).str.strip()
+        empty = (values == "") | raw.isna().to_numpy()
+        if empty.any():
+            i = _first_bad(np.asarray(empty))
+            raise CaseError(path, f"empty {spec.name}: a text value is expected",
+                            row=i + 1, column=shown)
+        return values
+    if spec.kind == "date":
+        values = pd.to_datetime(raw, errors="coerce")
+        bad = values.isna().to_numpy() & (raw.astype(str).str.strip() != "").to_numpy()
+        if bad.any():
+            i = _first_bad(bad)
+            raise CaseError(path, f"'{raw.iloc[i]}' is not a date (expected e.g. 2021-03-04 or "
+                            "2021-03-04T08:00)", row=i + 1, column=shown)
+        return values
+    text = raw.astype(str).str.strip() if raw.dtype == object else raw
+    values = pd.to_numeric(text, errors="coerce")
+    bad = values.isna().to_numpy()
+    if bad.any():
+        i = _first_bad(bad)
+        shown_value = raw.iloc[i]
+        what = "empty" if str(shown_value).strip() in ("", "nan", "NaN", "None") else f"'{shown_value}'"
+        expected = "a whole number" if spec.kind == "int" else "a number"
+        raise CaseError(path, f"{what} {spec.name}: expected {expected}", row=i + 1, column=shown)
+    values = values.astype(float)
+    if spec.kind == "int":
+        frac = values.to_numpy() != np.round(values.to_numpy())
+        if frac.any():
+            i = _first_bad(frac)
+            raise CaseError(path, f"{values.iloc[i]} is not a whole number", row=i + 1, column=shown)
+        values = values.astype(np.int64)
+    return values
+
+
+def read_table(
+    path: Path,
+    specs: tuple[ColumnSpec, ...],
+    mapping: Mapping[str, str] | None = None,
+    *,
+    what: str,
+) -> pd.DataFrame:
+    """Read `path` and return its contract columns, typed, plus the `_row` column.
+
+    `mapping` maps a contract name to the file's column name (e.g. ``{"grade": "CU"}``).
+    Columns of the file that the contract does not name are kept as they are (extra
+    attributes are welcome) unless they collide with a contract name.
+    """
+    mapping = dict(mapping or {})
+    raw = read_raw(path)
+    raw.columns = [str(c).strip() for c in raw.columns]
+    known = {s.name for s in specs}
+    for name in mapping:
+        if name not in known:
+            raise CaseError(path, f"the column mapping in case.toml names '{name}', which is not a "
+                            f"{what} column (expected one of {sorted(known)})")
+    out = pd.DataFrame(index=raw.index)
+    for spec in specs:
+        source = mapping.get(spec.name, spec.name)
+        if source not in raw.columns:
+            # case-insensitive fallback: exports vary in case (X vs x)
+            matches = [c for c in raw.columns if c.lower() == source.lower()]
+            if matches:
+                source = matches[0]
+            elif spec.required:
+                hint = f" (mapped from '{spec.name}' in case.toml)" if spec.name in mapping else ""
+                raise CaseError(path, f"missing required column '{source}'{hint}; the {what} needs "
+                                f"{[s.name for s in specs if s.required]}; found {list(raw.columns)}",
+                                column=source)
+            else:
+                continue
+        out[spec.name] = _coerce(path, raw[source], spec, source)
+        out.attrs.setdefault("source_columns", {})[spec.name] = source
+    used = set(out.attrs.get("source_columns", {}).values())
+    for c in raw.columns:
+        if c not in used and c not in known and c != ROW:
+            out[c] = raw[c]
+    out[ROW] = np.arange(1, len(out) + 1)
+    if len(out) == 0:
+        raise CaseError(path, f"the {what} has no rows")
+    return out
+
+
+def source_column(df: pd.DataFrame, name: str) -> str:
+    """The file's own name of contract column `name` (for error messages)."""
+    return df.attrs.get("source_columns", {}).get(name, name)
+
+
+def fail_at(path: Path, df: pd.DataFrame, mask: np.ndarray, column: str, message: str) -> None:
+    """Raise a `CaseError` at the first row where `mask` is true, if any."""
+    mask = np.asarray(mask, dtype=bool)
+    if mask.any():
+        i = _first_bad(mask)
+        raise CaseError(path, message.format(value=df[column].iloc[i]),
+                        row=int(df[ROW].iloc[i]), column=source_column(df, column))
+
+
+def read_block_model(path: Path, mapping: Mapping[str, str] | None = None) -> pd.DataFrame:
+    """Block model: one row per cell centroid, with grade >= 0 and density > 0 where given."""
+    df = read_table(path, BLOCK_MODEL_COLUMNS, mapping, what="block model")
+    fail_at(path, df, df["grade"].to_numpy() < 0, "grade", "grade {value} is negative: expected >= 0")
+    if "density" in df:
+        fail_at(path, df, df["density"].to_numpy() <= 0, "density",
+                "density {value} t/m3: expected > 0")
+    return df
+
+
+def read_drawpoints(path: Path, mapping: Mapping[str, str] | None = None) -> pd.DataFrame:
+    """Drawpoints: unique ids, plan position and extraction level, optional width and cluster."""
+    df = read_table(path, DRAWPOINT_COLUMNS, mapping, what="drawpoints table")
+    dup = df["id"].duplicated().to_numpy()
+    if dup.any():
+        i = _first_bad(dup)
+        first = int(df[ROW].iloc[int(np.flatnonzero(df["id"].to_numpy() == df["id"].iloc[i])[0])])
+        raise CaseError(path, f"drawpoint id '{df['id'].iloc[i]}' repeats the id of row {first}: "
+                        "ids must be unique", row=int(df[ROW].iloc[i]), column=source_column(df, "id"))
+    if "width" in df:
+        fail_at(path, df, df["width"].to_numpy() <= 0, "width", "opening width {value} m: expected > 0")
+    return df
+
+
+def read_schedule(path: Path, mapping: Mapping[str, str] | None = None) -> pd.DataFrame:
+    """Draw schedule: shifts >= 0, non-decreasing in the file; tonnes finite and >= 0."""
+    df = read_table(path, SCHEDULE_COLUMNS, mapping, what="draw schedule")
+    shifts = df["shift"].to_numpy()
+    fail_at(path, df, shifts < 0, "shift", "shift {value} is negative: expected an index >= 0")
+    back = np.zeros(len(df), bool)
+    back[1:] = shifts[1:] < shifts[:-1]
+    if back.any():
+        i = _first_bad(back)
+        raise CaseError(path, f"shift {shifts[i]} comes after shift {shifts[i - 1]}: shifts must be "
+                        "non-decreasing down the file", row=int(df[ROW].iloc[i]),
+                        column=source_column(df, "shift"))
+    tonnes = df["tonnes"].to_numpy()
+    fail_at(path, df, ~np.isfinite(tonnes), "tonnes", "tonnes {value} is not finite: expected a number >= 0")
+    fail_at(path, df, tonnes < 0, "tonnes", "tonnes {value} is negative: expected >= 0")
+    dup = df.duplicated(["shift", "drawpoint"]).to_numpy()
+    if dup.any():
+        i = _first_bad(dup)
+        raise CaseError(path, f"drawpoint '{df['drawpoint'].iloc[i]}' appears twice in shift "
+                        f"{shifts[i]}: one row per drawpoint per shift is expected",
+                        row=int(df[ROW].iloc[i]), column=source_column(df, "drawpoint"))
+    return df
+
+
+def read_recorded(path: Path, mapping: Mapping[str, str] | None = None) -> pd.DataFrame:
+    """Recordings: sparse measured grade / dilution % / tonnes per (shift, drawpoint)."""
+    df = read_table(path, RECORDED_COLUMNS, mapping, what="recordings")
+    if "dilution_pct" in df:
+        d = df["dilution_pct"].to_numpy()
+        fail_at(path, df, (d < 0) | (d > 100), "dilution_pct", "dilution {value} %: expected 0 to 100")
+    if "grade" in df:
+        fail_at(path, df, df["grade"].to_numpy() < 0, "grade", "grade {value}: expected >= 0")
+    return df
+
+
+def check_references(path: Path, df: pd.DataFrame, column: str, known: set[str], what: str) -> None:
+    """Every value of `df[column]` must be one of `known` (e.g. schedule rows name drawpoints)."""
+    unknown = ~df[column].isin(known).to_numpy()
+    if unknown.any():
+        i = _first_bad(unknown)
+        sample = ", ".join(sorted(known)[:6]) + (", ..." if len(known) > 6 else "")
+        raise CaseError(path, f"unknown {what} '{df[column].iloc[i]}': expected one of the ids in "
+                        f"the drawpoints table ({sample})", row=int(df[ROW].iloc[i]),
+                        column=source_column(df, column))

@@ -1,0 +1,155 @@
+"""Surface flow: the free surface of the broken pile relaxes to its angle of repose.
+
+Seed, "Modelling of surface flow" (after the self-organised criticality sandpile of Bak et
+al.): the pile height h of every column is its count of cells up to the top granular cell;
+where the height difference to an adjacent column exceeds the threshold dz = dx tan(alpha),
+the top cell slides onto the lower neighbour, directions taken at random, until no
+difference exceeds it (kinematic equilibrium). Here heights are in cells of height dz, so
+the test is (h_a - h_b) * dz > d tan(alpha), with d = dx for neighbours along x and dy along y.
+
+The rule acts between shifts on the whole grid (the draw of a shift is short against the
+time the surface takes to settle). A one-cell step between neighbouring columns is the
+finest slope the grid can show, atan(dz / d): a repose angle below it cannot be resolved
+(with cubic cells, anything under 45 degrees); the rule then settles to one-cell steps and
+warns once. Choose dz < d tan(alpha) to resolve the angle.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numba
+import numpy as np
+
+from caveflow.core.hookspecs import hookimpl
+from caveflow.core.kernel_template import AIR, GRANULAR, VOID, next_uniform, stream_state
+from caveflow.core.rules import Parameter, RuleSet
+
+STREAM_SURFACE = 0x5F
+
+
+@numba.njit(cache=True)
+def _top(state, i, j, start):
+    """1 + index of the highest granular cell of column (i, j) at or below `start`; 0 if none."""
+    for k in range(start, -1, -1):
+        if state[i, j, k] == GRANULAR:
+            return k + 1
+    return 0
+
+
+@numba.njit(cache=True)
+def relax_surface(state, origin, limit_x, limit_y, seed, shift):
+    """Slide top cells until every adjacent height difference is within the limits (in cells).
+
+    limit_x / limit_y: largest stable difference, in cells, to neighbours along x / y (>= 1).
+    Returns the number of cells moved.
+    """
+    nx, ny, nz = state.shape
+    n = nx * ny
+    h = np.zeros((nx, ny), np.int64)
+    for i in range(nx):
+        for j in range(ny):
+            h[i, j] = _top(state, i, j, nz - 1)
+    s = stream_state(seed, STREAM_SURFACE, shift)
+    queue = np.arange(n)
+    for a in range(n - 1, 0, -1):  # Fisher-Yates: visit columns in random order
+        s, u = next_uniform(s)
+        b = int(u * (a + 1))
+        queue[a], queue[b] = queue[b], queue[a]
+    inq = np.ones(n, np.uint8)
+    head = 0
+    count = n
+    moves = 0
+    di = np.array([1, -1, 0, 0])
+    dj = np.array([0, 0, 1, -1])
+    cand = np.empty(4, np.int64)
+    while count > 0:
+        c = queue[head]
+        head = (head + 1) % n
+        count -= 1
+        inq[c] = 0
+        i = c // ny
+        j = c % ny
+        hc = h[i, j]
+        if hc == 0 or state[i, j, hc - 1] != GRANULAR:
+            continue
+        nd = 0
+        for d in range(4):
+            ni = i + di[d]
+            nj = j + dj[d]
+            if ni < 0 or ni >= nx or nj < 0 or nj >= ny:
+                continue
+            lim = limit_x if d < 2 else limit_y
+            hn = h[ni, nj]
+            if hc - hn > lim and hn < nz and (state[ni, nj, hn] == AIR or state[ni, nj, hn] == VOID):
+                cand[nd] = d
+                nd += 1
+        if nd == 0:
+            continue
+        s, u = next_uniform(s)
+        d = cand[min(int(u * nd), nd - 1)]
+        ni = i + di[d]
+        nj = j + dj[d]
+        hn = h[ni, nj]
+        state[ni, nj, hn] = GRANULAR
+        origin[ni, nj, hn] = origin[i, j, hc - 1]
+        state[i, j, hc - 1] = AIR
+        origin[i, j, hc - 1] = -1
+        h[i, j] = _top(state, i, j, hc - 2) if hc >= 2 else 0
+        h[ni, nj] = hn + 1
+        moves += 1
+        for (ci, cj) in ((i, j), (ni, nj)):
+            for e in range(-1, 4):
+                qi = ci + (di[e] if e >= 0 else 0)
+                qj = cj + (dj[e] if e >= 0 else 0)
+                if qi < 0 or qi >= nx or qj < 0 or qj >= ny:
+                    continue
+                q = qi * ny + qj
+                if inq[q] == 0:
+                    inq[q] = 1
+                    queue[(head + count) % n] = q
+                    count += 1
+    return moves
+
+
+def stable_step_cells(repose_angle_deg: float, d: float, dz: float) -> int:
+    """Largest stable height difference, in cells, between columns d metres apart (>= 1)."""
+    return max(1, math.floor(d * math.tan(math.radians(repose_angle_deg)) / dz + 1e-9))
+
+
+class SurfaceFlow(RuleSet):
+    """Sandpile relaxation of the free surface to the angle of repose, between shifts."""
+
+    name = "surface_flow"
+    summary = "top cells slide to lower neighbours until no slope exceeds the angle of repose"
+    source = ("Castro, Gonzalez & Arancibia (2009), J. SAIMM 109(7), 'Modelling of surface flow'; "
+              "Bak, Tang & Wiesenfeld (1987) self-organised criticality")
+    parameters = (
+        Parameter("repose_angle", "degrees", default=37.0, lower=20.0, upper=60.0,
+                  doc="angle of repose of the broken rock on a free surface", fittable=True),
+    )
+    reads = ("state", "origin")
+    writes = ("state", "origin")
+    enabled_by_default = True
+
+    def setup(self, run) -> None:
+        dx, dy, dz = run.grid.geometry.cell_size
+        alpha = self["repose_angle"]
+        self.limit_x = stable_step_cells(alpha, dx, dz)
+        self.limit_y = stable_step_cells(alpha, dy, dz)
+        finest = math.degrees(math.atan(dz / min(dx, dy)))
+        if finest > alpha:
+            warnings.warn(f"surface_flow: repose angle {alpha} deg is below the finest slope the grid "
+                          f"resolves ({finest:.1f} deg = atan(dz/dx)); the surface settles to one-cell "
+                          "steps. Use cells with dz < dx tan(alpha).", stacklevel=2)
+        self.moved = 0
+
+    def after_shift(self, run, shift: int) -> None:
+        self.moved += relax_surface(run.grid.state, run.grid.origin, self.limit_x, self.limit_y,
+                                    np.uint64(run.seed), shift)
+
+
+@hookimpl
+def caveflow_rule_sets():
+    return [SurfaceFlow]

@@ -25,7 +25,7 @@ class CaseError(ValueError):
         1-based data row (the header is not counted); for CSV files the line number is
         reported too (row + 1).
     column
-        The column (or `case.toml` key) at fault, as named in the file.
+        The column at fault, as named in the file; for `case.toml`, the dotted key.
     """
 
     def __init__(
@@ -50,7 +50,8 @@ class CaseError(ValueError):
             else:
                 where.append(f"row {self.row}")
         if self.column is not None:
-            where.append(f"column '{self.column}'")
+            noun = "key" if self.path.suffix.lower() == ".toml" else "column"
+            where.append(f"{noun} '{self.column}'")
         return f"{', '.join(where)}: {self.message}"
 
 

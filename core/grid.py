@@ -6,7 +6,9 @@ size dx, dy, dz in metres, counts nx, ny, nz; z up, index k = 0 at the bottom).
 with dtype, units and meaning (after Landlab's grid fields), so rules can say what they read
 and write:
 
-* cell fields, shape (nx, ny, nz): `state` (seed eq. 1: 0 granular, 1 void, -1 solid) and
+* cell fields, shape (nx, ny, nz): `state` (seed eq. 1: 0 granular, 1 void, -1 solid; caveflow
+  adds 2 for air, a void open to the air gap above the pile, which nothing but surface flow
+  can fill) and
   `origin` (flat index of the in-situ cell whose rock now sits here, -1 in a void);
 * in-situ fields, one value per in-situ cell (indexed by `origin`): `insitu_material`,
   `insitu_grade`, `insitu_mass`. Rock carries its in-situ identity as it moves, so its
@@ -25,7 +27,8 @@ from .errors import CaseError
 from .tables import ROW, source_column
 
 GRANULAR = np.int8(0)
-VOID = np.int8(1)
+VOID = np.int8(1)   # a void inside the broken mass (e.g. held by an arch)
+AIR = np.int8(2)    # a void open to the air gap above the pile
 SOLID = np.int8(-1)
 
 AIR_MATERIAL = "air"
@@ -43,7 +46,8 @@ class FieldSpec:
 
 
 FIELDS: dict[str, FieldSpec] = {
-    "state": FieldSpec(np.int8, "-", "cell", "cell state, seed eq. 1: 0 granular, 1 void, -1 solid"),
+    "state": FieldSpec(np.int8, "-", "cell",
+                       "cell state, seed eq. 1: 0 granular, 1 void in the mass, 2 air, -1 solid"),
     "origin": FieldSpec(np.int32, "-", "cell",
                         "flat in-situ index of the rock in this cell; -1 where the cell is void"),
     "insitu_material": FieldSpec(np.uint8, "-", "insitu",
@@ -92,7 +96,7 @@ def infer_geometry(path: Path, bm: pd.DataFrame,
                    cell_size: tuple[float, float, float] | None) -> tuple[GridGeometry, np.ndarray]:
     """Infer the grid from block-model centroids; return it and each row's (i, j, k).
 
-    Spacing along an axis is the smallest gap between distinct centroid coordinates unless
+    Spacing along an axis is the median gap between distinct centroid coordinates unless
     `cell_size` is given. A centroid off that lattice, a repeated cell, or a cell missing from
     the bounding box is a `CaseError` naming the first offending row (or the missing centroid).
     """
@@ -103,7 +107,8 @@ def infer_geometry(path: Path, bm: pd.DataFrame,
         if cell_size is not None:
             d = float(cell_size[axis])
         elif len(unique) > 1:
-            d = float(np.min(np.diff(unique)))
+            # the median gap: one stray off-grid value cannot shrink the inferred spacing
+            d = float(np.median(np.diff(unique)))
         else:
             raise CaseError(path, f"one layer of cells along {name}: the cell size cannot be inferred; "
                             "give grid.cell_size = [dx, dy, dz] in case.toml", column=source_column(bm, name))
@@ -191,7 +196,7 @@ class GridState:
     @classmethod
     def from_block_model(cls, geometry: GridGeometry, ijk: np.ndarray, bm: pd.DataFrame,
                          default_density: float) -> GridState:
-        """Lay the block model on the grid: `air` cells are void, `solid` cells solid."""
+        """Lay the block model on the grid: `air` cells are air, `solid` cells solid."""
         materials = sorted(set(bm["material"]))
         if len(materials) > 255:
             raise CaseError("block model", f"{len(materials)} materials: at most 255 are supported")
@@ -209,7 +214,7 @@ class GridState:
         origin = np.arange(n, dtype=np.int32)
         if AIR_MATERIAL in code:
             air = mat == code[AIR_MATERIAL]
-            state[air] = VOID
+            state[air] = AIR
             origin[air] = -1
         if SOLID_MATERIAL in code:
             state[mat == code[SOLID_MATERIAL]] = SOLID

@@ -48,7 +48,7 @@ class Registry:
         """Ask every plugin for its rule sets, one plugin at a time, so one bad plugin is skipped."""
         self.rule_sets.clear()
         self.origins.clear()
-        for impl in reversed(self.manager.hook.caveflow_rule_sets.get_hookimpls()):
+        for impl in self.manager.hook.caveflow_rule_sets.get_hookimpls():  # registration order
             plugin = impl.plugin_name
             try:
                 offered = list(impl.function() or [])

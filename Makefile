@@ -1,0 +1,28 @@
+# The two commands of the README. Both build .venv on first use (Python 3.11 and pip only).
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+CASE := schedules/teniente_30x15
+
+.PHONY: demo test lint bench clean
+
+$(BIN)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $@
+
+demo: $(BIN)/.installed
+	$(BIN)/caveflow run $(CASE) --out out/teniente_30x15
+
+test: $(BIN)/.installed
+	$(BIN)/python -m pytest -q
+
+lint: $(BIN)/.installed
+	$(BIN)/ruff check core plugins tests benchmarks schedules
+
+bench: $(BIN)/.installed
+	$(BIN)/python benchmarks/kernel_speed.py
+
+clean:
+	rm -rf out .pytest_cache

@@ -1,0 +1,136 @@
+"""The `caveflow` command line: `run`, `check`, `plugins`.
+
+Bad input prints one paragraph naming the file, row and column at fault and exits with
+status 2, leaving earlier outputs untouched; a rule that fails mid-run exits with status 3.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+
+from .errors import EXIT_BAD_INPUT, CaseError, PluginError
+
+EXIT_PLUGIN = 3
+
+
+def _print_summary(result, stream=sys.stdout) -> None:
+    from .outputs import drawpoint_summary
+
+    s = drawpoint_summary(result)
+    ctx = result.context
+    print(f"\n{ctx.case.name}: {len(s)} drawpoints, {result.draw['shift'].nunique()} shifts, "
+          f"{s['tonnes'].sum() / 1e3:,.1f} kt drawn, {result.wall_s:.1f} s", file=stream)
+    print(f"{'drawpoint':>9} {'cluster':>7} {'kt drawn':>9} {'grade':>6} {'PED %':>6} "
+          f"{'PED shift':>9} {'shut shift':>10} {'% column':>8}  shut-off", file=stream)
+    for r in s.itertuples():
+        ped = f"{r.ped_pct:6.1f}" if r.ped_pct == r.ped_pct else f"{'-':>6}"
+        print(f"{r.drawpoint:>9} {r.cluster:>7} {r.tonnes / 1e3:9.1f} {r.mean_grade:6.3f} {ped} "
+              f"{str(r.ped_shift) if r.ped_shift is not None and r.ped_shift == r.ped_shift else '-':>9} "
+              f"{str(r.shut_shift) if r.shut_shift == r.shut_shift else '-':>10} "
+              f"{r.pct_column:8.1f}  {r.shut_reason}", file=stream)
+    peds = s["ped_pct"].dropna()
+    if len(peds):
+        print(f"PED: {len(peds)} of {len(s)} drawpoints diluted; mean {peds.mean():.1f} %, "
+              f"std {peds.std(ddof=1) if len(peds) > 1 else 0:.1f} %, range {peds.min():.1f}-{peds.max():.1f} %",
+              file=stream)
+    print(f"shut off: {int((s['shut_shift'].notna()).sum())} of {len(s)} drawpoints", file=stream)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .case import load_case
+    from .engine import simulate
+    from .outputs import write_outputs
+    from .registry import load_registry
+
+    case = load_case(args.case, args.set)
+    registry = load_registry()
+    progress = False if args.quiet else None
+    result = simulate(case, seed=args.seed, registry=registry, progress=progress)
+    out = write_outputs(result, args.out, sys.argv, registry.problems)
+    if not args.quiet:
+        _print_summary(result)
+        print(f"outputs in {out}/: draw.parquet, events.parquet, events.mcap, run.json")
+    return 0
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from .case import load_case
+    from .engine import instantiate_rules
+    from .registry import load_registry
+
+    t = time.perf_counter()
+    case = load_case(args.case, args.set)
+    rules = instantiate_rules(case, load_registry())
+    nx, ny, nz = case.geometry.shape
+    print(f"{case.path}: valid. Grid {nx} x {ny} x {nz} cells of {case.geometry.cell_size} m; "
+          f"{len(case.drawpoints)} drawpoints; {len(case.schedule)} schedule rows over "
+          f"{case.schedule['shift'].nunique()} shifts; rules: {', '.join(r.name for r in rules) or 'none'} "
+          f"({time.perf_counter() - t:.2f} s)")
+    return 0
+
+
+def cmd_plugins(args: argparse.Namespace) -> int:
+    from .registry import load_registry
+
+    registry = load_registry()
+    for name, cls in registry.rule_sets.items():
+        state = "on by default" if cls.enabled_by_default else "off by default"
+        where = " (in the void kernel)" if cls.kernel_gate else ""
+        print(f"{name}  [{registry.origins[name]}, {state}]{where}\n    {cls.summary}\n    source: {cls.source}")
+        for p in cls.parameters:
+            fit = ", fittable" if p.fittable else ""
+            print(f"    - {p.name} = {p.default:g} {p.units} in [{p.lower:g}, {p.upper:g}]{fit}: {p.doc}")
+    for problem in registry.problems:
+        print(f"skipped: {problem}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="caveflow", description="Draw-control simulator for block and panel caving.")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    def case_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("case", help="case folder or its case.toml")
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a case.toml value, e.g. --set rules.arching.threshold=4")
+
+    p = sub.add_parser("run", help="replay the case's schedule and write outputs")
+    case_args(p)
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default: the case's)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("check", help="validate a case without running it")
+    case_args(p)
+    p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("plugins", help="list the rule sets available and any plugin that was skipped")
+    p.set_defaults(func=cmd_plugins)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("default")
+            return args.func(args)
+    except CaseError as exc:
+        print(f"caveflow: error: {exc.describe()}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except PluginError as exc:
+        print(f"caveflow: error: {exc}", file=sys.stderr)
+        return EXIT_PLUGIN
+    except KeyboardInterrupt:
+        print("caveflow: interrupted; earlier outputs are untouched", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
+
+

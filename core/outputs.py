@@ -1,0 +1,172 @@
+"""Writing a run's outputs (`draw.parquet`, `events.parquet`, `events.mcap`, `run.json`).
+
+Files are written into a fresh folder beside the output folder and moved into it only when
+all are complete, so a failed run leaves earlier outputs untouched. Parquet files are built
+from explicit Arrow schemas without pandas metadata, so the same seed gives the same bytes.
+The MCAP file carries the draw records on channel ``/draw`` and each event kind on
+``/events/<kind>``, all JSON with JSON-schema schemas; log time is the shift's date when the
+schedule has one, else shift x shift length from the Unix epoch.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+from mcap.writer import Writer
+
+from .engine import RunResult
+
+DRAW_SCHEMA = pa.schema([
+    ("shift", pa.int64()), ("drawpoint", pa.string()), ("tonnes", pa.float64()),
+    ("grade", pa.float64()), ("dilution_pct", pa.float64()), ("cum_tonnes", pa.float64()),
+    ("pct_column", pa.float64()), ("status", pa.string()), ("scheduled_tonnes", pa.float64()),
+])
+EVENT_SCHEMA = pa.schema([
+    ("shift", pa.int64()), ("drawpoint", pa.string()), ("kind", pa.string()),
+    ("value", pa.float64()), ("detail", pa.string()),
+])
+_JSON_TYPES = {pa.int64(): "integer", pa.float64(): "number", pa.string(): "string"}
+PACKAGES = ("caveflow", "numpy", "numba", "pandas", "pyarrow", "mcap", "pluggy", "tqdm")
+
+
+def _json_schema(title: str, schema: pa.Schema) -> bytes:
+    props = {f.name: {"type": [_JSON_TYPES[f.type], "null"] if f.type == pa.float64()
+                      else _JSON_TYPES[f.type]} for f in schema}
+    return json.dumps({"title": title, "type": "object", "properties": props,
+                       "required": [f.name for f in schema]}).encode()
+
+
+def _arrow(df: pd.DataFrame, schema: pa.Schema) -> pa.Table:
+    return pa.Table.from_pandas(df[schema.names], schema=schema, preserve_index=False) \
+        .replace_schema_metadata(None)
+
+
+def write_parquet(df: pd.DataFrame, schema: pa.Schema, path: Path) -> None:
+    pq.write_table(_arrow(df, schema), path, compression="zstd")
+
+
+def _log_times(result: RunResult, shifts: np.ndarray) -> np.ndarray:
+    draw = result.draw
+    hours = result.context.config["shifts"]["hours"]
+    ns = shifts.astype(np.int64) * int(hours * 3600e9)
+    if "date" in draw:
+        dates = draw.groupby("shift")["date"].first()
+        known = pd.Series(shifts).map(dates)
+        ok = known.notna().to_numpy()
+        # explicit ns: pandas 3 parses dates at microsecond resolution by default
+        as_ns = pd.to_datetime(known).to_numpy().astype("datetime64[ns]").astype(np.int64)
+        ns = np.where(ok, as_ns, ns)
+    return ns
+
+
+def _clean(v: Any) -> Any:
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    return v
+
+
+def write_mcap(result: RunResult, path: Path) -> None:
+    draw, events = result.draw, result.events
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library="caveflow")
+        draw_schema = w.register_schema("caveflow.DrawRecord", "jsonschema", _json_schema("DrawRecord", DRAW_SCHEMA))
+        event_schema = w.register_schema("caveflow.Event", "jsonschema", _json_schema("Event", EVENT_SCHEMA))
+        draw_ch = w.register_channel("/draw", "json", draw_schema)
+        kinds = sorted(events["kind"].unique())
+        ev_ch = {k: w.register_channel(f"/events/{k}", "json", event_schema) for k in kinds}
+        messages = []
+        for rec, t in zip(draw[DRAW_SCHEMA.names].to_dict("records"),
+                          _log_times(result, draw["shift"].to_numpy()), strict=True):
+            messages.append((int(t), 0, draw_ch, rec))
+        for rec, t in zip(events[EVENT_SCHEMA.names].to_dict("records"),
+                          _log_times(result, events["shift"].to_numpy()), strict=True):
+            messages.append((int(t), 1, ev_ch[rec["kind"]], rec))
+        messages.sort(key=lambda m: (m[0], m[1]))
+        for seq, (t, _, ch, rec) in enumerate(messages):
+            data = json.dumps({k: _clean(v) for k, v in rec.items()}).encode()
+            w.add_message(ch, log_time=t, data=data, publish_time=t, sequence=seq)
+        w.finish()
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for p in PACKAGES:
+        try:
+            out[p] = version(p)
+        except PackageNotFoundError:
+            out[p] = "not installed"
+    return out
+
+
+def run_record(result: RunResult, argv: list[str] | None = None) -> dict[str, Any]:
+    ctx = result.context
+    g = ctx.grid.geometry
+    return {
+        "case": str(ctx.case.path),
+        "command": argv if argv is not None else sys.argv,
+        "seed": ctx.seed,
+        "config": ctx.config,
+        "grid": {"origin_m": g.origin, "cell_size_m": g.cell_size, "shape": g.shape, "cells": g.n_cells},
+        "drawpoints": len(ctx.footprint.ids),
+        "shifts": int(result.draw["shift"].nunique()),
+        "rules": result.rules,
+        "versions": package_versions(),
+        "wall_time_s": round(result.wall_s, 3),
+        "void_steps": int(result.void_steps),
+    }
+
+
+def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None = None,
+                  plugin_problems: list[str] | None = None) -> Path:
+    """Write all outputs into `out_dir`, replacing earlier ones only once all are written."""
+    out = Path(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        write_parquet(result.draw, DRAW_SCHEMA, tmp / "draw.parquet")
+        write_parquet(result.events, EVENT_SCHEMA, tmp / "events.parquet")
+        write_mcap(result, tmp / "events.mcap")
+        record = run_record(result, argv)
+        record["plugin_problems"] = list(plugin_problems or [])
+        (tmp / "run.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+        out.mkdir(parents=True, exist_ok=True)
+        for f in tmp.iterdir():
+            os.replace(f, out / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def drawpoint_summary(result: RunResult) -> pd.DataFrame:
+    """Per drawpoint: tonnes, mean grade, PED, shut-off shift and % of column, status."""
+    draw, ev = result.draw, result.events
+    fp = result.context.footprint
+    g = draw.groupby("drawpoint", sort=False)
+    metal = (draw["tonnes"] * draw["grade"].fillna(0)).groupby(draw["drawpoint"]).sum()
+    tonnes = g["tonnes"].sum()
+    entry = ev[ev["kind"] == "dilution_entry"].set_index("drawpoint")
+    shut = ev[ev["kind"] == "shut_off"].set_index("drawpoint")
+    hang = ev[ev["kind"] == "hang_up"].groupby("drawpoint").size()
+    out = pd.DataFrame({"drawpoint": fp.ids, "cluster": fp.clusters})
+    out["tonnes"] = out["drawpoint"].map(tonnes).fillna(0.0)
+    out["mean_grade"] = out["drawpoint"].map(metal / tonnes.where(tonnes > 0))
+    out["pct_column"] = out["drawpoint"].map(g["pct_column"].max())
+    out["ped_pct"] = out["drawpoint"].map(entry["value"])
+    out["ped_shift"] = out["drawpoint"].map(entry["shift"]).astype("Int64")
+    out["shut_shift"] = out["drawpoint"].map(shut["shift"]).astype("Int64")
+    out["shut_reason"] = out["drawpoint"].map(shut["detail"]).fillna("")
+    out["hang_ups"] = out["drawpoint"].map(hang).fillna(0).astype(int)
+    return out

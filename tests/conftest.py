@@ -1,0 +1,70 @@
+"""Tiny cases for tests: a few thousand cells, a few drawpoints, written as CSV so tests can
+corrupt single rows. Kernels compile once per process and are cached on disk afterwards."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED = REPO / "schedules" / "teniente_30x15"
+
+
+def write_case(folder: Path, *, nx: int = 12, ny: int = 8, nz: int = 24, cell=(1.0, 1.0, 0.5),
+               contact_k: int = 14, drawpoints=((3.0, 4.0), (9.0, 4.0)), width: float = 2.0,
+               shifts: int = 60, tonnes: float | list[float] = 3.0, density: float = 2.0,
+               rules: str = "", extra: str = "", dilution: str = '["waste"]',
+               surface_k=None) -> Path:
+    """Write a case: ore (grade 1) below level `contact_k`, waste (grade 0) above; where
+    `surface_k(i, j)` is given, cells at and above that level are `air` (an uneven surface)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    dx, dy, dz = cell
+    X, Y, Z = np.meshgrid(dx / 2 + dx * np.arange(nx), dy / 2 + dy * np.arange(ny),
+                          dz / 2 + dz * np.arange(nz), indexing="ij")
+    ore = Z.ravel() < contact_k * dz
+    material = np.where(ore, "ore", "waste").astype(object)
+    if surface_k is not None:
+        I, J, K = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij")
+        top = np.vectorize(surface_k)(I, J)
+        material[(K >= top).ravel()] = "air"
+    pd.DataFrame({"x": X.ravel(), "y": Y.ravel(), "z": Z.ravel(), "grade": np.where(ore, 1.0, 0.0),
+                  "material": material}).to_csv(folder / "block_model.csv", index=False)
+    ids = [f"DP{i + 1}" for i in range(len(drawpoints))]
+    pd.DataFrame({"id": ids, "x": [p[0] for p in drawpoints], "y": [p[1] for p in drawpoints],
+                  "z": 0.0, "width": width, "cluster": "A"}).to_csv(folder / "drawpoints.csv", index=False)
+    per = tonnes if isinstance(tonnes, list) else [tonnes] * len(ids)
+    rows = [(s, d, per[i]) for s in range(shifts) for i, d in enumerate(ids)]
+    pd.DataFrame(rows, columns=["shift", "drawpoint", "tonnes"]).to_csv(folder / "schedule.csv", index=False)
+    (folder / "case.toml").write_text(f"""name = "tiny"
+seed = 7
+dilution_materials = {dilution}
+[tables]
+block_model = "block_model.csv"
+drawpoints = "drawpoints.csv"
+schedule = "schedule.csv"
+[grid]
+default_density = {density}
+[flow]
+n = 2.0
+{rules}
+{extra}
+""")
+    return folder
+
+
+@pytest.fixture
+def tiny_case(tmp_path: Path) -> Path:
+    return write_case(tmp_path / "tiny")
+
+
+def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """Run the installed `caveflow` command as a user would."""
+    exe = Path(sys.executable).parent / "caveflow"
+    env = dict(os.environ)
+    return subprocess.run([str(exe), *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=600)

@@ -1,0 +1,102 @@
+"""Invariants of the void walk on tiny grids: rock is neither created nor lost, tonnes drawn
+follow the schedule within half a cell, voids and rock never share a cell, runs repeat."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from caveflow.core.case import load_case
+from caveflow.core.engine import interleave, simulate
+from caveflow.core.grid import GRANULAR
+from conftest import write_case
+
+CELL_T = 1.0 * 1.0 * 0.5 * 2.0  # cell volume x density of the tiny case
+
+
+@pytest.fixture(scope="module")
+def uneven_run(tmp_path_factory):
+    folder = write_case(tmp_path_factory.mktemp("inv") / "case", shifts=80,
+                        drawpoints=((3.0, 4.0), (9.0, 4.0), (6.0, 2.0)), tonnes=[2.3, 4.1, 0.7])
+    case = load_case(folder)
+    return case, simulate(case)
+
+
+def test_rock_is_conserved_and_never_duplicated(uneven_run):
+    case, r = uneven_run
+    grid = r.context.grid
+    in_grid = grid.origin[grid.origin >= 0]
+    drawn = r.extraction["origin"].to_numpy()
+    everything = np.sort(np.concatenate([in_grid, drawn]))
+    assert np.array_equal(everything, np.arange(grid.geometry.n_cells))  # each rock exactly once
+    voids = grid.state > 0
+    assert np.all(grid.origin[voids] == -1) and np.all(grid.origin[~voids] >= 0)
+    assert voids.sum() == len(drawn)  # one void per cell drawn (no air in this case)
+
+
+def test_tonnes_follow_schedule_within_half_a_cell(uneven_run):
+    case, r = uneven_run
+    d = r.draw.sort_values(["drawpoint", "shift"])
+    sched_cum = d.groupby("drawpoint")["scheduled_tonnes"].cumsum()
+    gap = (d["cum_tonnes"] - sched_cum).abs()
+    assert gap.max() <= 0.5 * CELL_T + 1e-9
+    assert r.draw["tonnes"].sum() == pytest.approx(len(r.extraction) * CELL_T)
+    per_dp = r.extraction.groupby("dp").size().to_numpy() * CELL_T
+    assert per_dp == pytest.approx(r.draw.groupby("drawpoint", sort=False)["tonnes"].sum().to_numpy())
+
+
+def test_grade_and_dilution_are_mass_weighted(uneven_run):
+    case, r = uneven_run
+    grid = r.context.grid
+    ex = r.extraction.assign(grade=grid.insitu_grade[r.extraction["origin"]].astype(float),
+                             waste=grid.insitu_material[r.extraction["origin"]] == grid.material_code("waste"))
+    per = ex.groupby(["shift", "dp"]).agg(grade=("grade", "mean"), dil=("waste", "mean"))
+    ids = r.context.footprint.ids
+    drew = r.draw[r.draw["tonnes"] > 0].set_index(["shift", "drawpoint"])
+    for (shift, dp), row in per.iterrows():
+        assert drew.loc[(shift, ids[dp]), "grade"] == pytest.approx(row["grade"])
+        assert drew.loc[(shift, ids[dp]), "dilution_pct"] == pytest.approx(100 * row["dil"])
+
+
+def test_same_seed_same_result_other_seed_differs(tiny_case):
+    case = load_case(tiny_case)
+    a, b, c = simulate(case), simulate(case), simulate(case, seed=8)
+    pd.testing.assert_frame_equal(a.draw, b.draw)
+    assert np.array_equal(a.extraction["origin"], b.extraction["origin"])
+    assert not np.array_equal(a.extraction["origin"], c.extraction["origin"])
+
+
+def test_interleave_spreads_each_drawpoint_over_the_shift():
+    rng = np.random.default_rng(0)
+    order = interleave(np.array([8, 2, 0, 4]), rng)
+    assert np.bincount(order, minlength=4).tolist() == [8, 2, 0, 4]
+    pos = {d: np.flatnonzero(order == d) / len(order) for d in (0, 1, 3)}
+    # each drawpoint's draws are spread evenly: mean position near the middle of the shift
+    for d, p in pos.items():
+        assert abs(p.mean() - 0.5) < 0.5 / len(p) + 0.1, d
+
+
+def test_climb_swaps_only_with_granular_cells_above(tiny_case):
+    """After a run no granular cell hangs above a void with nothing else to hold it without
+    arching: every void is air at the top of its column (arching and surface flow off)."""
+    text = (tiny_case / "case.toml").read_text()
+    text += "\n[rules.arching]\nenabled = false\n[rules.surface_flow]\nenabled = false\n"
+    (tiny_case / "case.toml").write_text(text)
+    r = simulate(load_case(tiny_case))
+    state = r.context.grid.state
+    nz = state.shape[2]
+    for i in range(state.shape[0]):
+        for j in range(state.shape[1]):
+            col = state[i, j]
+            g = np.flatnonzero(col == GRANULAR)
+            if len(g):
+                assert np.all(col[: g.max() + 1] == GRANULAR), (i, j)  # no void below the pile top
+            assert len(g) <= nz
+
+
+def test_kernel_and_grid_agree_on_cell_states():
+    from caveflow.core import grid, kernel_template
+
+    for name in ("GRANULAR", "VOID", "AIR", "SOLID"):
+        assert int(getattr(grid, name)) == getattr(kernel_template, name)

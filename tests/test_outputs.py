@@ -1,0 +1,107 @@
+"""`caveflow run` outputs exactly as in the contract: draw and events Parquet, MCAP with JSON
+schemas readable by the standard reader, run.json; the same seed gives the same bytes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from mcap.reader import make_reader
+
+from conftest import run_cli, write_case
+
+DRAW_COLUMNS = ["shift", "drawpoint", "tonnes", "grade", "dilution_pct", "cum_tonnes", "pct_column", "status"]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("out")
+    case = write_case(tmp / "case", shifts=120, tonnes=[4.0, 6.5],
+                      extra="[dilution_entry]\nthreshold_pct = 30\n[shut_off]\ndilution_limit_pct = 60\n")
+    res = run_cli("run", str(case), "--out", str(tmp / "o"))
+    assert res.returncode == 0, res.stderr
+    return case, tmp / "o", res
+
+
+def test_files_and_columns(run_dir):
+    _, out, res = run_dir
+    assert {p.name for p in out.iterdir()} == {"draw.parquet", "events.parquet", "events.mcap", "run.json"}
+    draw = pd.read_parquet(out / "draw.parquet")
+    assert list(draw.columns[:8]) == DRAW_COLUMNS
+    assert set(draw["status"]) <= {"open", "diluting", "shut", "hung_up"}
+    ev = pd.read_parquet(out / "events.parquet")
+    assert list(ev.columns) == ["shift", "drawpoint", "kind", "value", "detail"]
+    assert "PED" in res.stdout and "shut" in res.stdout  # the summary
+
+
+def test_pct_column_and_dilution_entry_follow_the_contract(run_dir):
+    case, out, _ = run_dir
+    draw = pd.read_parquet(out / "draw.parquet")
+    ev = pd.read_parquet(out / "events.parquet")
+    col_t = 12 * 8 / 2 * 14 * 0.5 * 2.0  # 2 drawpoints, each owning half of 12 x 8 columns of 14 ore cells (t)
+    last = draw.groupby("drawpoint").tail(1)
+    assert last["pct_column"].to_numpy() == pytest.approx(100 * last["cum_tonnes"].to_numpy() / col_t)
+    entries = ev[ev["kind"] == "dilution_entry"]
+    assert len(entries) >= 1
+    for e in entries.itertuples():
+        d = draw[(draw["drawpoint"] == e.drawpoint) & (draw["tonnes"] > 0)]
+        first = d[d["dilution_pct"] >= 30].iloc[0]  # window_shifts = 1: the contract's definition
+        assert e.shift == first["shift"] and e.value == pytest.approx(first["pct_column"])
+
+
+def test_mcap_is_readable_by_standard_tools(run_dir):
+    _, out, _ = run_dir
+    draw = pd.read_parquet(out / "draw.parquet")
+    ev = pd.read_parquet(out / "events.parquet")
+    with open(out / "events.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        topics = {c.topic for c in summary.channels.values()}
+        schemas = {s.name: s for s in summary.schemas.values()}
+        counts = {}
+        first_draw = None
+        for schema, channel, message in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic == "/draw" and first_draw is None:
+                first_draw = json.loads(message.data)
+    assert "/draw" in topics and {f"/events/{k}" for k in ev["kind"].unique()} <= topics
+    assert schemas["caveflow.DrawRecord"].encoding == "jsonschema"
+    props = json.loads(schemas["caveflow.DrawRecord"].data)["properties"]
+    assert set(DRAW_COLUMNS) <= set(props)
+    assert counts["/draw"] == len(draw)
+    assert sum(v for k, v in counts.items() if k.startswith("/events/")) == len(ev)
+    assert set(DRAW_COLUMNS) <= set(first_draw)
+
+
+def test_run_json_records_config_seed_versions_plugins(run_dir):
+    _, out, _ = run_dir
+    rec = json.loads((out / "run.json").read_text())
+    assert rec["seed"] == 7 and rec["config"]["flow"]["n"] == 2.0
+    assert {"numba", "pyarrow", "mcap", "caveflow"} <= set(rec["versions"])
+    assert [r["name"] for r in rec["rules"]] == ["arching", "surface_flow"]
+    assert rec["wall_time_s"] > 0
+
+
+def test_same_seed_same_parquet_bytes_and_seed_flag(run_dir, tmp_path):
+    case, out, _ = run_dir
+    again = tmp_path / "again"
+    assert run_cli("run", str(case), "--out", str(again), "--quiet").returncode == 0
+    for f in ("draw.parquet", "events.parquet"):
+        assert (out / f).read_bytes() == (again / f).read_bytes(), f
+    other = tmp_path / "other"
+    assert run_cli("run", str(case), "--out", str(other), "--quiet", "--seed", "99").returncode == 0
+    assert (out / "draw.parquet").read_bytes() != (other / "draw.parquet").read_bytes()
+
+
+def test_schedule_dates_become_mcap_log_times(tmp_path):
+    case = write_case(tmp_path / "dated", shifts=6)
+    s = pd.read_csv(case / "schedule.csv")
+    s["date"] = (pd.Timestamp("2021-03-01 07:00") + pd.to_timedelta(s["shift"] * 8, unit="h")).astype(str)
+    s.to_csv(case / "schedule.csv", index=False)
+    assert run_cli("run", str(case), "--out", str(tmp_path / "o"), "--quiet").returncode == 0
+    with open(tmp_path / "o" / "events.mcap", "rb") as fh:
+        times = [m.log_time for _, c, m in make_reader(fh).iter_messages() if c.topic == "/draw"]
+    assert times[0] == pd.Timestamp("2021-03-01 07:00").value
+    assert np.diff(sorted(set(times)))[0] == 8 * 3600 * 10**9

@@ -1,0 +1,215 @@
+"""The plugin system: a contract test over every registered rule set, inline registration of
+a custom rule that changes a run, broken third-party plugins skipped, hooks documented."""
+
+from __future__ import annotations
+
+import inspect
+from importlib.metadata import EntryPoint
+
+import numba
+import numpy as np
+import pytest
+
+from caveflow.core import hookspecs, registry as registry_mod
+from caveflow.core.case import load_case
+from caveflow.core.engine import simulate
+from caveflow.core.grid import FIELDS
+from caveflow.core.hookspecs import hookimpl
+from caveflow.core.kernel_builder import composed_source, load_kernel
+from caveflow.core.registry import PluginWarning, load_registry
+from caveflow.core.rules import Parameter, RuleSet, check_rule_set, resolve_gate
+from conftest import run_cli, write_case
+
+
+REGISTRY = load_registry()
+
+
+@pytest.mark.parametrize("name", sorted(REGISTRY.rule_sets))
+def test_every_registered_rule_set_honours_the_contract(name):
+    cls = REGISTRY.rule_sets[name]
+    assert check_rule_set(cls).problems == []
+    rule = cls()  # defaults are valid
+    for p in cls.parameters:
+        assert p.lower <= rule[p.name] <= p.upper
+        with pytest.raises(ValueError):
+            cls({p.name: p.upper + 1 + abs(p.upper)})
+    assert set(cls.reads) | set(cls.writes) <= set(FIELDS)
+    if cls.kernel_gate:
+        gate = resolve_gate(cls.kernel_gate)
+        state = np.zeros((3, 3, 3), np.int8)
+        state[1, 1, 0] = 1
+        out = gate(state, np.zeros((3, 3, 3), np.int32), 1, 1, 0, rule.kernel_params())
+        assert isinstance(out, bool | np.bool_)
+
+
+def test_builtins_are_registered_like_third_party_plugins():
+    assert {"arching", "surface_flow"} <= set(REGISTRY.rule_sets)
+    names = {REGISTRY.manager.get_name(p) for p in REGISTRY.manager.get_plugins()}
+    assert "caveflow.plugins.arching" in names
+
+
+# --- a custom in-kernel rule, registered inline (as a third-party plugin would be) ---------
+
+@numba.njit(cache=True)
+def no_climb_above(state, origin, i, j, k, params):
+    """A ceiling: voids do not climb above level params[0]."""
+    return k < params[0]
+
+
+class Ceiling(RuleSet):
+    """Test rule: voids stop below a fixed level (a crude cave back)."""
+
+    name = "ceiling"
+    summary = "voids do not climb above a given level"
+    source = "test fixture"
+    parameters = (Parameter("level", "cells", 6, 1, 1000, "highest level a void reaches"),)
+    reads = ("state",)
+    kernel_gate = f"{__name__}:no_climb_above"
+
+
+class CountShifts(RuleSet):
+    """Test rule acting between shifts."""
+
+    name = "count_shifts"
+    summary = "counts before/after-shift calls"
+    source = "test fixture"
+
+    def setup(self, run):
+        self.calls = []
+
+    def before_shift(self, run, shift):
+        self.calls.append(("before", shift))
+
+    def after_shift(self, run, shift):
+        self.calls.append(("after", shift))
+
+
+class CeilingPlugin:
+    @hookimpl
+    def caveflow_rule_sets(self):
+        return [Ceiling, CountShifts]
+
+
+def test_inline_custom_rule_changes_a_run_inside_the_kernel(tmp_path):
+    folder = write_case(tmp_path / "c", shifts=30)
+    base = simulate(load_case(folder), registry=load_registry(entry_point_plugins=False))
+    reg = load_registry(entry_point_plugins=False)
+    reg.register(CeilingPlugin(), name="ceiling-plugin")
+    try:
+        text = (folder / "case.toml").read_text()
+        (folder / "case.toml").write_text(text + "\n[rules.ceiling]\nenabled = true\nlevel = 6\n"
+                                          "[rules.count_shifts]\nenabled = true\n")
+        r = simulate(load_case(folder), registry=reg)
+    finally:
+        reg.unregister("ceiling-plugin")
+    nz = r.context.grid.geometry.shape[2]
+    # no rock above level 6 has moved, so no void got higher
+    assert (r.context.grid.state[:, :, 7:] == 0).all()
+    assert not np.array_equal(base.extraction["origin"], r.extraction["origin"])
+    assert (r.extraction["origin"].to_numpy() % nz).max() <= 6  # drawn rock came from below it
+    counts = r.context.rule("count_shifts").calls
+    assert counts[:2] == [("before", 0), ("after", 0)] and len(counts) == 60
+    assert "ceiling" not in reg.rule_sets  # unregistered again
+
+
+def test_composed_kernel_source_calls_every_gate():
+    src = composed_source(["a.b:gate_one", "c:gate_two"])
+    assert "from a.b import gate_one as _gate_0" in src and "_gate_1(state, origin, i, j, k, rule_params[1])" in src
+    assert "HAS_GATE_RULES = True" in src
+    assert load_kernel([]) is load_kernel([])  # one module per combination, reused
+
+
+def test_broken_third_party_plugins_are_reported_and_skipped(monkeypatch, tmp_path):
+    class BadDeclaration(RuleSet):
+        """no name, no source"""
+
+    class RaisingPlugin:
+        @hookimpl
+        def caveflow_rule_sets(self):
+            raise RuntimeError("boom")
+
+    class DeclaresBadRule:
+        @hookimpl
+        def caveflow_rule_sets(self):
+            return [BadDeclaration, Ceiling]
+
+    fake = [EntryPoint("not_importable", "no_such_module_xyz", "caveflow"),
+            EntryPoint("raises", "x:y", "caveflow"), EntryPoint("bad_rule", "x:z", "caveflow")]
+    loaded = {"x:y": RaisingPlugin(), "x:z": DeclaresBadRule()}
+    monkeypatch.setattr(EntryPoint, "load", lambda self: loaded[self.value] if self.value in loaded
+                        else __import__(self.value))
+    monkeypatch.setattr(registry_mod, "entry_points", lambda group: fake)
+    with pytest.warns(PluginWarning):
+        reg = load_registry()
+    text = "\n".join(reg.problems)
+    assert "not_importable" in text and "failed to load" in text
+    assert "raises" in text and "boom" in text
+    assert "does not state the source" in text
+    assert "ceiling" in reg.rule_sets and "arching" in reg.rule_sets  # the sound ones still load
+    r = simulate(load_case(write_case(tmp_path / "c", shifts=5)), registry=reg)
+    assert r.draw["tonnes"].sum() > 0  # the run goes on
+
+
+def test_plugins_command_lists_rules_with_parameters():
+    res = run_cli("plugins")
+    assert res.returncode == 0
+    assert "arching" in res.stdout and "threshold = 3 voids in [1, 18], fittable" in res.stdout
+    assert "surface_flow" in res.stdout and "repose_angle" in res.stdout
+
+
+def test_every_hook_is_documented_and_tested():
+    specs = [n for n, f in inspect.getmembers(hookspecs, inspect.isfunction) if n.startswith("caveflow_")]
+    assert specs, "no hooks found"
+    here = open(__file__).read() + open(__file__.replace("test_plugins", "test_surface_flow")).read()
+    for name in specs:
+        assert (getattr(hookspecs, name).__doc__ or "").strip(), f"{name} has no docstring"
+        assert name in here, f"{name} is not exercised by a test"
+
+
+class Observer:
+    def __init__(self):
+        self.seen = []
+
+    @hookimpl
+    def caveflow_run_started(self, run):
+        self.seen.append("started")
+
+    @hookimpl
+    def caveflow_shift_finished(self, run, tally):
+        self.seen.append(tally.shift)
+
+    @hookimpl
+    def caveflow_run_finished(self, run, result):
+        self.seen.append(("finished", len(result.draw)))
+
+
+def test_observer_hooks_are_called_in_order(tiny_case):
+    reg = load_registry(entry_point_plugins=False)
+    obs = Observer()
+    reg.register(obs, name="observer")
+    r = simulate(load_case(tiny_case), registry=reg)
+    assert obs.seen[0] == "started" and obs.seen[1:4] == [0, 1, 2]
+    assert obs.seen[-1] == ("finished", len(r.draw))
+
+
+def test_a_rule_failing_mid_run_stops_it_naming_the_rule(tmp_path):
+    class Fails(RuleSet):
+        """fails"""
+        name = "fails"
+        summary = "raises after the first shift"
+        source = "test"
+        enabled_by_default = True
+
+        def after_shift(self, run, shift):
+            raise ZeroDivisionError("bad maths")
+
+    class P:
+        @hookimpl
+        def caveflow_rule_sets(self):
+            return [Fails]
+
+    from caveflow.core.errors import PluginError
+    reg = load_registry(entry_point_plugins=False)
+    reg.register(P(), name="p")
+    with pytest.raises(PluginError, match="rule set 'fails' failed in after_shift"):
+        simulate(load_case(write_case(tmp_path / "c", shifts=3)), registry=reg)

@@ -1,0 +1,92 @@
+"""Surface flow (seed, 'Modelling of surface flow'): after every shift no slope of the free
+surface exceeds the angle of repose. Where voids reach the surface the seed's own climb rule
+already levels it to one-cell steps (a void under air climbs sideways into a higher
+neighbour), so the test starts from a surface the void rule does not touch: a 6 m bench
+left in the block model as `air`, as an earlier lift or a collapse leaves one."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from caveflow.core.case import load_case
+from caveflow.core.engine import simulate
+from caveflow.core.grid import AIR, GRANULAR, pile_tops
+from caveflow.core.hookspecs import hookimpl
+from caveflow.core.registry import load_registry
+from caveflow.plugins.surface_flow import relax_surface, stable_step_cells
+from conftest import write_case
+
+REPOSE = 37.0
+
+
+def steepest_slope_deg(state, dx, dy, dz):
+    h = pile_tops(state).astype(float) * dz
+    sx = np.abs(np.diff(h, axis=0)) / dx
+    sy = np.abs(np.diff(h, axis=1)) / dy
+    return math.degrees(math.atan(max(sx.max(initial=0), sy.max(initial=0))))
+
+
+class SlopeRecorder:
+    """An observer plugin: the steepest surface slope after each shift."""
+
+    def __init__(self):
+        self.slopes = []
+
+    @hookimpl
+    def caveflow_shift_finished(self, run, tally):
+        dx, dy, dz = run.grid.geometry.cell_size
+        self.slopes.append(steepest_slope_deg(run.grid.state, dx, dy, dz))
+
+
+def run_with_recorder(tmp_path, surface_flow: bool):
+    folder = write_case(tmp_path / f"sf{surface_flow}", nx=16, ny=12, nz=30, contact_k=20,
+                        surface_k=lambda i, j: 18 if i < 8 else 30,
+                        drawpoints=((5.0, 6.0), (11.0, 6.0)), tonnes=[6.0, 3.0], shifts=50,
+                        rules=f"[rules.surface_flow]\nenabled = {str(surface_flow).lower()}\n"
+                              f"repose_angle = {REPOSE}\n[rules.arching]\nenabled = false\n")
+    registry = load_registry(entry_point_plugins=False)
+    rec = SlopeRecorder()
+    registry.register(rec, name="slope-recorder")
+    r = simulate(load_case(folder), registry=registry)
+    return r, rec.slopes
+
+
+def test_no_slope_exceeds_repose_after_any_shift(tmp_path):
+    r, slopes = run_with_recorder(tmp_path, True)
+    assert len(slopes) == 50
+    assert max(slopes) <= REPOSE + 1e-9, max(slopes)
+    assert r.context.rule("surface_flow").moved > 0  # it did work
+
+
+def test_without_surface_flow_the_bench_stays_steeper(tmp_path):
+    _, slopes = run_with_recorder(tmp_path, False)
+    assert max(slopes) > REPOSE
+
+
+def test_relax_a_spike_conserves_rock_and_settles():
+    nx, ny, nz = 9, 9, 20
+    state = np.full((nx, ny, nz), AIR, np.int8)
+    state[:, :, :2] = GRANULAR
+    state[4, 4, :15] = GRANULAR
+    origin = np.where(state == GRANULAR, np.arange(nx * ny * nz).reshape(state.shape), -1).astype(np.int32)
+    before = np.sort(origin[origin >= 0])
+    lim = stable_step_cells(REPOSE, 1.0, 0.5)  # floor(tan 37 / 0.5) = 1 cell
+    assert lim == 1
+    moved = relax_surface(state, origin, lim, lim, np.uint64(3), 0)
+    assert moved > 0
+    assert np.array_equal(np.sort(origin[origin >= 0]), before)
+    assert np.all((state == GRANULAR) == (origin >= 0))
+    h = pile_tops(state)
+    assert np.abs(np.diff(h, axis=0)).max() <= lim and np.abs(np.diff(h, axis=1)).max() <= lim
+    # a one-cell step is the finest slope, so an unresolvable angle still settles, to one-cell steps
+    assert stable_step_cells(30.0, 1.0, 1.0) == 1
+
+
+def test_warns_when_the_grid_cannot_resolve_the_angle(tmp_path):
+    folder = write_case(tmp_path / "cubic", cell=(1.0, 1.0, 1.0), shifts=2,
+                        rules="[rules.surface_flow]\nrepose_angle = 37\n")
+    with pytest.warns(UserWarning, match="below the finest slope"):
+        simulate(load_case(folder))

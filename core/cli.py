@@ -36,7 +36,9 @@ def _print_summary(result, stream=sys.stdout) -> None:
         print(f"PED: {len(peds)} of {len(s)} drawpoints diluted; mean {peds.mean():.1f} %, "
               f"std {peds.std(ddof=1) if len(peds) > 1 else 0:.1f} %, range {peds.min():.1f}-{peds.max():.1f} %",
               file=stream)
-    print(f"shut off: {int((s['shut_shift'].notna()).sum())} of {len(s)} drawpoints", file=stream)
+    not_drawn = result.events.loc[result.events["kind"] == "not_drawn", "value"].sum()
+    print(f"shut off: {int((s['shut_shift'].notna()).sum())} of {len(s)} drawpoints; "
+          f"{not_drawn / 1e3:,.1f} kt scheduled after shut-off not drawn", file=stream)
 
 
 def cmd_run(args: argparse.Namespace) -> int:

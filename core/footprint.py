@@ -59,8 +59,8 @@ def build_footprint(case: Case, grid: GridState, dilution_codes: np.ndarray) -> 
             ii = np.array([np.clip(int(np.floor((xs[d] - geom.lower_edge(0)) / dx)), 0, nx - 1)])
         if len(jj) == 0:
             jj = np.array([np.clip(int(np.floor((ys[d] - geom.lower_edge(1)) / dy)), 0, ny - 1)])
-        I, J = np.meshgrid(ii, jj, indexing="ij")
-        cells_per_dp.append(geom.flat_index(I.ravel(), J.ravel(), np.full(I.size, level[d])))
+        gi, gj = np.meshgrid(ii, jj, indexing="ij")
+        cells_per_dp.append(geom.flat_index(gi.ravel(), gj.ravel(), np.full(gi.size, level[d])))
     width = max(len(c) for c in cells_per_dp)
     openings = np.full((n_dp, width), -1, np.int64)
     for d, c in enumerate(cells_per_dp):

@@ -30,9 +30,9 @@ def write_case(folder: Path, *, nx: int = 12, ny: int = 8, nz: int = 24, cell=(1
     ore = Z.ravel() < contact_k * dz
     material = np.where(ore, "ore", "waste").astype(object)
     if surface_k is not None:
-        I, J, K = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij")
-        top = np.vectorize(surface_k)(I, J)
-        material[(K >= top).ravel()] = "air"
+        ci, cj, ck = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij")
+        top = np.vectorize(surface_k)(ci, cj)
+        material[(ck >= top).ravel()] = "air"
     pd.DataFrame({"x": X.ravel(), "y": Y.ravel(), "z": Z.ravel(), "grade": np.where(ore, 1.0, 0.0),
                   "material": material}).to_csv(folder / "block_model.csv", index=False)
     ids = [f"DP{i + 1}" for i in range(len(drawpoints))]

@@ -62,7 +62,7 @@ def test_mcap_is_readable_by_standard_tools(run_dir):
         schemas = {s.name: s for s in summary.schemas.values()}
         counts = {}
         first_draw = None
-        for schema, channel, message in reader.iter_messages():
+        for _schema, channel, message in reader.iter_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             if channel.topic == "/draw" and first_draw is None:
                 first_draw = json.loads(message.data)

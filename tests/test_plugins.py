@@ -10,7 +10,8 @@ import numba
 import numpy as np
 import pytest
 
-from caveflow.core import hookspecs, registry as registry_mod
+from caveflow.core import hookspecs
+from caveflow.core import registry as registry_mod
 from caveflow.core.case import load_case
 from caveflow.core.engine import simulate
 from caveflow.core.grid import FIELDS
@@ -19,7 +20,6 @@ from caveflow.core.kernel_builder import composed_source, load_kernel
 from caveflow.core.registry import PluginWarning, load_registry
 from caveflow.core.rules import Parameter, RuleSet, check_rule_set, resolve_gate
 from conftest import run_cli, write_case
-
 
 REGISTRY = load_registry()
 

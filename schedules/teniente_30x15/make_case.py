@@ -15,7 +15,7 @@ and drawpoint 2912H, an interior one, is drawn 60 % faster than its neighbours. 
 drawpoint is scheduled until it has been asked for 150 % of its ore column; the case's
 shut-off at 0.6 % Cu closes drawpoints before that.
 
-Usage: python make_case.py [--seed N]
+Usage: python make_case.py [--seed N] [--out DIR]
 """
 
 from __future__ import annotations
@@ -90,13 +90,15 @@ def schedule(dps: pd.DataFrame, rng: np.random.Generator) -> pd.DataFrame:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=2009)
+    ap.add_argument("--out", type=Path, default=HERE, help="folder to write into (default: beside this script)")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
+    args.out.mkdir(parents=True, exist_ok=True)
     dps = drawpoints()
-    dps.to_csv(HERE / "drawpoints.csv", index=False)
-    block_model().to_parquet(HERE / "block_model.parquet", index=False, compression="zstd")
-    schedule(dps, rng).to_parquet(HERE / "schedule.parquet", index=False, compression="zstd")
-    print(f"wrote {HERE}/drawpoints.csv, block_model.parquet, schedule.parquet")
+    dps.to_csv(args.out / "drawpoints.csv", index=False)
+    block_model().to_parquet(args.out / "block_model.parquet", index=False, compression="zstd")
+    schedule(dps, rng).to_parquet(args.out / "schedule.parquet", index=False, compression="zstd")
+    print(f"wrote {args.out}/drawpoints.csv, block_model.parquet, schedule.parquet")
 
 
 if __name__ == "__main__":

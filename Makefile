@@ -19,7 +19,7 @@ test: $(BIN)/.installed
 	$(BIN)/python -m pytest -q
 
 lint: $(BIN)/.installed
-	$(BIN)/ruff check core plugins tests benchmarks schedules
+	$(BIN)/ruff check core plugins tests benchmarks schedules examples
 
 bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/kernel_speed.py

@@ -7,6 +7,7 @@ status 2, leaving earlier outputs untouched; a rule that fails mid-run exits wit
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 import warnings
@@ -130,6 +131,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("caveflow: interrupted; earlier outputs are untouched", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader of our output went away (e.g. `| head`); outputs are already written
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - stop Python's exit-time flush error
+        return 0
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -151,7 +151,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     ctx = RunContext(case, config, grid, fp, seed, rules, dilution_codes)
 
     gates = [r for r in rules if r.kernel_gate]
-    kernel = load_kernel([r.kernel_gate for r in gates])
+    kernel = load_kernel([r.kernel_gate for r in gates], [r.gate_releasable for r in gates])
     n_par = max([len(r.parameters) for r in gates] + [1])
     rule_params = np.zeros((max(len(gates), 1), n_par))
     for g, r in enumerate(gates):

@@ -221,6 +221,11 @@ class GridState:
         return cls(geometry, materials, state.reshape(geometry.shape), origin.reshape(geometry.shape),
                    mat, grade, mass)
 
+    @property
+    def insitu_density(self) -> np.ndarray:
+        """Broken density of each in-situ cell, t/m3 (mass / cell volume)."""
+        return self.insitu_mass / np.float32(self.geometry.cell_volume)
+
     def material_code(self, name: str) -> int:
         return self.materials.index(name)
 

@@ -42,29 +42,40 @@ def _module_source(obj: object) -> str:
         return repr(obj)
 
 
-def composed_source(gates: list[str]) -> str:
-    """The source of a kernel with `gates` ("module:function" paths) compiled in."""
+def _gate_function(name: str, doc: str, calls: list[int]) -> list[str]:
+    lines = ["", "", "@numba.njit(cache=True)",
+             f"def {name}(state, origin, i, j, k, rule_params):  # noqa: F811", f'    """{doc}"""']
+    for r in calls:
+        lines += [f"    if not _gate_{r}(state, origin, i, j, k, rule_params[{r}]):", "        return False"]
+    lines.append("    return True")
+    return lines
+
+
+def composed_source(gates: list[str], releasable: list[bool] | None = None) -> str:
+    """The source of a kernel with `gates` ("module:function" paths) compiled in.
+
+    `releasable[r]` says whether a forced release at a hung-up opening may ignore gate r
+    (true for an arch, false for a physical barrier); by default every gate is releasable.
+    """
     src = inspect.getsource(kernel_template)
     if not gates:
         return src
+    releasable = [True] * len(gates) if releasable is None else list(releasable)
     lines = ["", "", "# ---- composed by caveflow.core.kernel_builder ----"]
     for r, path in enumerate(gates):
         module_name, _, func = path.partition(":")
         lines.append(f"from {module_name} import {func} as _gate_{r}")
-    lines += ["", "HAS_GATE_RULES = True", "", "",
-              "@numba.njit(cache=True)",
-              "def climb_gate(state, origin, i, j, k, rule_params):  # noqa: F811",
-              '    """Every composed gate must allow the climb."""']
-    for r in range(len(gates)):
-        lines += [f"    if not _gate_{r}(state, origin, i, j, k, rule_params[{r}]):",
-                  "        return False"]
-    lines.append("    return True")
+    lines += ["", "HAS_GATE_RULES = True"]
+    lines += _gate_function("climb_gate", "Every composed gate must allow the climb.", list(range(len(gates))))
+    lines += _gate_function("hard_gate", "The gates a forced release must obey.",
+                            [r for r in range(len(gates)) if not releasable[r]])
     return src + "\n".join(lines) + "\n"
 
 
-def load_kernel(gates: list[str]) -> ModuleType:
+def load_kernel(gates: list[str], releasable: list[bool] | None = None) -> ModuleType:
     """Return the kernel module for `gates`, writing and importing it on first use."""
-    key_material = [composed_source(gates), numba.__version__, sys.version]
+    source = composed_source(gates, releasable)
+    key_material = [source, numba.__version__, sys.version]
     key_material += [_module_source(resolve_gate(g)) for g in gates]
     digest = hashlib.sha256("\0".join(key_material).encode()).hexdigest()[:16]
     name = f"caveflow_kernel_{digest}"
@@ -75,7 +86,7 @@ def load_kernel(gates: list[str]) -> ModuleType:
     path = folder / f"{name}.py"
     if not path.exists():
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(composed_source(gates))
+        tmp.write_text(source)
         os.replace(tmp, path)  # atomic: concurrent processes never see half a file
     spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None

@@ -24,9 +24,10 @@ One draw at drawpoint d (seed, "Mathematical background"):
    rock just fell into); they climb in turn, so arches break exactly when the seed's rule
    says and no sweep over the grid is ever needed.
 If an opening holds no granular cell but stalled voids, those voids are released (their first
-step ignores the gate, as secondary blasting breaks a hang-up; a released void with only
-stalled voids above it releases those first, so the arch above collapses too) and the draw
-is retried; if nothing can be drawn at all, the drawpoint is blocked for the rest of the
+step ignores the gates that declare themselves releasable, as secondary blasting breaks an
+arch, but not barriers such as an unbroken cave back; a released void with only stalled
+voids above it takes the first rock straight above, which falls through them: the arch
+above collapses) and the draw is retried; if nothing can be drawn at all, the drawpoint is blocked for the rest of the
 shift.
 
 Randomness: each draw has its own stream, seeded from (run seed, drawpoint index, the
@@ -50,6 +51,12 @@ HAS_GATE_RULES = False
 @numba.njit(cache=True)
 def climb_gate(state, origin, i, j, k, rule_params):  # pragma: no cover - replaced when composed
     """May the void at (i, j, k) climb? The bare walk has no gate."""
+    return True
+
+
+@numba.njit(cache=True)
+def hard_gate(state, origin, i, j, k, rule_params):  # pragma: no cover - replaced when composed
+    """The gates a forced release must still obey (physical barriers, not arches)."""
     return True
 
 
@@ -133,8 +140,11 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s):
             if k == nz - 1:
                 state[i, j, k] = AIR
                 break
-            if HAS_GATE_RULES and not force:
-                if not climb_gate(state, origin, i, j, k, rule_params):
+            if HAS_GATE_RULES:
+                if force:
+                    if not hard_gate(state, origin, i, j, k, rule_params):
+                        break
+                elif not climb_gate(state, origin, i, j, k, rule_params):
                     break
             force = False
             total = 0.0
@@ -153,16 +163,25 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s):
                     elif c == VOID:
                         waiting = True
             if total <= 0.0:
-                if waiting and mode == 1:
-                    # a forced release under stalled voids: bring those down first (the
-                    # whole arch collapses), then retry this one once
-                    stack, sp = _push(stack, sp, ((i * ny + j) * nz + k) * 4 + 2)
-                    for di in range(-1, 2):
-                        for dj in range(-1, 2):
-                            ni = i + di
-                            nj = j + dj
-                            if 0 <= ni < nx and 0 <= nj < ny and state[ni, nj, k + 1] == VOID:
-                                stack, sp = _push(stack, sp, ((ni * ny + nj) * nz + k + 1) * 4 + 1)
+                if HAS_GATE_RULES and waiting and mode == 1:
+                    # a released void under stalled voids: the arch above collapses and the
+                    # first rock straight above falls through the loosened voids into this
+                    # cell (barrier gates are checked at every level it passes)
+                    kk = k + 1
+                    while kk < nz and state[i, j, kk] == VOID and hard_gate(state, origin, i, j, kk - 1, rule_params):
+                        kk += 1
+                    if kk < nz and state[i, j, kk] == GRANULAR and hard_gate(state, origin, i, j, kk - 1, rule_params):
+                        state[i, j, k] = GRANULAR
+                        origin[i, j, k] = origin[i, j, kk]
+                        state[i, j, kk] = VOID
+                        origin[i, j, kk] = -1
+                        steps += 1
+                        # wake the voids round the void's new cell and below the filled one
+                        stack, sp = _wake(state, queued, stack, sp, i, j, kk - 1, i, j)
+                        stack, sp = _wake(state, queued, stack, sp, i, j, k, i, j)
+                        k = kk
+                        mode = 0
+                        continue
                 elif not waiting:
                     state[i, j, k] = AIR
                 break

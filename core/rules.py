@@ -4,7 +4,7 @@ A rule set is a class derived from `RuleSet`. It declares, as class data, its `n
 one-line `summary`, the `source` of its physics, its `parameters` (units, bounds, default,
 a doc line, and whether calibration and diagnosis may fit it), the grid fields it `reads`
 and `writes` (names from `grid.FIELDS`), and optionally a `kernel_gate`: the import path
-("package.module:function") of a numba function compiled into the void walk.
+("package.module:function") of a numba function compiled into the void walk, and `gate_releasable`: whether blasting a hang-up may override that gate.
 
 Rules act at four points: `setup` (once, after the grid is laid), `before_shift`,
 `after_shift` (whole-array work between shifts, e.g. surface flow) and inside the kernel via
@@ -25,6 +25,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
+import numba
 import numpy as np
 
 from .grid import FIELDS
@@ -72,6 +73,9 @@ class RuleSet:
     reads: ClassVar[tuple[str, ...]] = ()
     writes: ClassVar[tuple[str, ...]] = ()
     kernel_gate: ClassVar[str | None] = None
+    # may a forced release at a hung-up opening (secondary blasting) ignore this gate?
+    # True for an arch, False for a physical barrier such as an unbroken cave back
+    gate_releasable: ClassVar[bool] = True
     enabled_by_default: ClassVar[bool] = False
 
     def __init__(self, values: Mapping[str, Any] | None = None) -> None:
@@ -155,6 +159,6 @@ def check_rule_set(cls: Any) -> RuleCheck:
         except Exception as exc:  # noqa: BLE001 - any import failure is a declaration problem
             p.append(f"kernel_gate {cls.kernel_gate!r} cannot be imported: {exc}")
         else:
-            if not hasattr(gate, "py_func"):
+            if not hasattr(gate, "py_func") and not (numba.config.DISABLE_JIT and callable(gate)):
                 p.append(f"kernel_gate {cls.kernel_gate!r} is not a numba-compiled function")
     return check

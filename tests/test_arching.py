@@ -76,3 +76,16 @@ def test_high_threshold_stalls_voids_and_breaks_arches_at_the_opening(tmp_path):
     assert stalled > 0  # voids held in the mass: the low-density zone
     # every scheduled tonne is still drawn (arches are broken at the opening, as by blasting)
     assert r.draw["tonnes"].sum() == pytest.approx(r.draw["scheduled_tonnes"].sum(), abs=2 * 1.0)
+
+
+def test_released_arch_collapse_is_bounded_under_a_tall_void_zone(tmp_path):
+    """Regression: a forced release under a tall zone of stalled voids once branched 9-fold
+    per level. With the highest threshold the zone of stalled voids is as tall as it gets."""
+    import time
+
+    folder = write_case(tmp_path / "tall", shifts=300, tonnes=[6.0, 6.0],
+                        rules="[rules.arching]\nthreshold = 18\n")
+    t = time.perf_counter()
+    r = simulate(load_case(folder))
+    assert time.perf_counter() - t < 60
+    assert (r.events["kind"] == "arch_broken").sum() > 10

@@ -11,6 +11,7 @@ import os
 import sys
 import time
 import warnings
+from pathlib import Path
 
 from .errors import EXIT_BAD_INPUT, CaseError, PluginError
 
@@ -49,6 +50,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .registry import load_registry
 
     case = load_case(args.case, args.set)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CaseError(out, "--out names a file; expected a folder for the run's outputs")
     registry = load_registry()
     progress = False if args.quiet else None
     result = simulate(case, seed=args.seed, registry=registry, progress=progress)

@@ -18,6 +18,7 @@ import importlib.util
 import inspect
 import os
 import sys
+import tempfile
 from pathlib import Path
 from types import ModuleType
 
@@ -30,8 +31,16 @@ _loaded: dict[str, ModuleType] = {}
 
 
 def cache_dir() -> Path:
+    """`$CAVEFLOW_CACHE_DIR/kernels`, else `~/.cache/caveflow/kernels`, else the temp folder."""
     root = os.environ.get("CAVEFLOW_CACHE_DIR") or Path.home() / ".cache" / "caveflow"
-    return Path(root) / "kernels"
+    folder = Path(root) / "kernels"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        if os.access(folder, os.W_OK):
+            return folder
+    except OSError:
+        pass
+    return Path(tempfile.gettempdir()) / f"caveflow-kernels-{os.getuid()}"
 
 
 def _module_source(obj: object) -> str:

@@ -134,3 +134,12 @@ def test_parquet_tables_are_read_by_extension(tmp_path):
 def test_missing_case(tmp_path):
     res = run_cli("run", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o"))
     assert res.returncode == 2 and "no case here" in res.stderr
+
+
+def test_out_naming_a_file_is_refused_before_running(tmp_path):
+    case = write_case(tmp_path / "case", shifts=3)
+    target = tmp_path / "a_file"
+    target.write_text("keep me")
+    res = run_cli("run", str(case), "--out", str(target))
+    assert res.returncode == 2 and "--out names a file" in res.stderr
+    assert target.read_text() == "keep me"

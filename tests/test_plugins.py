@@ -4,9 +4,9 @@ a custom rule that changes a run, broken third-party plugins skipped, hooks docu
 from __future__ import annotations
 
 import inspect
+import sys
 from importlib.metadata import EntryPoint
 
-import numba
 import numpy as np
 import pytest
 
@@ -18,8 +18,8 @@ from caveflow.core.grid import FIELDS
 from caveflow.core.hookspecs import hookimpl
 from caveflow.core.kernel_builder import composed_source, load_kernel
 from caveflow.core.registry import PluginWarning, load_registry
-from caveflow.core.rules import Parameter, RuleSet, check_rule_set, resolve_gate
-from conftest import run_cli, write_case
+from caveflow.core.rules import RuleSet, check_rule_set, resolve_gate
+from conftest import REPO, run_cli, write_case
 
 REGISTRY = load_registry()
 
@@ -48,23 +48,11 @@ def test_builtins_are_registered_like_third_party_plugins():
     assert "caveflow.plugins.arching" in names
 
 
-# --- a custom in-kernel rule, registered inline (as a third-party plugin would be) ---------
+# --- a custom in-kernel rule (the example plugin's module), registered inline as pluggy
+# registers an entry point's module, plus a between-shift rule --------------------------
 
-@numba.njit(cache=True)
-def no_climb_above(state, origin, i, j, k, params):
-    """A ceiling: voids do not climb above level params[0]."""
-    return k < params[0]
-
-
-class Ceiling(RuleSet):
-    """Test rule: voids stop below a fixed level (a crude cave back)."""
-
-    name = "ceiling"
-    summary = "voids do not climb above a given level"
-    source = "test fixture"
-    parameters = (Parameter("level", "cells", 6, 1, 1000, "highest level a void reaches"),)
-    reads = ("state",)
-    kernel_gate = f"{__name__}:no_climb_above"
+sys.path.insert(0, str(REPO / "examples" / "cave_back_plugin"))
+import caveflow_cave_back  # noqa: E402
 
 
 class CountShifts(RuleSet):
@@ -84,24 +72,25 @@ class CountShifts(RuleSet):
         self.calls.append(("after", shift))
 
 
-class CeilingPlugin:
+class CountShiftsPlugin:
     @hookimpl
     def caveflow_rule_sets(self):
-        return [Ceiling, CountShifts]
+        return [CountShifts]
 
 
 def test_inline_custom_rule_changes_a_run_inside_the_kernel(tmp_path):
     folder = write_case(tmp_path / "c", shifts=30)
     base = simulate(load_case(folder), registry=load_registry(entry_point_plugins=False))
     reg = load_registry(entry_point_plugins=False)
-    reg.register(CeilingPlugin(), name="ceiling-plugin")
+    reg.register(caveflow_cave_back, name="cave-back")
+    reg.register(CountShiftsPlugin(), name="count-shifts")
     try:
         text = (folder / "case.toml").read_text()
-        (folder / "case.toml").write_text(text + "\n[rules.ceiling]\nenabled = true\nlevel = 6\n"
+        (folder / "case.toml").write_text(text + "\n[rules.cave_back]\nenabled = true\nlevel = 6\n"
                                           "[rules.count_shifts]\nenabled = true\n")
         r = simulate(load_case(folder), registry=reg)
     finally:
-        reg.unregister("ceiling-plugin")
+        reg.unregister("cave-back")
     nz = r.context.grid.geometry.shape[2]
     # no rock above level 6 has moved, so no void got higher
     assert (r.context.grid.state[:, :, 7:] == 0).all()
@@ -109,7 +98,7 @@ def test_inline_custom_rule_changes_a_run_inside_the_kernel(tmp_path):
     assert (r.extraction["origin"].to_numpy() % nz).max() <= 6  # drawn rock came from below it
     counts = r.context.rule("count_shifts").calls
     assert counts[:2] == [("before", 0), ("after", 0)] and len(counts) == 60
-    assert "ceiling" not in reg.rule_sets  # unregistered again
+    assert "cave_back" not in reg.rule_sets  # unregistered again
 
 
 def test_composed_kernel_source_calls_every_gate():
@@ -131,7 +120,7 @@ def test_broken_third_party_plugins_are_reported_and_skipped(monkeypatch, tmp_pa
     class DeclaresBadRule:
         @hookimpl
         def caveflow_rule_sets(self):
-            return [BadDeclaration, Ceiling]
+            return [BadDeclaration, caveflow_cave_back.CaveBack]
 
     fake = [EntryPoint("not_importable", "no_such_module_xyz", "caveflow"),
             EntryPoint("raises", "x:y", "caveflow"), EntryPoint("bad_rule", "x:z", "caveflow")]
@@ -145,7 +134,7 @@ def test_broken_third_party_plugins_are_reported_and_skipped(monkeypatch, tmp_pa
     assert "not_importable" in text and "failed to load" in text
     assert "raises" in text and "boom" in text
     assert "does not state the source" in text
-    assert "ceiling" in reg.rule_sets and "arching" in reg.rule_sets  # the sound ones still load
+    assert "cave_back" in reg.rule_sets and "arching" in reg.rule_sets  # the sound ones still load
     r = simulate(load_case(write_case(tmp_path / "c", shifts=5)), registry=reg)
     assert r.draw["tonnes"].sum() > 0  # the run goes on
 

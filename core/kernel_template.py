@@ -98,9 +98,25 @@ def _push(stack, sp, entry):
     return stack, sp + 1
 
 
+WAKE_MAX = 27  # most voids one move can wake: 18 round the new void, 9 below the filled cell
+
+
+@numba.njit(cache=True)
+def _reserve(stack, sp, extra):
+    """`stack`, grown if fewer than `extra` free places are left (rarely: it doubles)."""
+    if sp + extra > stack.shape[0]:
+        grown = np.empty(2 * stack.shape[0] + extra, np.int64)
+        grown[:sp] = stack[:sp]
+        return grown
+    return stack
+
+
 @numba.njit(cache=True)
 def _wake(state, queued, stack, sp, i, j, k, ni, nj):
-    """Queue stalled voids whose neighbourhood changed when a void moved (i,j,k)->(ni,nj,k+1)."""
+    """Queue stalled voids whose neighbourhood changed when a void moved (i,j,k)->(ni,nj,k+1).
+
+    The caller reserves WAKE_MAX free places; returns the new stack pointer. (Returning only
+    an int keeps array reference counting out of the per-step path.)"""
     nx, ny, nz = state.shape
     for kk in range(k, min(k + 2, nz)):
         for ii in range(max(ni - 1, 0), min(ni + 2, nx)):
@@ -108,14 +124,16 @@ def _wake(state, queued, stack, sp, i, j, k, ni, nj):
                 if state[ii, jj, kk] == VOID and queued[ii, jj, kk] == 0:
                     if not (ii == ni and jj == nj and kk == k + 1):
                         queued[ii, jj, kk] = 1
-                        stack, sp = _push(stack, sp, ((ii * ny + jj) * nz + kk) * 4)
+                        stack[sp] = ((ii * ny + jj) * nz + kk) * 4
+                        sp += 1
     if k >= 1:
         for ii in range(max(i - 1, 0), min(i + 2, nx)):
             for jj in range(max(j - 1, 0), min(j + 2, ny)):
                 if state[ii, jj, k - 1] == VOID and queued[ii, jj, k - 1] == 0:
                     queued[ii, jj, k - 1] = 1
-                    stack, sp = _push(stack, sp, ((ii * ny + jj) * nz + k - 1) * 4)
-    return stack, sp
+                    stack[sp] = ((ii * ny + jj) * nz + k - 1) * 4
+                    sp += 1
+    return sp
 
 
 @numba.njit(cache=True)
@@ -177,8 +195,9 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s):
                         origin[i, j, kk] = -1
                         steps += 1
                         # wake the voids round the void's new cell and below the filled one
-                        stack, sp = _wake(state, queued, stack, sp, i, j, kk - 1, i, j)
-                        stack, sp = _wake(state, queued, stack, sp, i, j, k, i, j)
+                        stack = _reserve(stack, sp, 2 * WAKE_MAX)
+                        sp = _wake(state, queued, stack, sp, i, j, kk - 1, i, j)
+                        sp = _wake(state, queued, stack, sp, i, j, k, i, j)
                         k = kk
                         mode = 0
                         continue
@@ -213,7 +232,9 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s):
             origin[pi, pj, k + 1] = -1
             steps += 1
             if HAS_GATE_RULES:
-                stack, sp = _wake(state, queued, stack, sp, i, j, k, pi, pj)
+                if sp + WAKE_MAX > stack.shape[0]:
+                    stack = _reserve(stack, sp, WAKE_MAX)
+                sp = _wake(state, queued, stack, sp, i, j, k, pi, pj)
             i = pi
             j = pj
             k = k + 1

@@ -40,7 +40,7 @@ def caveflow_steps_per_s(cells, voids: int, gates: list[str], threshold: float) 
     openings = np.stack([((ii + a) * ny + (jj + b)) * nz for a in (0, 1) for b in (0, 1)], axis=1).astype(np.int64)
     n_dp = len(openings)
     weights = climb_probabilities(2.0, 1.0, 1.0, 1.0).table()
-    params = np.array([[threshold]])
+    params = (np.array([threshold]),)
 
     def run(n):
         state = np.zeros((nx, ny, nz), np.int8)

@@ -152,10 +152,9 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
 
     gates = [r for r in rules if r.kernel_gate]
     kernel = load_kernel([r.kernel_gate for r in gates], [r.gate_releasable for r in gates])
-    n_par = max([len(r.parameters) for r in gates] + [1])
-    rule_params = np.zeros((max(len(gates), 1), n_par))
-    for g, r in enumerate(gates):
-        rule_params[g, : len(r.parameters)] = r.kernel_params()
+    # one float64 array per gate, in a tuple: the composed gate indexes it with constants, so
+    # no array view is made per void step
+    rule_params = tuple(r.kernel_params() for r in gates) or (np.zeros(1),)
     queued = np.zeros(grid.geometry.shape if gates else (1, 1, 1), np.uint8)
     dx, dy, dz = grid.geometry.cell_size
     weights = climb_probabilities(config["flow"]["n"], dx, dy, dz).table()

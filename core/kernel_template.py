@@ -322,6 +322,9 @@ def draw_shift(state, origin, insitu_mass, weights, openings, order, owed, draw_
     """Draw one shift: the interleaved `order` of drawpoint indices, then top up each
     drawpoint until it owes less than half a cell.
 
+    `rule_params` is a tuple with one float64 array per composed gate (its parameters in
+    declared order); `queued` is a uint8 grid when gates are composed, else shape (1, 1, 1).
+
     Arrays are changed in place: state and origin (the grid), owed (t still to draw per
     drawpoint, carried between shifts), draw_count (draws so far per drawpoint: the random
     stream counter), releases (arches broken at the opening), blocked (1 where nothing

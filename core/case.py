@@ -142,12 +142,15 @@ def resolve_config(path: Path, raw: Mapping[str, Any]) -> dict[str, Any]:
                             column=f"tables.{key}")
 
     def number(section: str, key: str, lo: float | None = None, hi: float | None = None,
-               optional: bool = False) -> None:
+               optional: bool = False, integer: bool = False) -> None:
         v = config[section][key]
         if v is None and optional:
             return
         if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
             raise CaseError(path, f"{section}.{key} must be a number, got {v!r}", column=f"{section}.{key}")
+        if integer and v != int(v):
+            raise CaseError(path, f"{section}.{key} must be a whole number, got {v!r}",
+                            column=f"{section}.{key}")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
             raise CaseError(path, f"{section}.{key} = {v} is outside [{lo}, {hi}]", column=f"{section}.{key}")
 
@@ -157,11 +160,11 @@ def resolve_config(path: Path, raw: Mapping[str, Any]) -> dict[str, Any]:
     number("flow", "influence_radius", 0.01, 1e6, optional=True)
     number("shifts", "hours", 0.01, 1e4)
     number("dilution_entry", "threshold_pct", 0, 100)
-    number("dilution_entry", "window_shifts", 1, 1e6)
+    number("dilution_entry", "window_shifts", 1, 1e6, integer=True)
     number("shut_off", "cutoff_grade", 0, None, optional=True)
     number("shut_off", "dilution_limit_pct", 0, 100, optional=True)
     number("shut_off", "max_pct_column", 0, None, optional=True)
-    number("shut_off", "window_shifts", 1, 1e6)
+    number("shut_off", "window_shifts", 1, 1e6, integer=True)
     number("shut_off", "min_pct_column", 0, None)
     cs = config["grid"]["cell_size"]
     if cs is not None and (not isinstance(cs, list) or len(cs) != 3

@@ -19,6 +19,8 @@ EXIT_PLUGIN = 3
 
 
 def _print_summary(result, stream=sys.stdout) -> None:
+    import pandas as pd
+
     from .outputs import drawpoint_summary
 
     s = drawpoint_summary(result)
@@ -27,12 +29,13 @@ def _print_summary(result, stream=sys.stdout) -> None:
           f"{s['tonnes'].sum() / 1e3:,.1f} kt drawn, {result.wall_s:.1f} s", file=stream)
     print(f"{'drawpoint':>9} {'cluster':>7} {'kt drawn':>9} {'grade':>6} {'PED %':>6} "
           f"{'PED shift':>9} {'shut shift':>10} {'% column':>8}  shut-off", file=stream)
+    def shown(v, fmt):
+        return "-" if pd.isna(v) else format(v, fmt)
+
     for r in s.itertuples():
-        ped = f"{r.ped_pct:6.1f}" if r.ped_pct == r.ped_pct else f"{'-':>6}"
-        print(f"{r.drawpoint:>9} {r.cluster:>7} {r.tonnes / 1e3:9.1f} {r.mean_grade:6.3f} {ped} "
-              f"{str(r.ped_shift) if r.ped_shift is not None and r.ped_shift == r.ped_shift else '-':>9} "
-              f"{str(r.shut_shift) if r.shut_shift == r.shut_shift else '-':>10} "
-              f"{r.pct_column:8.1f}  {r.shut_reason}", file=stream)
+        print(f"{r.drawpoint:>9} {r.cluster:>7} {r.tonnes / 1e3:9.1f} {shown(r.mean_grade, '6.3f'):>6} "
+              f"{shown(r.ped_pct, '6.1f'):>6} {shown(r.ped_shift, 'd'):>9} {shown(r.shut_shift, 'd'):>10} "
+              f"{shown(r.pct_column, '8.1f'):>8}  {r.shut_reason}", file=stream)
     peds = s["ped_pct"].dropna()
     if len(peds):
         print(f"PED: {len(peds)} of {len(s)} drawpoints diluted; mean {peds.mean():.1f} %, "

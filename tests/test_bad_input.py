@@ -88,6 +88,7 @@ def test_unknown_dilution_material(tmp_path):
     ("[rules.nonsense]\nenabled = true", "unknown rule set 'nonsense'"),
     ("[rules.arching]\nthreshold = 40", "threshold = 40 is outside [1, 18] voids"),
     ("[rules.arching]\nthresh = 4", "unknown parameter(s) ['thresh']"),
+    ("[shut_off]\nwindow_shifts = 2.5", "shut_off.window_shifts must be a whole number"),
 ])
 def test_case_toml_errors(tmp_path, toml, fragment):
     case = write_case(tmp_path / "case", extra=toml)

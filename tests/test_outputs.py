@@ -105,3 +105,12 @@ def test_schedule_dates_become_mcap_log_times(tmp_path):
         times = [m.log_time for _, c, m in make_reader(fh).iter_messages() if c.topic == "/draw"]
     assert times[0] == pd.Timestamp("2021-03-01 07:00").value
     assert np.diff(sorted(set(times)))[0] == 8 * 3600 * 10**9
+
+
+def test_summary_prints_drawpoints_that_never_dilute_or_shut(tmp_path):
+    case = write_case(tmp_path / "short", shifts=3)
+    res = run_cli("run", str(case), "--out", str(tmp_path / "o"))
+    assert res.returncode == 0, res.stderr
+    line = next(row for row in res.stdout.splitlines() if row.strip().startswith("DP1"))
+    assert line.split()[4:7] == ["-", "-", "-"]  # no PED, no PED shift, no shut-off
+    assert "shut off: 0 of 2 drawpoints" in res.stdout

@@ -83,9 +83,6 @@ class Case:
     def name(self) -> str:
         return self.config["name"] or self.folder.name
 
-    def table_path(self, key: str) -> Path:
-        return self.folder / self.config["tables"][key]
-
 
 FREE_FORM = ("columns", "rules")  # checked later: by the table readers and by the rule registry
 
@@ -228,14 +225,6 @@ def load_case(path: str | Path, overrides: list[str] | None = None) -> Case:
         recorded = read_recorded(rec_path, cols["recorded"])
         check_references(rec_path, recorded, "drawpoint", set(dps["id"]), "drawpoint")
     return Case(toml_path, config, bm, dps, schedule, recorded, geometry, ijk)
-
-
-def load_recorded(case: Case, path: str | Path) -> pd.DataFrame:
-    """Read a recordings file given on the command line, checked against the case's drawpoints."""
-    p = Path(path)
-    rec = read_recorded(p, case.config["columns"]["recorded"])
-    check_references(p, rec, "drawpoint", set(case.drawpoints["id"]), "drawpoint")
-    return rec
 
 
 def check_drawpoints_inside(path: Path, dps: pd.DataFrame, geometry: GridGeometry) -> None:

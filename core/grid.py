@@ -229,19 +229,6 @@ class GridState:
     def material_code(self, name: str) -> int:
         return self.materials.index(name)
 
-    def rock_mass(self) -> float:
-        """Total mass (t) of rock in the grid (granular and solid cells)."""
-        o = self.origin[self.origin >= 0]
-        return float(self.insitu_mass[o].astype(np.float64).sum())
-
-    def column_tops(self) -> np.ndarray:
-        """Index of the first cell above the broken pile in each column, shape (nx, ny).
-
-        That is 1 + the index of the column's highest granular cell (0 where it has none):
-        voids above it are the air gap; the surface-flow rule works on these heights.
-        """
-        return pile_tops(self.state)
-
 
 def pile_tops(state: np.ndarray) -> np.ndarray:
     """Pile height of every column in cells: 1 + index of its highest granular cell, 0 if none."""

@@ -100,3 +100,15 @@ def test_kernel_and_grid_agree_on_cell_states():
 
     for name in ("GRANULAR", "VOID", "AIR", "SOLID"):
         assert int(getattr(grid, name)) == getattr(kernel_template, name)
+
+
+def test_grid_fields_are_declared_and_density_is_recovered(tmp_path):
+    from caveflow.core.grid import FIELDS
+
+    case = load_case(write_case(tmp_path / "d", density=2.4, shifts=2))
+    r = simulate(case)
+    g = r.context.grid
+    g.check_fields()
+    assert set(FIELDS) == {"state", "origin", "insitu_material", "insitu_grade", "insitu_mass"}
+    assert g.insitu_density == pytest.approx(2.4)
+    assert g.insitu_mass == pytest.approx(2.4 * 1.0 * 1.0 * 0.5)

@@ -88,16 +88,6 @@ def next_uniform(s):
     return s, np.float64(r >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
-@numba.njit(cache=True)
-def _push(stack, sp, entry):
-    if sp >= stack.shape[0]:
-        grown = np.empty(2 * stack.shape[0], np.int64)
-        grown[:sp] = stack[:sp]
-        stack = grown
-    stack[sp] = entry
-    return stack, sp + 1
-
-
 WAKE_MAX = 27  # most voids one move can wake: 18 round the new void, 9 below the filled cell
 
 
@@ -124,14 +114,14 @@ def _wake(state, queued, stack, sp, i, j, k, ni, nj):
                 if state[ii, jj, kk] == VOID and queued[ii, jj, kk] == 0:
                     if not (ii == ni and jj == nj and kk == k + 1):
                         queued[ii, jj, kk] = 1
-                        stack[sp] = ((ii * ny + jj) * nz + kk) * 4
+                        stack[sp] = ((ii * ny + jj) * nz + kk) * 2
                         sp += 1
     if k >= 1:
         for ii in range(max(i - 1, 0), min(i + 2, nx)):
             for jj in range(max(j - 1, 0), min(j + 2, ny)):
                 if state[ii, jj, k - 1] == VOID and queued[ii, jj, k - 1] == 0:
                     queued[ii, jj, k - 1] = 1
-                    stack[sp] = ((ii * ny + jj) * nz + k - 1) * 4
+                    stack[sp] = ((ii * ny + jj) * nz + k - 1) * 2
                     sp += 1
     return sp
 
@@ -144,9 +134,10 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s):
     while sp > 0:
         sp -= 1
         entry = stack[sp]
-        mode = entry & 3
-        force = mode != 0
-        flat = entry >> 2
+        # a released void (hang-up at the opening) ignores releasable gates on its first
+        # step, and may collapse the stalled voids above it; past that step it is ordinary
+        released = (entry & 1) == 1
+        flat = entry >> 1
         k = flat % nz
         j = (flat // nz) % ny
         i = flat // (nz * ny)
@@ -159,12 +150,11 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s):
                 state[i, j, k] = AIR
                 break
             if HAS_GATE_RULES:
-                if force:
+                if released:
                     if not hard_gate(state, origin, i, j, k, rule_params):
                         break
                 elif not climb_gate(state, origin, i, j, k, rule_params):
                     break
-            force = False
             total = 0.0
             waiting = False
             for di in range(-1, 2):
@@ -181,7 +171,7 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s):
                     elif c == VOID:
                         waiting = True
             if total <= 0.0:
-                if HAS_GATE_RULES and waiting and mode == 1:
+                if HAS_GATE_RULES and waiting and released:
                     # a released void under stalled voids: the arch above collapses and the
                     # first rock straight above falls through the loosened voids into this
                     # cell (barrier gates are checked at every level it passes)
@@ -199,7 +189,7 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s):
                         sp = _wake(state, queued, stack, sp, i, j, kk - 1, i, j)
                         sp = _wake(state, queued, stack, sp, i, j, k, i, j)
                         k = kk
-                        mode = 0
+                        released = False
                         continue
                 elif not waiting:
                     state[i, j, k] = AIR
@@ -238,14 +228,13 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s):
             i = pi
             j = pj
             k = k + 1
-            mode = 0  # past its first step a released void is an ordinary one
+            released = False
     return stack, s, steps
 
 
 @numba.njit(cache=True)
 def _pick_opening_cell(state, cells, s):
     """A granular cell of the opening at random, or -1; also return the count of stalled voids."""
-    nx, ny, nz = state.shape
     n_granular = 0
     n_void = 0
     for c in range(cells.shape[0]):
@@ -277,20 +266,21 @@ def _draw_one(d, state, origin, insitu_mass, weights, openings, owed, draw_count
               rule_params, queued, stack, log_dp, log_origin, n_log, releases, blocked):
     """One draw at drawpoint d. Returns (status, stack, n_log, steps): status 1 drew,
     0 owed less than half the cell, -1 nothing drawable."""
-    nx, ny, nz = state.shape
     s = stream_state(seed, d, draw_count[d])
     steps = 0
     cells = openings[d]
     f, n_void, s = _pick_opening_cell(state, cells, s)
     if f < 0 and n_void > 0:
         # hang-up: the opening is bridged by stalled voids; break the arch and retry
+        stack = _reserve(stack, 0, cells.shape[0])
         sp = 0
         for c in range(cells.shape[0]):
             g = cells[c]
             if g < 0:
                 break
             if state.flat[g] == VOID:
-                stack, sp = _push(stack, sp, g * 4 + 1)
+                stack[sp] = g * 2 + 1
+                sp += 1
         stack, s, st = _climb_all(state, origin, weights, rule_params, queued, stack, sp, s)
         steps += st
         releases[d] += 1
@@ -311,8 +301,8 @@ def _draw_one(d, state, origin, insitu_mass, weights, openings, owed, draw_count
     n_log += 1
     state.flat[f] = VOID
     origin.flat[f] = -1
-    stack, sp = _push(stack, 0, f * 4)
-    stack, s, st = _climb_all(state, origin, weights, rule_params, queued, stack, sp, s)
+    stack[0] = f * 2  # the stack is empty between draws and never shorter than 1024
+    stack, s, st = _climb_all(state, origin, weights, rule_params, queued, stack, 1, s)
     return 1, stack, n_log, steps + st
 
 

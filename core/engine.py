@@ -224,15 +224,16 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
             if not full:
                 break
             order = np.zeros(0, np.int64)  # the interleaved part is done; finish the top-ups
-        d_log = np.concatenate(logs_dp).astype(np.int64)
-        o_log = np.concatenate(logs_origin).astype(np.int64)
+        d_log = np.concatenate(logs_dp)
+        o_log = np.concatenate(logs_origin)
         ext_shift.append(np.full(len(d_log), shift, np.int32))
-        ext_dp.append(d_log.astype(np.int32))
-        ext_origin.append(o_log.astype(np.int32))
+        ext_dp.append(d_log)
+        ext_origin.append(o_log)
 
-        tonnes = np.bincount(d_log, weights=mass[o_log], minlength=n_dp)
-        metal = np.bincount(d_log, weights=mass[o_log] * grade[o_log], minlength=n_dp)
-        dil_t = np.bincount(d_log, weights=mass[o_log] * dil_of_origin[o_log], minlength=n_dp)
+        m_log = mass[o_log]
+        tonnes = np.bincount(d_log, weights=m_log, minlength=n_dp)
+        metal = np.bincount(d_log, weights=m_log * grade[o_log], minlength=n_dp)
+        dil_t = np.bincount(d_log, weights=m_log * dil_of_origin[o_log], minlength=n_dp)
         drew = tonnes > 0
         cum += tonnes
         pct = 100 * cum / ore_col
@@ -271,7 +272,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         rows.append({"shift": np.full(len(idx), shift, np.int64), "dp": idx,
                      "scheduled_tonnes": scheduled[idx], "tonnes": tonnes[idx],
                      "grade": shift_grade[idx], "dilution_pct": shift_dil[idx],
-                     "cum_tonnes": cum[idx].copy(), "pct_column": pct[idx],
+                     "cum_tonnes": cum[idx], "pct_column": pct[idx],
                      "status": row_status[idx]})
         for r in rules:
             _call(r, "after_shift", ctx, shift)

@@ -85,14 +85,13 @@ def test_climb_swaps_only_with_granular_cells_above(tiny_case):
     (tiny_case / "case.toml").write_text(text)
     r = simulate(load_case(tiny_case))
     state = r.context.grid.state
-    nz = state.shape[2]
+    assert (state > 0).any()  # there are voids to check
     for i in range(state.shape[0]):
         for j in range(state.shape[1]):
             col = state[i, j]
             g = np.flatnonzero(col == GRANULAR)
             if len(g):
                 assert np.all(col[: g.max() + 1] == GRANULAR), (i, j)  # no void below the pile top
-            assert len(g) <= nz
 
 
 def test_kernel_and_grid_agree_on_cell_states():

@@ -52,7 +52,7 @@ DEFAULTS: dict[str, Any] = {
     "tables": {"block_model": None, "drawpoints": None, "schedule": None, "recorded": None},
     "columns": {"block_model": {}, "drawpoints": {}, "schedule": {}, "recorded": {}},
     "grid": {"cell_size": None, "default_density": 2.0},
-    "flow": {"n": 4.0, "drawpoint_width": None, "influence_radius": None},
+    "flow": {"n": 2.0, "drawpoint_width": None, "influence_radius": None},
     "shifts": {"hours": 8.0},
     "dilution_entry": {"threshold_pct": 10.0, "window_shifts": 1},
     "shut_off": {"cutoff_grade": None, "dilution_limit_pct": None, "max_pct_column": None,

@@ -22,6 +22,7 @@ def _print_summary(result, stream=sys.stdout) -> None:
     import pandas as pd
 
     from .outputs import drawpoint_summary
+    from .recovery import achieved_recovery
 
     s = drawpoint_summary(result)
     ctx = result.context
@@ -44,6 +45,10 @@ def _print_summary(result, stream=sys.stdout) -> None:
     not_drawn = result.events.loc[result.events["kind"] == "not_drawn", "value"].sum()
     print(f"shut off: {int((s['shut_shift'].notna()).sum())} of {len(s)} drawpoints; "
           f"{not_drawn / 1e3:,.1f} kt scheduled after shut-off not drawn", file=stream)
+    rec = achieved_recovery(result)
+    print(f"recovery: {rec['metal_recovery_pct']:.1f} % of the in-situ metal, {rec['ore_recovery_pct']:.1f} % of "
+          f"the ore tonnes; at shut-off: dilution {rec['dilution_at_shutoff_pct']:.1f} %, extracted height "
+          f"{rec['height_at_shutoff_m']:.1f} m (mean over shut drawpoints)", file=stream)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -62,7 +67,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = write_outputs(result, args.out, sys.argv, registry.problems)
     if not args.quiet:
         _print_summary(result)
-        print(f"outputs in {out}/: draw.parquet, events.parquet, events.mcap, run.json")
+        print(f"outputs in {out}/: draw.parquet, events.parquet, events.mcap, run.json, "
+              "mixing.parquet, recovery.parquet, recovery_curve.parquet")
     return 0
 
 
@@ -93,6 +99,8 @@ def cmd_plugins(args: argparse.Namespace) -> int:
         for p in cls.parameters:
             fit = ", fittable" if p.fittable else ""
             print(f"    - {p.name} = {p.default:g} {p.units} in [{p.lower:g}, {p.upper:g}]{fit}: {p.doc}")
+        for o in cls.options:
+            print(f"    - {o.name} = {o.default!r}: {o.doc}")
     for problem in registry.problems:
         print(f"skipped: {problem}")
     return 0

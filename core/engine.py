@@ -32,7 +32,7 @@ from tqdm import tqdm
 from .case import Case
 from .errors import CaseError, PluginError
 from .flow_probabilities import climb_probabilities
-from .footprint import Footprint, build_footprint
+from .footprint import Footprint, build_footprint, ore_columns
 from .grid import GridState
 from .kernel_builder import load_kernel
 from .registry import Registry, load_registry
@@ -56,6 +56,15 @@ class RunContext:
     rules: list[RuleSet]
     dilution_codes: np.ndarray
     shift: int = -1
+    # cumulative tonnes drawn per drawpoint (t) up to the shift in progress, index-aligned
+    # with footprint.ids; brow wear and fines migration read it
+    cum_tonnes: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # events of the run so far: (shift, drawpoint index, kind, value, detail); rules may add
+    # their own kinds (e.g. `brow_worn`) with `add_event`
+    events: list[tuple[int, int, str, float, str]] = field(default_factory=list)
+
+    def add_event(self, drawpoint: int, kind: str, value: float, detail: str) -> None:
+        self.events.append((self.shift, int(drawpoint), kind, float(value), detail))
 
     def rule(self, name: str) -> RuleSet | None:
         return next((r for r in self.rules if r.name == name), None)
@@ -148,7 +157,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     is_dilution[dilution_codes] = True
     fp = build_footprint(case, grid, dilution_codes)
     rules = instantiate_rules(case, registry)
-    ctx = RunContext(case, config, grid, fp, seed, rules, dilution_codes)
+    ctx = RunContext(case, config, grid, fp, seed, rules, dilution_codes, cum_tonnes=np.zeros(fp.n))
 
     gates = [r for r in rules if r.kernel_gate]
     kernel = load_kernel([r.kernel_gate for r in gates], [r.gate_releasable for r in gates])
@@ -161,6 +170,8 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
 
     for r in rules:
         _call(r, "setup", ctx)
+    # set-up rules may change the in-situ rock (an exhausted sector): recount the ore columns
+    fp.ore_column_t = ore_columns(grid, dilution_codes, fp.influence, fp.level)
     registry.manager.hook.caveflow_run_started(run=ctx)
 
     n_dp = fp.n
@@ -175,7 +186,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
 
     owed = np.zeros(n_dp)
     draw_count = np.zeros(n_dp, np.int64)
-    cum = np.zeros(n_dp)
+    cum = ctx.cum_tonnes
     status = np.full(n_dp, OPEN, np.int64)
     entered = np.zeros(n_dp, bool)
     not_drawn_after_shut = np.zeros(n_dp)
@@ -186,7 +197,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     ore_col = np.where(fp.ore_column_t > 0, fp.ore_column_t, np.nan)
 
     rows: list[dict[str, np.ndarray]] = []
-    events: list[tuple[int, int, str, float, str]] = []
+    events = ctx.events
     ext_shift, ext_dp, ext_origin = [], [], []
     steps_total = 0
     bar = None if progress is False else tqdm(total=len(starts), unit="shift", desc=case.name,
@@ -235,7 +246,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         metal = np.bincount(d_log, weights=m_log * grade[o_log], minlength=n_dp)
         dil_t = np.bincount(d_log, weights=m_log * dil_of_origin[o_log], minlength=n_dp)
         drew = tonnes > 0
-        cum += tonnes
+        cum += tonnes  # in place: ctx.cum_tonnes
         pct = 100 * cum / ore_col
         shift_grade = np.divide(metal, tonnes, out=np.full(n_dp, np.nan), where=drew)
         shift_dil = np.divide(100 * dil_t, tonnes, out=np.full(n_dp, np.nan), where=drew)
@@ -295,7 +306,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     ev = ev.drop(columns="dp").astype({"shift": np.int64, "value": np.float64})
     extraction = pd.DataFrame({"shift": np.concatenate(ext_shift), "dp": np.concatenate(ext_dp),
                                "origin": np.concatenate(ext_origin)})
-    info = [{"name": r.name, "origin": registry.origins.get(r.name, ""), "parameters": r.values,
+    info = [{"name": r.name, "origin": registry.origins.get(r.name, ""), "parameters": r.values, "options": r.option_values,
              "kernel_gate": r.kernel_gate} for r in rules]
     result = RunResult(draw, ev, extraction, ctx, time.perf_counter() - t0, steps_total, info)
     registry.manager.hook.caveflow_run_finished(run=ctx, result=result)

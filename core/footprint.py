@@ -32,6 +32,7 @@ class Footprint:
     influence: np.ndarray      # (nx, ny) drawpoint index owning each column, -1 for none
     ore_column_t: np.ndarray   # (n_dp,) in-situ ore tonnes above each drawpoint's area
     nominal_cell_t: np.ndarray  # (n_dp,) mean mass of an opening cell (t), to plan a shift
+    width: np.ndarray          # (n_dp,) opening width (m); brow wear widens it
 
     @property
     def n(self) -> int:
@@ -50,17 +51,7 @@ def build_footprint(case: Case, grid: GridState, dilution_codes: np.ndarray) -> 
     cx, cy = geom.centres(0), geom.centres(1)
     level = np.clip(np.round((zs - geom.lower_edge(2)) / dz).astype(np.int64), 0, nz - 1)
 
-    cells_per_dp = []
-    for d in range(n_dp):
-        half = 0.5 * widths[d] + 1e-6 * min(dx, dy)
-        ii = np.flatnonzero(np.abs(cx - xs[d]) <= half)
-        jj = np.flatnonzero(np.abs(cy - ys[d]) <= half)
-        if len(ii) == 0:
-            ii = np.array([np.clip(int(np.floor((xs[d] - geom.lower_edge(0)) / dx)), 0, nx - 1)])
-        if len(jj) == 0:
-            jj = np.array([np.clip(int(np.floor((ys[d] - geom.lower_edge(1)) / dy)), 0, ny - 1)])
-        gi, gj = np.meshgrid(ii, jj, indexing="ij")
-        cells_per_dp.append(geom.flat_index(gi.ravel(), gj.ravel(), np.full(gi.size, level[d])))
+    cells_per_dp = [opening_cells(geom, xs[d], ys[d], widths[d], level[d]) for d in range(n_dp)]
     width = max(len(c) for c in cells_per_dp)
     openings = np.full((n_dp, width), -1, np.int64)
     for d, c in enumerate(cells_per_dp):
@@ -75,13 +66,49 @@ def build_footprint(case: Case, grid: GridState, dilution_codes: np.ndarray) -> 
             nearest = np.where(d2[np.arange(ny), nearest] <= radius * radius, nearest, -1)
         influence[i] = nearest
 
+    ore_column = ore_columns(grid, dilution_codes, influence, level)
+    # at set-up every cell holds its own in-situ rock, so a flat index is also an origin
+    nominal = np.array([grid.insitu_mass[c[c >= 0]].mean() for c in openings])
+    clusters = dps["cluster"].tolist() if "cluster" in dps else [""] * n_dp
+    return Footprint(dps["id"].tolist(), clusters, level, openings, influence, ore_column,
+                     nominal.astype(np.float64), widths.astype(np.float64))
+
+
+def opening_cells(geom, x: float, y: float, width: float, level: int) -> np.ndarray:
+    """Flat indices of the opening of a drawpoint at (x, y) m, `width` m wide, at level k.
+
+    The cells of that level whose centres lie within the square of side `width` centred on
+    (x, y), or the one cell under (x, y) when the opening is narrower than a cell."""
+    nx, ny, _ = geom.shape
+    dx, dy, _ = geom.cell_size
+    cx, cy = geom.centres(0), geom.centres(1)
+    half = 0.5 * width + 1e-6 * min(dx, dy)
+    ii = np.flatnonzero(np.abs(cx - x) <= half)
+    jj = np.flatnonzero(np.abs(cy - y) <= half)
+    if len(ii) == 0:
+        ii = np.array([np.clip(int(np.floor((x - geom.lower_edge(0)) / dx)), 0, nx - 1)])
+    if len(jj) == 0:
+        jj = np.array([np.clip(int(np.floor((y - geom.lower_edge(1)) / dy)), 0, ny - 1)])
+    gi, gj = np.meshgrid(ii, jj, indexing="ij")
+    return geom.flat_index(gi.ravel(), gj.ravel(), np.full(gi.size, level))
+
+
+def ore_columns(grid: GridState, dilution_codes: np.ndarray, influence: np.ndarray,
+                level: np.ndarray) -> np.ndarray:
+    """In-situ ore tonnes at or above each drawpoint's level in its area of influence (t).
+
+    Ore is every material that is neither dilution nor air (solid rock counts: it is ore that
+    has not caved yet). Rules that change the in-situ rock at set-up (e.g. an exhausted
+    sector of broken waste) are followed by a recount."""
+    geom = grid.geometry
+    nx, ny, nz = geom.shape
     not_ore = np.zeros(len(grid.materials), bool)
     not_ore[dilution_codes] = True
     if AIR_MATERIAL in grid.materials:
         not_ore[grid.material_code(AIR_MATERIAL)] = True
     ore_mass = np.where(not_ore[grid.insitu_material], 0.0, grid.insitu_mass.astype(np.float64))
     ore_mass = ore_mass.reshape(geom.shape)
-    ore_column = np.zeros(n_dp)
+    ore_column = np.zeros(len(level))
     k = np.arange(nz)
     for i in range(nx):
         owner = influence[i]
@@ -89,8 +116,4 @@ def build_footprint(case: Case, grid: GridState, dilution_codes: np.ndarray) -> 
         above = k[None, :] >= level[np.where(valid, owner, 0)][:, None]
         col_t = np.where(above, ore_mass[i], 0.0).sum(axis=1)
         np.add.at(ore_column, owner[valid], col_t[valid])
-    # at set-up every cell holds its own in-situ rock, so a flat index is also an origin
-    nominal = np.array([grid.insitu_mass[c[c >= 0]].mean() for c in openings])
-    clusters = dps["cluster"].tolist() if "cluster" in dps else [""] * n_dp
-    return Footprint(dps["id"].tolist(), clusters, level, openings, influence, ore_column,
-                     nominal.astype(np.float64))
+    return ore_column

@@ -1,4 +1,6 @@
-"""Writing a run's outputs (`draw.parquet`, `events.parquet`, `events.mcap`, `run.json`).
+"""Writing a run's outputs (`draw.parquet`, `events.parquet`, `events.mcap`, `run.json`, and
+the seed's mixing chart and recovery curves: `mixing.parquet`, `recovery.parquet`,
+`recovery_curve.parquet`, see `recovery`).
 
 Files are written into a fresh folder beside the output folder and moved into it only when
 all are complete, so a failed run leaves earlier outputs untouched. Parquet files are built
@@ -27,6 +29,7 @@ import pyarrow.parquet as pq
 from mcap.writer import Writer
 
 from .engine import RunResult
+from .recovery import achieved_recovery, mixing_and_recovery
 
 DRAW_SCHEMA = pa.schema([
     ("shift", pa.int64()), ("drawpoint", pa.string()), ("tonnes", pa.float64()),
@@ -53,8 +56,11 @@ def _arrow(df: pd.DataFrame, schema: pa.Schema) -> pa.Table:
         .replace_schema_metadata(None)
 
 
-def write_parquet(df: pd.DataFrame, schema: pa.Schema, path: Path) -> None:
-    pq.write_table(_arrow(df, schema), path, compression="zstd")
+def write_parquet(df: pd.DataFrame, schema: pa.Schema | None, path: Path) -> None:
+    """Write `df` (columns as in `schema`, or as they are when it is None) without pandas metadata."""
+    table = (_arrow(df, schema) if schema is not None
+             else pa.Table.from_pandas(df, preserve_index=False).replace_schema_metadata(None))
+    pq.write_table(table, path, compression="zstd")
 
 
 def _log_times(result: RunResult, shifts: np.ndarray) -> np.ndarray:
@@ -139,7 +145,10 @@ def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None
         write_parquet(result.draw, DRAW_SCHEMA, tmp / "draw.parquet")
         write_parquet(result.events, EVENT_SCHEMA, tmp / "events.parquet")
         write_mcap(result, tmp / "events.mcap")
+        for name, table in mixing_and_recovery(result).items():
+            write_parquet(table, None, tmp / f"{name}.parquet")
         record = run_record(result, argv)
+        record["recovery"] = achieved_recovery(result)
         record["plugin_problems"] = list(plugin_problems or [])
         (tmp / "run.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
         out.mkdir(parents=True, exist_ok=True)

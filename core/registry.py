@@ -24,6 +24,10 @@ ENTRY_POINT_GROUP = "caveflow"
 BUILTIN_MODULES = (
     "caveflow.plugins.arching",
     "caveflow.plugins.surface_flow",
+    "caveflow.plugins.brow_wear",
+    "caveflow.plugins.cave_direction",
+    "caveflow.plugins.fines_migration",
+    "caveflow.plugins.lateral_dilution",
 )
 
 

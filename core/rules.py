@@ -13,7 +13,13 @@ the gate, which decides whether a void may climb:
     @numba.njit(cache=True)
     def gate(state, origin, i, j, k, params) -> bool
 
-`params` holds the rule's parameter values in declared order (float64). `check_rule_set`
+`params` holds the rule's parameter values in declared order (float64).
+
+Settings that are not numbers are declared as `options` (`Option`: a name, a default, a doc
+line and a parser that turns the TOML value into what the rule uses, raising ValueError with
+a plain message when it cannot). Rules that act on part of the footprint declare the
+`scope` option (`caveflow.core.scope`): all drawpoints, a list of them, or a region in plan.
+`check_rule_set`
 lists what is wrong with a declaration; the registry skips rule sets that fail it, and the
 contract test runs it over every registered rule set.
 """
@@ -21,7 +27,7 @@ contract test runs it over every registered rule set.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -63,6 +69,20 @@ class Parameter:
         return v
 
 
+@dataclass(frozen=True)
+class Option:
+    """A declared non-numeric setting of a rule set (a scope, a material list, a side).
+
+    `parse` turns the value given in case.toml (or `default` when none is) into what the rule
+    uses, and raises ValueError with a plain message when the value is not acceptable.
+    """
+
+    name: str
+    default: Any
+    doc: str
+    parse: Callable[[Any], Any] = field(default=lambda v: v)
+
+
 class RuleSet:
     """Base class of flow rule sets; see the module docstring for the declaration."""
 
@@ -70,6 +90,7 @@ class RuleSet:
     summary: ClassVar[str] = ""
     source: ClassVar[str] = ""
     parameters: ClassVar[tuple[Parameter, ...]] = ()
+    options: ClassVar[tuple[Option, ...]] = ()
     reads: ClassVar[tuple[str, ...]] = ()
     writes: ClassVar[tuple[str, ...]] = ()
     kernel_gate: ClassVar[str | None] = None
@@ -80,16 +101,27 @@ class RuleSet:
 
     def __init__(self, values: Mapping[str, Any] | None = None) -> None:
         values = dict(values or {})
-        known = {p.name for p in self.parameters}
+        known = {p.name for p in self.parameters} | {o.name for o in self.options}
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(f"unknown parameter(s) {unknown} for rule '{self.name}'; "
                              f"it takes {sorted(known) or 'none'}")
         self.values: dict[str, float] = {p.name: p.check(values.get(p.name, p.default))
                                          for p in self.parameters}
+        self.settings: dict[str, Any] = {}
+        for o in self.options:
+            try:
+                self.settings[o.name] = o.parse(values.get(o.name, o.default))
+            except ValueError as exc:
+                raise ValueError(f"{o.name}: {exc}") from exc
+        # the options as given (TOML values), for run.json and case fragments
+        self.option_values = {o.name: values.get(o.name, o.default) for o in self.options}
 
-    def __getitem__(self, name: str) -> float:
-        return self.values[name]
+    def __getitem__(self, name: str) -> Any:
+        """A parameter's value, or an option's parsed setting."""
+        if name in self.values:
+            return self.values[name]
+        return self.settings[name]
 
     def kernel_params(self) -> np.ndarray:
         """Parameter values in declared order, as passed to the kernel gate."""
@@ -150,6 +182,19 @@ def check_rule_set(cls: Any) -> RuleCheck:
             p.append(f"parameter {par.name}: default {par.default} outside [{par.lower}, {par.upper}]")
         if par.name == "enabled":
             p.append("'enabled' is reserved for switching the rule on and off")
+    for opt in cls.options:
+        if not isinstance(opt, Option):
+            p.append(f"option {opt!r} is not an Option")
+            continue
+        if opt.name in seen or opt.name == "enabled":
+            p.append(f"option {opt.name} clashes with a parameter or 'enabled'")
+        seen.add(opt.name)
+        if not opt.doc.strip():
+            p.append(f"option {opt.name} lacks a doc line")
+        try:
+            opt.parse(opt.default)
+        except Exception as exc:  # noqa: BLE001 - a default that does not parse is a declaration bug
+            p.append(f"option {opt.name}: default {opt.default!r} does not parse: {exc}")
     for f in (*cls.reads, *cls.writes):
         if f not in FIELDS:
             p.append(f"reads or writes unknown grid field '{f}' (known: {sorted(FIELDS)})")

@@ -44,7 +44,7 @@ class Arching(RuleSet):
     summary = "a void climbs only if its 3x3x2 neighbourhood holds at least `threshold` voids"
     source = "Castro, Gonzalez & Arancibia (2009), J. SAIMM 109(7), eq. 5"
     parameters = (
-        Parameter("threshold", "voids", default=3, lower=1, upper=18,
+        Parameter("threshold", "voids", default=4, lower=1, upper=18,
                   doc="voids needed in the 3x3x2 neighbourhood (the void itself included) to climb",
                   fittable=True, integer=True),
     )

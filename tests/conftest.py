@@ -68,3 +68,23 @@ def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     exe = Path(sys.executable).parent / "caveflow"
     env = dict(os.environ)
     return subprocess.run([str(exe), *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=600)
+
+
+# ---- the validation suite's record of measured vs published values (tests/validation) ----
+_RESULTS: list[tuple[str, str, str, str]] = []
+
+
+@pytest.fixture
+def record():
+    def _record(check: str, measured: str, expected: str, source: str) -> None:
+        _RESULTS.append((check, measured, expected, source))
+    return _record
+
+
+def pytest_terminal_summary(terminalreporter):
+    if not _RESULTS:
+        return
+    tr = terminalreporter
+    tr.section("caveflow validation: measured vs published")
+    for check, measured, expected, source in _RESULTS:
+        tr.write_line(f"{check}: measured {measured}; expected {expected} ({source})")

@@ -27,7 +27,13 @@ def run_dir(tmp_path_factory):
 
 def test_files_and_columns(run_dir):
     _, out, res = run_dir
-    assert {p.name for p in out.iterdir()} == {"draw.parquet", "events.parquet", "events.mcap", "run.json"}
+    assert {p.name for p in out.iterdir()} == {"draw.parquet", "events.parquet", "events.mcap", "run.json",
+                                               "mixing.parquet", "recovery.parquet", "recovery_curve.parquet"}
+    mix = pd.read_parquet(out / "mixing.parquet")
+    assert list(mix.columns) == ["extracted_height_m", "slice", "slice_bottom_m", "slice_top_m", "mass_t",
+                                 "fraction"]
+    assert "recovery" in json.loads((out / "run.json").read_text())
+    assert "recovery:" in res.stdout
     draw = pd.read_parquet(out / "draw.parquet")
     assert list(draw.columns[:8]) == DRAW_COLUMNS
     assert set(draw["status"]) <= {"open", "diluting", "shut", "hung_up"}

@@ -142,7 +142,7 @@ def test_broken_third_party_plugins_are_reported_and_skipped(monkeypatch, tmp_pa
 def test_plugins_command_lists_rules_with_parameters():
     res = run_cli("plugins")
     assert res.returncode == 0
-    assert "arching" in res.stdout and "threshold = 3 voids in [1, 18], fittable" in res.stdout
+    assert "arching" in res.stdout and "threshold = 4 voids in [1, 18], fittable" in res.stdout
     assert "surface_flow" in res.stdout and "repose_angle" in res.stdout
 
 

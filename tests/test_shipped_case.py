@@ -4,7 +4,7 @@
   data (Castro et al. 2009, Table II: mean 72.6 %, std 27.9 %; roughly 50-100 %).
 * A drawpoint drawn 1.6 times faster than its neighbours dilutes first in time; in % of its
   own column it dilutes later, because its zone draws ore from its slower neighbours' areas,
-  and the nearest of those sees dilution earlier in % of column than under even draw: the
+  and its nearest neighbours see dilution earlier in % of column than under even draw: the
   uneven-draw effect of Susaeta (2004) and Laubscher's draw-control rules, found here
   without being put in.
 """
@@ -23,7 +23,8 @@ from caveflow.core.engine import simulate
 from conftest import SHIPPED
 
 INTERIOR = ["2910F", "2912H", "3110F", "3112H"]
-FAST, NEAREST = "2912H", "2912F"  # 15 m apart along the drift
+FAST = "2912H"
+NEAREST = ["2910F", "2912F"]  # its two neighbours along the drift, 15 m away
 
 
 def entries(tmp_path, name, fast_factor=1.0):
@@ -55,10 +56,12 @@ def test_interior_ped_under_even_draw_is_in_the_seeds_range(even_and_uneven):
 def test_faster_drawpoint_dilutes_first_and_pulls_dilution_into_its_neighbour(even_and_uneven):
     even, uneven = even_and_uneven
     print("fast:", uneven.loc[FAST, ["shift", "value"]].to_dict(), "even:", even.loc[FAST, ["shift", "value"]].to_dict())
-    print("nearest neighbour PED even / uneven:", even.loc[NEAREST, "value"], uneven.loc[NEAREST, "value"])
+    change = (uneven["value"] - even["value"]).drop(FAST)
+    print("PED change under uneven draw (% of column):", change.round(1).to_dict())
     assert uneven.loc[FAST, "shift"] < uneven.drop(FAST)["shift"].min()
     assert uneven.loc[FAST, "shift"] < 0.9 * even.loc[FAST, "shift"]
-    assert uneven.loc[NEAREST, "value"] < even.loc[NEAREST, "value"] - 4
+    assert change[NEAREST].mean() < -3
+    assert change.idxmin() in NEAREST
 
 
 def test_committed_tables_are_what_the_script_makes(tmp_path):

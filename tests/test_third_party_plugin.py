@@ -51,7 +51,7 @@ def test_entry_point_plugin_changes_a_run(plugin_env, tmp_path):
     assert a["dilution_pct"].max() > 0 and b["dilution_pct"].fillna(0).max() == 0
     import json
     rules = json.loads((tmp_path / "with" / "run.json").read_text())["rules"]
-    assert {"name": "cave_back", "origin": "cave_back", "parameters": {"level": 8.0},
+    assert {"name": "cave_back", "origin": "cave_back", "parameters": {"level": 8.0}, "options": {},
             "kernel_gate": "caveflow_cave_back:below_cave_back"} in rules
 
 

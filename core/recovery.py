@@ -1,0 +1,192 @@
+"""Mixing chart, recovery curves and recovery at a shut-off, from the drawn rocks' in-situ origins.
+
+After the seed's "FlowSim: a tool for determining drawpoint spacing" (Castro, Gonzalez &
+Arancibia 2009, Figs. 7 and 8):
+
+* extracted height: a drawpoint's cumulative tonnes over its area of influence and the mean
+  broken density of its column (m): h = t / (A rho). Every drawn cell is given the extracted
+  height of its drawpoint when it was drawn;
+* in-situ slices: horizontal slices `slice_m` thick counted from the drawpoint's extraction
+  level (slice 0 at the bottom); a drawn rock belongs to the slice of its in-situ cell;
+* mixing chart (Fig. 7): for each band of extracted height, the share of the drawn mass
+  that came from each in-situ slice (`mixing.parquet`);
+* recovery curves (Fig. 8): for each in-situ slice, the % of its in-situ tonnes inside the
+  drawpoints' areas recovered by each extracted height (`recovery.parquet`), with the total
+  curve of ore and metal recovery, drawn grade and dilution per band (`recovery_curve.parquet`);
+* the seed's worked example reads off the height at which the drawn grade falls below the
+  cut-off (with zero-grade waste and 1 % ore, 0.6 % is 40 % dilution) and adds the slice
+  recoveries at that height: `recovery_at_cutoff`. This needs a run drawn past the cut-off
+  (no shut-off), like the seed's curves. The recovery a run with shut-off actually achieved,
+  drawpoint by drawpoint, is `achieved_recovery`.
+
+All tonnes in t, heights in m, recoveries and dilution in % (of in-situ tonnes or metal).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from .engine import RunResult
+
+
+@dataclass(frozen=True)
+class ColumnBasis:
+    """Per drawpoint: tonnes per metre of extracted height (t/m) and in-situ level (k)."""
+
+    t_per_m: np.ndarray
+    level: np.ndarray
+
+
+def column_basis(result: RunResult) -> ColumnBasis:
+    """Tonnes per metre of each drawpoint's column: area of influence x mean broken density."""
+    ctx = result.context
+    grid, fp = ctx.grid, ctx.footprint
+    geom = grid.geometry
+    nz = geom.shape[2]
+    mass = grid.insitu_mass.reshape(geom.shape).astype(np.float64)
+    k = np.arange(nz)
+    t_per_m = np.zeros(fp.n)
+    for d in range(fp.n):
+        own = fp.influence == d
+        above = k >= fp.level[d]
+        cells = own.sum() * above.sum()
+        if cells:
+            t_per_m[d] = mass[own][:, above].sum() / (above.sum() * geom.cell_size[2])
+    return ColumnBasis(t_per_m, fp.level.astype(np.int64))
+
+
+def _drawn(result: RunResult, slice_m: float) -> pd.DataFrame:
+    """One row per drawn cell: drawpoint, extracted height (m) after it, slice, mass, metal, dilution."""
+    ctx = result.context
+    grid = ctx.grid
+    nz = grid.geometry.shape[2]
+    dz = grid.geometry.cell_size[2]
+    basis = column_basis(result)
+    ext = result.extraction
+    dp = ext["dp"].to_numpy(np.int64)
+    o = ext["origin"].to_numpy(np.int64)
+    m = grid.insitu_mass[o].astype(np.float64)
+    order = np.argsort(dp, kind="stable")  # extraction order within each drawpoint is kept
+    cum = np.empty(len(dp))
+    cum[order] = pd.Series(m[order]).groupby(dp[order]).cumsum().to_numpy()
+    height = np.divide(cum, basis.t_per_m[dp], out=np.zeros(len(dp)), where=basis.t_per_m[dp] > 0)
+    k_above = o % nz - basis.level[dp]
+    is_dil = np.isin(grid.insitu_material[o], ctx.dilution_codes)
+    return pd.DataFrame({"dp": dp, "height_m": height, "slice": np.floor(k_above * dz / slice_m).astype(np.int64),
+                         "mass_t": m, "metal": m * grid.insitu_grade[o], "dilution_t": m * is_dil,
+                         "ore_t": m * ~is_dil})
+
+
+def _insitu_slices(result: RunResult, slice_m: float) -> pd.DataFrame:
+    """In-situ tonnes, ore tonnes and metal of each slice inside the drawpoints' areas."""
+    ctx = result.context
+    grid, fp = ctx.grid, ctx.footprint
+    geom = grid.geometry
+    nx, ny, nz = geom.shape
+    owner = np.broadcast_to(fp.influence[:, :, None], geom.shape)
+    k = np.broadcast_to(np.arange(nz)[None, None, :], geom.shape)
+    valid = owner >= 0
+    above = k - fp.level[np.where(valid, owner, 0)]
+    keep = valid & (above >= 0)
+    flat = np.flatnonzero(keep.ravel())
+    mass = grid.insitu_mass[flat].astype(np.float64)
+    is_dil = np.isin(grid.insitu_material[flat], ctx.dilution_codes)
+    sl = np.floor(above.ravel()[flat] * geom.cell_size[2] / slice_m).astype(np.int64)
+    df = pd.DataFrame({"slice": sl, "insitu_t": mass, "insitu_ore_t": mass * ~is_dil,
+                       "insitu_metal": mass * grid.insitu_grade[flat]})
+    return df.groupby("slice").sum()
+
+
+def mixing_and_recovery(result: RunResult, slice_m: float = 10.0, band_m: float = 5.0
+                        ) -> dict[str, pd.DataFrame]:
+    """The seed's mixing chart and recovery curves as tables (see the module docstring)."""
+    drawn = _drawn(result, slice_m)
+    insitu = _insitu_slices(result, slice_m)
+    band = np.floor(drawn["height_m"] / band_m).astype(np.int64)
+    drawn = drawn.assign(band=band)
+    by = drawn.groupby(["band", "slice"])["mass_t"].sum().rename("mass_t").reset_index()
+    by["fraction"] = by["mass_t"] / by.groupby("band")["mass_t"].transform("sum")
+    mixing = pd.DataFrame({
+        "extracted_height_m": (by["band"] + 0.5) * band_m, "slice": by["slice"],
+        "slice_bottom_m": by["slice"] * slice_m, "slice_top_m": (by["slice"] + 1) * slice_m,
+        "mass_t": by["mass_t"], "fraction": by["fraction"]})
+
+    bands = np.arange(0, int(band.max()) + 1 if len(band) else 0)
+    slices = insitu.index.to_numpy()
+    grid = pd.MultiIndex.from_product([bands, slices], names=["band", "slice"])
+    got = by.set_index(["band", "slice"])["mass_t"].reindex(grid, fill_value=0.0)
+    cum = got.groupby(level="slice").cumsum()
+    rec = cum.reset_index(name="recovered_t")
+    rec["insitu_t"] = insitu["insitu_t"].reindex(rec["slice"]).to_numpy()
+    recovery = pd.DataFrame({
+        "extracted_height_m": (rec["band"] + 1) * band_m, "slice": rec["slice"],
+        "slice_bottom_m": rec["slice"] * slice_m, "slice_top_m": (rec["slice"] + 1) * slice_m,
+        "recovered_t": rec["recovered_t"],
+        "recovered_pct": 100 * rec["recovered_t"] / rec["insitu_t"]})
+
+    per_band = drawn.groupby("band")[["mass_t", "metal", "dilution_t", "ore_t"]].sum().reindex(bands, fill_value=0)
+    ore_total = float(insitu["insitu_ore_t"].sum())
+    metal_total = float(insitu["insitu_metal"].sum())
+    with np.errstate(invalid="ignore", divide="ignore"):
+        curve = pd.DataFrame({
+            "extracted_height_m": (bands + 1) * band_m,
+            "drawn_t": per_band["mass_t"].to_numpy(),
+            "grade": (per_band["metal"] / per_band["mass_t"]).to_numpy(),
+            "dilution_pct": (100 * per_band["dilution_t"] / per_band["mass_t"]).to_numpy(),
+            "ore_recovery_pct": 100 * per_band["ore_t"].cumsum().to_numpy() / ore_total,
+            "metal_recovery_pct": 100 * per_band["metal"].cumsum().to_numpy() / metal_total,
+        })
+    return {"mixing": mixing, "recovery": recovery, "recovery_curve": curve}
+
+
+@dataclass(frozen=True)
+class CutoffRecovery:
+    """The seed's reading of the curves at a cut-off grade."""
+
+    cutoff_grade: float
+    height_m: float           # extracted height (m) after which the drawn grade is below cut-off
+    dilution_pct: float       # dilution of the material drawn at that height
+    ore_recovery_pct: float   # % of the in-situ ore tonnes recovered by then
+    metal_recovery_pct: float
+
+
+def recovery_at_cutoff(curve: pd.DataFrame, cutoff_grade: float) -> CutoffRecovery:
+    """Read the recovery curve at the first band whose drawn grade is below `cutoff_grade`
+    (the seed's worked example). `curve` must come from a run drawn past the cut-off."""
+    below = np.flatnonzero(curve["grade"].to_numpy() < cutoff_grade)
+    if not len(below):
+        raise ValueError(f"the drawn grade never falls below {cutoff_grade}: draw further, "
+                         "or switch the shut-off off, to read the recovery at this cut-off")
+    b = int(below[0])
+    prev = curve.iloc[b - 1] if b > 0 else None
+    return CutoffRecovery(
+        cutoff_grade, float(prev["extracted_height_m"]) if prev is not None else 0.0,
+        float(curve["dilution_pct"].iloc[b]),
+        float(prev["ore_recovery_pct"]) if prev is not None else 0.0,
+        float(prev["metal_recovery_pct"]) if prev is not None else 0.0)
+
+
+def achieved_recovery(result: RunResult) -> dict[str, float]:
+    """What a run (with its own shut-off rules) recovered: % of the in-situ ore tonnes and metal
+    of the drawpoints' columns, mean dilution of the last shift before each shut-off, and mean
+    extracted height at shut-off (m)."""
+    drawn = _drawn(result, 1e9)
+    insitu = _insitu_slices(result, 1e9).sum()
+    ev = result.events
+    shut = ev[ev["kind"] == "shut_off"]
+    draw = result.draw
+    last = (draw[draw["tonnes"] > 0].merge(shut[["drawpoint", "shift"]], on=["drawpoint", "shift"]))
+    basis = column_basis(result)
+    ids = {d: i for i, d in enumerate(result.context.footprint.ids)}
+    heights = [draw.loc[(draw["drawpoint"] == d) & (draw["shift"] <= s), "tonnes"].sum() / basis.t_per_m[ids[d]]
+               for d, s in zip(shut["drawpoint"], shut["shift"], strict=True)]
+    return {
+        "ore_recovery_pct": 100 * float(drawn["ore_t"].sum()) / float(insitu["insitu_ore_t"]),
+        "metal_recovery_pct": 100 * float(drawn["metal"].sum()) / float(insitu["insitu_metal"]),
+        "dilution_at_shutoff_pct": float(last["dilution_pct"].mean()) if len(last) else float("nan"),
+        "height_at_shutoff_m": float(np.mean(heights)) if heights else float("nan"),
+        "drawpoints_shut": int(len(shut)),
+    }

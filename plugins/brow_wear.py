@@ -1,0 +1,88 @@
+"""Brow wear: a drawpoint's opening widens with the tonnes drawn through it.
+
+The brow, the roof edge of the drawpoint on the production level, is eroded by the rock
+flowing past it and by secondary blasting; the opening widens, and the draw reaches further
+sideways (seed: "changes from solid to granular may be used to simulate ... brow wear";
+Laubscher (2000), *Block caving manual*: worn brows widen drawpoints and move their draw
+zones; Castro & Paredes (2014) attribute part of early dilution at El Salvador to it).
+
+Here, before each shift, a drawpoint in scope has the width
+
+    w = min(w0 + rate x (cumulative tonnes drawn / 1000 t), max_width)
+
+where w0 is its width in the drawpoints table (or `flow.drawpoint_width`). Its opening is
+every cell of its extraction level whose centre lies within the square of side w (as in
+`footprint.opening_cells`). Cells that join the opening and were `solid` (a pillar or brow
+left in the block model) turn granular: the worn rock joins the flow with its own in-situ
+identity. Each time an opening gains cells a `brow_worn` event records the new width (m).
+Only the worn drawpoints change directly; neighbours feel it through their shared flow.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from caveflow.core.footprint import opening_cells
+from caveflow.core.grid import GRANULAR, SOLID
+from caveflow.core.hookspecs import hookimpl
+from caveflow.core.rules import Parameter, RuleSet
+from caveflow.core.scope import scope_option
+
+
+class BrowWear(RuleSet):
+    """Openings widen with cumulative tonnes, up to a maximum width (worn brows)."""
+
+    name = "brow_wear"
+    summary = "a drawpoint's opening widens by `rate_m_per_kt` per kt drawn, up to `max_width_m`"
+    source = ("Castro, Gonzalez & Arancibia (2009), J. SAIMM 109(7) (solid-to-granular cells); "
+              "Laubscher (2000) Block caving manual, brow wear and drawpoint widening")
+    parameters = (
+        Parameter("rate_m_per_kt", "m/kt", default=0.05, lower=0.0, upper=100.0,
+                  doc="widening of the opening per thousand tonnes drawn", fittable=True),
+        Parameter("max_width_m", "m", default=9.0, lower=0.5, upper=60.0,
+                  doc="largest width the opening reaches (the drift and pillar limit it)",
+                  fittable=True),
+    )
+    options = (scope_option(),)
+    reads = ("state",)
+    writes = ("state",)
+
+    def setup(self, run) -> None:
+        fp = run.footprint
+        self.in_scope = self.settings["scope"].drawpoints(run, self.name)
+        self.initial = fp.width.copy()
+        geom = run.grid.geometry
+        dx, dy, _ = geom.cell_size
+        widest = max(self["max_width_m"], float(fp.width.max()))
+        need = (int(np.ceil(widest / dx)) + 2) * (int(np.ceil(widest / dy)) + 2)
+        if need > fp.openings.shape[1]:  # room for the widest opening, -1 padded
+            grown = np.full((fp.n, need), -1, np.int64)
+            grown[:, : fp.openings.shape[1]] = fp.openings
+            fp.openings = grown
+        self.n_cells = (fp.openings >= 0).sum(axis=1)
+
+    def before_shift(self, run, shift: int) -> None:
+        fp = run.footprint
+        dps = run.case.drawpoints
+        grown = np.minimum(self.initial + self["rate_m_per_kt"] * run.cum_tonnes / 1000.0,
+                           np.maximum(self["max_width_m"], self.initial))
+        for d in np.flatnonzero(self.in_scope & (grown > fp.width + 1e-9)):
+            fp.width[d] = grown[d]
+            cells = opening_cells(run.grid.geometry, float(dps["x"].iloc[d]), float(dps["y"].iloc[d]),
+                                  grown[d], int(fp.level[d]))
+            if len(cells) == self.n_cells[d]:
+                continue
+            flat_state = run.grid.state.reshape(-1)
+            worn = cells[flat_state[cells] == SOLID]
+            flat_state[worn] = GRANULAR  # the brow rock joins the flow, as its own in-situ rock
+            fp.openings[d, :] = -1
+            fp.openings[d, : len(cells)] = cells
+            self.n_cells[d] = len(cells)
+            run.add_event(d, "brow_worn", grown[d],
+                          f"opening widened to {grown[d]:.1f} m ({len(cells)} cells) after "
+                          f"{run.cum_tonnes[d]:.0f} t")
+
+
+@hookimpl
+def caveflow_rule_sets():
+    return [BrowWear]

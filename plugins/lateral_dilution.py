@@ -1,0 +1,106 @@
+"""Lateral dilution: an exhausted sector beside the footprint, full of broken waste free to flow in.
+
+Castro & Paredes (2014, J. SAIMM 114(6)) name three dilution modes at El Salvador and
+Andina: gravitational (from above), caving, and lateral, where waste that filled an adjacent,
+already-exhausted sector flows in sideways. Lateral dilution enters early and travels far
+horizontally: the drawpoints next to the old sector dilute first, and the effect decays with
+distance from it. A block model usually still shows the ore that sector held, so a model
+run from it misses the mechanism.
+
+This rule is a boundary condition: at set-up, the in-situ rock of the sector becomes broken
+dilution (material `material`, grade `grade`), granular, from `floor_m` above the extraction
+level to the top of the grid (solid rock there too: the sector has caved), so it flows into the draw zones of the drawpoints beside it as
+freely as the broken ore. The sector is either a strip `reach_m` wide along one `side` of the
+grid ("west" = low x, "east" = high x, "south" = low y, "north" = high y) or a `polygon` in
+plan (x, y in m). The drawpoints' ore columns are recounted without it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from caveflow.core.errors import CaseError
+from caveflow.core.grid import GRANULAR
+from caveflow.core.hookspecs import hookimpl
+from caveflow.core.rules import Option, Parameter, RuleSet
+from caveflow.core.scope import Scope, points_in_polygon
+
+SIDES = ("west", "east", "south", "north")
+
+
+def _side(value):
+    if value not in SIDES:
+        raise ValueError(f"side must be one of {list(SIDES)}, got {value!r}")
+    return value
+
+
+def _polygon(value):
+    if value is None:
+        return None
+    return Scope.parse({"polygon": value}).polygon
+
+
+def _material(value):
+    if value is not None and not isinstance(value, str):
+        raise ValueError("material must be a material name")
+    return value
+
+
+def sector_columns(geometry, side: str, reach_m: float, polygon: np.ndarray | None) -> np.ndarray:
+    """Mask (nx, ny) of the columns of the exhausted sector."""
+    X, Y = np.meshgrid(geometry.centres(0), geometry.centres(1), indexing="ij")
+    if polygon is not None:
+        return points_in_polygon(X, Y, polygon)
+    distance = {"west": X - geometry.lower_edge(0), "east": geometry.upper_edge(0) - X,
+                "south": Y - geometry.lower_edge(1), "north": geometry.upper_edge(1) - Y}[side]
+    return distance < reach_m
+
+
+class LateralDilution(RuleSet):
+    """Broken waste of an exhausted neighbouring sector, on one side or in a polygon."""
+
+    name = "lateral_dilution"
+    summary = "a strip `reach_m` wide along one side (or a polygon) holds broken waste free to flow in"
+    source = "Castro & Paredes (2014), J. SAIMM 114(6): lateral dilution from an exhausted adjacent sector"
+    parameters = (
+        Parameter("reach_m", "m", default=5.0, lower=0.0, upper=1000.0,
+                  doc="how far the exhausted sector reaches into the grid from its side", fittable=True),
+        Parameter("floor_m", "m", default=0.0, lower=0.0, upper=2000.0,
+                  doc="height above the extraction level where the sector's broken waste starts",
+                  fittable=True),
+        Parameter("grade", "grade units", default=0.0, lower=0.0, upper=1e6,
+                  doc="grade of the sector's broken waste"),
+    )
+    options = (
+        Option("side", "west", "side of the grid the sector lies on: west, east, south or north", _side),
+        Option("polygon", None, "the sector in plan, [[x, y], ...] (m); overrides side and reach_m", _polygon),
+        Option("material", None, "material of the broken waste (default: the first dilution material)",
+               _material),
+    )
+    reads = ("state", "insitu_material")
+    writes = ("state", "insitu_material", "insitu_grade")
+
+    def setup(self, run) -> None:
+        grid = run.grid
+        material = self.settings["material"] or (run.config["dilution_materials"] or [None])[0]
+        if material is None or material not in grid.materials:
+            raise CaseError(run.case.path, f"rule '{self.name}': material {material!r} is not in the block "
+                            f"model ({grid.materials}); name it with `material` or list a dilution material",
+                            column=f"rules.{self.name}.material")
+        geom = grid.geometry
+        nz = geom.shape[2]
+        cols = sector_columns(geom, self.settings["side"], self["reach_m"], self.settings["polygon"])
+        floor = int(run.footprint.level.min()) + int(round(self["floor_m"] / geom.cell_size[2]))
+        levels = np.arange(nz) >= floor
+        cells = cols[:, :, None] & levels[None, None, :] & (grid.origin >= 0)
+        flat_origin = grid.origin[cells]
+        grid.insitu_material[flat_origin] = grid.material_code(material)
+        grid.insitu_grade[flat_origin] = np.float32(self["grade"])
+        grid.state[cells] = GRANULAR  # the sector is broken: no cave back over it
+        self.sector = cols
+        self.n_cells = int(cells.sum())
+
+
+@hookimpl
+def caveflow_rule_sets():
+    return [LateralDilution]

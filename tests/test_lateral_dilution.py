@@ -1,0 +1,53 @@
+"""lateral_dilution: a side strip or polygon of broken waste beside the footprint."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from caveflow.core.case import load_case
+from caveflow.core.engine import simulate
+from conftest import run_cli, write_case
+
+
+def _run(tmp_path, name, rules):
+    folder = write_case(tmp_path / name, nx=24, ny=8, nz=24, contact_k=20,
+                        drawpoints=((3.0, 4.0), (9.0, 4.0), (15.0, 4.0), (21.0, 4.0)),
+                        shifts=100, tonnes=3.0, rules=rules)
+    return simulate(load_case(folder))
+
+
+def _ped(r):
+    """PED (% of column) per drawpoint; infinity where dilution never entered."""
+    ev = r.events
+    return ev[ev["kind"] == "dilution_entry"].set_index("drawpoint")["value"].reindex(
+        ["DP1", "DP2", "DP3", "DP4"]).fillna(np.inf)
+
+
+def test_west_sector_dilutes_the_west_drawpoints_first_and_the_ore_columns_are_recounted(tmp_path):
+    base = _run(tmp_path, "base", "")
+    lat = _run(tmp_path, "lat", '[rules.lateral_dilution]\nenabled = true\nside = "west"\nreach_m = 2\n')
+    g = lat.context.grid
+    waste = g.material_code("waste")
+    assert (g.insitu_material.reshape(g.geometry.shape)[:2] == waste).all()
+    assert lat.context.footprint.ore_column_t[0] < base.context.footprint.ore_column_t[0]
+    np.testing.assert_allclose(lat.context.footprint.ore_column_t[1:], base.context.footprint.ore_column_t[1:])
+    p0, p1 = _ped(base), _ped(lat)
+    assert p1["DP1"] < 10.0 and not p0["DP1"] < 10.0   # early dilution beside the old sector ...
+    d0, d1 = (r.draw[r.draw["drawpoint"] == "DP4"].reset_index(drop=True) for r in (base, lat))
+    assert d0["grade"].equals(d1["grade"])              # ... none far from it
+
+
+def test_polygon_sector_and_floor(tmp_path):
+    lat = _run(tmp_path, "poly", "[rules.lateral_dilution]\nenabled = true\nfloor_m = 5\n"
+               "polygon = [[20, 0], [24, 0], [24, 8], [20, 8]]\n")
+    g = lat.context.grid
+    mat = g.insitu_material.reshape(g.geometry.shape)
+    waste = g.material_code("waste")
+    assert (mat[20:, :, 10:] == waste).all() and (mat[20:, :, :10] != waste).all()
+    assert (mat[:20, :, :20] != waste).all()
+
+
+def test_bad_side_is_a_case_error(tmp_path):
+    folder = write_case(tmp_path / "c", rules='[rules.lateral_dilution]\nenabled = true\nside = "up"\n')
+    p = run_cli("check", str(folder))
+    assert p.returncode == 2 and "side must be one of" in p.stderr and "rules.lateral_dilution" in p.stderr

@@ -1,0 +1,64 @@
+"""Generated production-level layouts for the validation suite (small enough for CI).
+
+`layout_case` writes a case like the seed's design study: a rectangular array of drawpoints
+spaced `spacing_x` by `spacing_y` metres, uniform ore of grade 1 up to a contact, zero-grade
+waste above, broken density 2 t/m3, 1 m cells, and an even schedule (every drawpoint drawn
+the same tonnes every shift) until each has been asked for `draw_pct` % of its ore column.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+DENSITY = 2.0
+# cubic cells resolve repose angles of 45 degrees and more (one-cell steps), see surface_flow
+SURFACE = "[rules.surface_flow]\nrepose_angle = 45.0"
+
+
+def layout_case(folder: Path, *, nx_dp: int = 4, ny_dp: int = 3, spacing_x: int = 6, spacing_y: int = 6,
+                contact_m: int = 20, column_m: int = 30, width: float = 2.0, tonnes_per_shift: float = 12.0,
+                draw_pct: float = 150.0, rules: str = "", seed: int = 11) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    nx, ny, nz = nx_dp * spacing_x, ny_dp * spacing_y, column_m
+    X, Y, Z = np.meshgrid(0.5 + np.arange(nx), 0.5 + np.arange(ny), 0.5 + np.arange(nz), indexing="ij")
+    ore = Z.ravel() < contact_m
+    pd.DataFrame({"x": X.ravel(), "y": Y.ravel(), "z": Z.ravel(), "grade": np.where(ore, 1.0, 0.0),
+                  "material": np.where(ore, "ore", "waste")}).to_csv(folder / "block_model.csv", index=False)
+    rows = []
+    for a in range(nx_dp):
+        for b in range(ny_dp):
+            rows.append({"id": f"D{a}{b}", "x": spacing_x * (a + 0.5), "y": spacing_y * (b + 0.5), "z": 0.0,
+                         "width": width, "cluster": str(a)})
+    dps = pd.DataFrame(rows)
+    dps.to_csv(folder / "drawpoints.csv", index=False)
+    column_t = spacing_x * spacing_y * contact_m * DENSITY
+    shifts = int(np.ceil(draw_pct / 100 * column_t / tonnes_per_shift))
+    sched = pd.DataFrame([(s, d, tonnes_per_shift) for s in range(shifts) for d in dps["id"]],
+                         columns=["shift", "drawpoint", "tonnes"])
+    sched.to_csv(folder / "schedule.csv", index=False)
+    (folder / "case.toml").write_text(f"""name = "{folder.name}"
+seed = {seed}
+dilution_materials = ["waste"]
+[tables]
+block_model = "block_model.csv"
+drawpoints = "drawpoints.csv"
+schedule = "schedule.csv"
+[grid]
+default_density = {DENSITY}
+[dilution_entry]
+threshold_pct = 10.0
+window_shifts = 3
+{"" if "rules.surface_flow" in rules else SURFACE}
+{rules}
+""")
+    return folder
+
+
+def ped(result) -> pd.Series:
+    """PED (% of ore column) per drawpoint, in footprint order; NaN where dilution never entered."""
+    ev = result.events
+    ids = result.context.footprint.ids
+    return ev[ev["kind"] == "dilution_entry"].set_index("drawpoint")["value"].reindex(ids)

@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 CASE := schedules/teniente_30x15
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench validate clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,9 @@ lint: $(BIN)/.installed
 
 bench: $(BIN)/.installed
 	$(BIN)/python benchmarks/kernel_speed.py
+
+validate: $(BIN)/.installed      # the long validation sweeps and their charts (out/validation)
+	$(BIN)/python benchmarks/validation.py --quick
 
 clean:
 	rm -rf out .pytest_cache

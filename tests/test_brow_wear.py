@@ -26,7 +26,7 @@ def test_only_scoped_openings_widen_and_stop_at_the_maximum(tmp_path):
     # a widened opening draws from cells outside the original 2 x 2 of DP1
     nz, ny = 24, 8
     o = r.extraction.loc[r.extraction["dp"] == 0, "origin"].to_numpy()
-    i, j, k = o // (ny * nz), (o // nz) % ny, o % nz
+    i, k = o // (ny * nz), o % nz
     assert ((k == 0) & ((i < 2) | (i > 3))).any()
 
 

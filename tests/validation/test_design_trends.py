@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from layouts import layout_case, ped
-
 from caveflow.core.case import load_case
 from caveflow.core.engine import simulate
+from caveflow.core.layouts import layout_case, ped
 
 
 def _mean_ped(tmp_path, name, **kw):

@@ -9,10 +9,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from layouts import layout_case, ped
 
 from caveflow.core.case import load_case
 from caveflow.core.engine import simulate
+from caveflow.core.layouts import layout_case, ped
 from conftest import write_case
 
 

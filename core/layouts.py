@@ -1,4 +1,4 @@
-"""Generated production-level layouts for the validation suite (small enough for CI).
+"""Generated production-level layouts: for the validation suite and design sweeps.
 
 `layout_case` writes a case like the seed's design study: a rectangular array of drawpoints
 spaced `spacing_x` by `spacing_y` metres, uniform ore of grade 1 up to a contact, zero-grade

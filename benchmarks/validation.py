@@ -1,0 +1,187 @@
+"""The long version of tests/validation: wider sweeps, more seeds, and plots.
+
+Writes PNG charts and `validation.json` into --out (default out/validation) and prints the
+JSON. What it measures, and the published value each is held against:
+
+* exponent of the movement zone's growth with height, no arching (kinematic model: 0.5);
+* flow-zone width / drawpoint width over n 2-4 and arching threshold 2-5, at the stage where
+  the movement zone first reaches 6 drawpoint widths high (Sanchez et al. 2019: 2.7-3);
+* mean PED against drawpoint spacing and against ore-column height (seed Fig. 6 and text);
+* the seed's mixing chart and recovery curves for teniente_30x15 drawn past the cut-off, and
+  the recovery read at 0.6 % Cu (seed: about 70 m, 74 %).
+
+Usage: python benchmarks/validation.py [--out DIR] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from caveflow.core.case import load_case  # noqa: E402
+from caveflow.core.engine import simulate  # noqa: E402
+from caveflow.core.hookspecs import hookimpl  # noqa: E402
+from caveflow.core.layouts import layout_case, ped  # noqa: E402
+from caveflow.core.recovery import mixing_and_recovery, recovery_at_cutoff  # noqa: E402
+from caveflow.core.registry import load_registry  # noqa: E402
+from caveflow.core.zones import displacement_spread, movement_zone  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+from conftest import write_case  # noqa: E402
+
+
+class _FirstReach:
+    def __init__(self, centre: int, height: int) -> None:
+        self.centre, self.height, self.width = centre, height, None
+
+    @hookimpl
+    def caveflow_shift_finished(self, run, tally):
+        if self.width is None:
+            z = movement_zone(run.grid, self.centre, self.centre)
+            if z.height >= self.height:
+                self.width = z.width
+
+
+def kinematic_exponent(tmp: Path, seeds) -> dict:
+    rules = "[rules.arching]\nenabled = false\n[rules.surface_flow]\nenabled = false\n"
+    exps, profiles = [], []
+    levels = np.arange(5, 70)
+    for seed in seeds:
+        folder = write_case(tmp / f"kin{seed}", nx=41, ny=41, nz=80, cell=(1.0, 1.0, 1.0), contact_k=79,
+                            drawpoints=((20.5, 20.5),), width=1.0, shifts=10, tonnes=20.0, rules=rules)
+        sigma = displacement_spread(simulate(load_case(folder), seed=seed).context.grid, 20, 20, levels)
+        exps.append(float(np.polyfit(np.log(levels + 0.5), np.log(sigma), 1)[0]))
+        profiles.append(sigma)
+    return {"levels": levels + 0.5, "sigma": np.mean(profiles, axis=0), "exponents": exps}
+
+
+def flow_zone_ratio(tmp: Path, n: float, threshold: int, seeds, opening: int = 3) -> list[float]:
+    out = []
+    for seed in seeds:
+        folder = write_case(tmp / "fz", nx=41, ny=41, nz=40, cell=(1.0, 1.0, 1.0), contact_k=39,
+                            drawpoints=((20.5, 20.5),), width=float(opening), shifts=90, tonnes=8.0,
+                            rules=f"[rules.surface_flow]\nenabled = false\n[rules.arching]\nthreshold = {threshold}\n",
+                            extra="")
+        toml = (folder / "case.toml").read_text().replace("n = 2.0", f"n = {n}")
+        (folder / "case.toml").write_text(toml)
+        registry = load_registry()
+        probe = _FirstReach(20, 6 * opening)
+        registry.manager.register(probe)
+        simulate(load_case(folder), seed=seed, registry=registry)
+        if probe.width is not None:
+            out.append(probe.width / opening)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="out/validation")
+    ap.add_argument("--quick", action="store_true", help="fewer seeds and sweep points (about a minute)")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix="caveflow-validation-"))
+    t0 = time.perf_counter()
+    seeds = range(1, 3) if args.quick else range(1, 7)
+    fig_style = {"figsize": (6, 4), "dpi": 120}
+    report: dict = {}
+    try:
+        kin = kinematic_exponent(tmp, seeds)
+        report["kinematic_exponent"] = {"mean": float(np.mean(kin["exponents"])), "seeds": kin["exponents"],
+                                        "expected": "0.5 +/- 0.1 (Nedderman & Tuzun 1978)"}
+        fig, ax = plt.subplots(**fig_style)
+        ax.loglog(kin["levels"], kin["sigma"], "o", ms=3, label="caveflow, no arching")
+        ref = kin["sigma"][0] * np.sqrt(kin["levels"] / kin["levels"][0])
+        ax.loglog(kin["levels"], ref, "-", label="sqrt(height)")
+        ax.set(xlabel="height above the opening (cells)", ylabel="lateral spread of displacement (cells)",
+               title=f"Kinematic growth: exponent {report['kinematic_exponent']['mean']:.3f}")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / "kinematic_width.png")
+        plt.close(fig)
+
+        ns = (2.0, 3.0) if args.quick else (2.0, 3.0, 4.0)
+        thresholds = (3, 4) if args.quick else (2, 3, 4, 5)
+        table = {}
+        for n in ns:
+            for thr in thresholds:
+                r = flow_zone_ratio(tmp, n, thr, seeds)
+                table[f"n={n:g},threshold={thr}"] = {"mean": float(np.mean(r)), "std": float(np.std(r)),
+                                                     "seeds": len(r)}
+        report["flow_zone_ratio"] = {"table": table, "expected": "2.7-3 (Sanchez, Castro & Palma 2019)",
+                                     "stage": "movement zone first 6 opening widths high"}
+        fig, ax = plt.subplots(**fig_style)
+        for n in ns:
+            ax.errorbar(thresholds, [table[f"n={n:g},threshold={t}"]["mean"] for t in thresholds],
+                        yerr=[table[f"n={n:g},threshold={t}"]["std"] for t in thresholds], marker="o",
+                        capsize=3, label=f"n = {n:g}")
+        ax.axhspan(2.7, 3.0, color="0.85", label="Sanchez et al. 2019")
+        ax.set(xlabel="arching threshold (voids)", ylabel="flow-zone width / drawpoint width",
+               title="Flow-zone width at 6 opening widths high")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / "flow_zone_ratio.png")
+        plt.close(fig)
+
+        spacings = (4, 6, 8) if args.quick else (4, 5, 6, 7, 8, 10)
+        contacts = (12, 20, 28) if args.quick else (12, 16, 20, 24, 28, 32)
+        by_spacing = {s: float(ped(simulate(load_case(layout_case(tmp / f"s{s}", spacing_x=s, spacing_y=s))))
+                               .mean()) for s in spacings}
+        by_height = {c: float(ped(simulate(load_case(layout_case(tmp / f"c{c}", contact_m=c,
+                                                                   column_m=c + 10)))).mean()) for c in contacts}
+        report["ped_vs_spacing"] = {"pct": by_spacing, "expected": "falls as spacing grows (seed Fig. 6)"}
+        report["ped_vs_column_height"] = {"pct": by_height, "expected": "rises with column height (seed text)"}
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.6), dpi=120)
+        a1.plot(list(by_spacing), list(by_spacing.values()), "o-")
+        a1.set(xlabel="drawpoint spacing (m, square layout, 2 m openings)", ylabel="mean PED (% of column)")
+        a2.plot(list(by_height), list(by_height.values()), "o-")
+        a2.set(xlabel="ore column height (m)", ylabel="mean PED (% of column)")
+        fig.suptitle("PED against layout (seed Fig. 6)")
+        fig.tight_layout()
+        fig.savefig(out / "ped_design.png")
+        plt.close(fig)
+
+        case = load_case(REPO / "schedules" / "teniente_30x15", ["shut_off.cutoff_grade=0"])
+        tables = mixing_and_recovery(simulate(case))
+        cut = recovery_at_cutoff(tables["recovery_curve"], 0.6)
+        report["seed_example"] = {"height_m": cut.height_m, "dilution_pct": cut.dilution_pct,
+                                  "metal_recovery_pct": cut.metal_recovery_pct,
+                                  "expected": "about 70 m, 40 % dilution, 74 % recovery (seed)"}
+        mix = tables["mixing"]
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4), dpi=120)
+        piv = mix.pivot_table(index="extracted_height_m", columns="slice", values="fraction", fill_value=0)
+        a1.stackplot(piv.index, piv.T.to_numpy() * 100, labels=[f"{int(s * 10)}-{int(s * 10 + 10)} m" for s in piv.columns])
+        a1.set(xlabel="extracted height (m)", ylabel="% of drawn material", title="Mixing chart (seed Fig. 7)")
+        a1.legend(fontsize=5, ncol=2, loc="upper left")
+        rec = tables["recovery"]
+        for s, g in rec.groupby("slice"):
+            if s < 9:
+                a2.plot(g["extracted_height_m"], g["recovered_pct"], label=f"slice {s}")
+        a2.axvline(cut.height_m, color="k", ls="--", lw=0.8)
+        a2.set(xlabel="extracted height (m)", ylabel="recovered % of slice", title="Recovery curves (seed Fig. 8)")
+        a2.legend(fontsize=6)
+        fig.tight_layout()
+        fig.savefig(out / "mixing_recovery.png")
+        plt.close(fig)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    report["wall_s"] = round(time.perf_counter() - t0, 1)
+    text = json.dumps(report, indent=2, default=float)
+    (out / "validation.json").write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -42,8 +42,22 @@ def test_every_registered_rule_set_honours_the_contract(name):
         assert isinstance(out, bool | np.bool_)
 
 
+@pytest.mark.parametrize("name", sorted(REGISTRY.rule_sets))
+def test_every_rule_set_with_its_defaults_runs_and_keeps_every_rock(name, tmp_path):
+    """The contract in motion: switched on with its defaults on a tiny case, a rule set lets
+    the run finish, and every in-situ rock is still exactly once in the grid or the drawn log."""
+    folder = write_case(tmp_path / name, shifts=40, rules=f"[rules.{name}]\nenabled = true\n")
+    r = simulate(load_case(folder))
+    g = r.context.grid
+    rocks = np.concatenate([g.origin[g.origin >= 0], r.extraction["origin"].to_numpy()])
+    assert len(rocks) == len(np.unique(rocks)) == g.geometry.n_cells
+    assert (g.origin[g.state == 0] >= 0).all() and (g.origin[g.state > 0] == -1).all()
+    assert r.draw["tonnes"].sum() > 0
+
+
 def test_builtins_are_registered_like_third_party_plugins():
-    assert {"arching", "surface_flow"} <= set(REGISTRY.rule_sets)
+    assert {"arching", "surface_flow", "brow_wear", "cave_direction", "fines_migration",
+            "lateral_dilution"} <= set(REGISTRY.rule_sets)
     names = {REGISTRY.manager.get_name(p) for p in REGISTRY.manager.get_plugins()}
     assert "caveflow.plugins.arching" in names
 

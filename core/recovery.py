@@ -15,7 +15,7 @@ Arancibia 2009, Figs. 7 and 8):
   curve of ore and metal recovery, drawn grade and dilution per band (`recovery_curve.parquet`);
 * the seed's worked example reads off the height at which the drawn grade falls below the
   cut-off (with zero-grade waste and 1 % ore, 0.6 % is 40 % dilution) and adds the slice
-  recoveries at that height: `recovery_at_cutoff`. This needs a run drawn past the cut-off
+  recoveries at that height: `recovery_at_cutoff` (also for a dilution limit). This needs a run drawn past the cut-off
   (no shut-off), like the seed's curves. The recovery a run with shut-off actually achieved,
   drawpoint by drawpoint, is `achieved_recovery`.
 
@@ -146,20 +146,29 @@ def mixing_and_recovery(result: RunResult, slice_m: float = 10.0, band_m: float 
 class CutoffRecovery:
     """The seed's reading of the curves at a cut-off grade."""
 
-    cutoff_grade: float
+    cutoff_grade: float | None
     height_m: float           # extracted height (m) after which the drawn grade is below cut-off
     dilution_pct: float       # dilution of the material drawn at that height
     ore_recovery_pct: float   # % of the in-situ ore tonnes recovered by then
     metal_recovery_pct: float
 
 
-def recovery_at_cutoff(curve: pd.DataFrame, cutoff_grade: float) -> CutoffRecovery:
+def recovery_at_cutoff(curve: pd.DataFrame, cutoff_grade: float | None = None, *,
+                       dilution_limit_pct: float | None = None) -> CutoffRecovery:
     """Read the recovery curve at the first band whose drawn grade is below `cutoff_grade`
-    (the seed's worked example). `curve` must come from a run drawn past the cut-off."""
-    below = np.flatnonzero(curve["grade"].to_numpy() < cutoff_grade)
+    (the seed's worked example), or whose dilution reaches `dilution_limit_pct`: the shut-off
+    rule turned into total recovery. `curve` must come from a run drawn past the shut-off."""
+    if (cutoff_grade is None) == (dilution_limit_pct is None):
+        raise ValueError("give one of cutoff_grade and dilution_limit_pct")
+    if cutoff_grade is not None:
+        below = np.flatnonzero(curve["grade"].to_numpy() < cutoff_grade)
+        rule = f"the drawn grade never falls below {cutoff_grade}"
+    else:
+        below = np.flatnonzero(curve["dilution_pct"].to_numpy() >= dilution_limit_pct)
+        rule = f"the dilution never reaches {dilution_limit_pct} %"
     if not len(below):
-        raise ValueError(f"the drawn grade never falls below {cutoff_grade}: draw further, "
-                         "or switch the shut-off off, to read the recovery at this cut-off")
+        raise ValueError(f"{rule}: draw further, or switch the shut-off off, to read the "
+                         "recovery at this rule")
     b = int(below[0])
     prev = curve.iloc[b - 1] if b > 0 else None
     return CutoffRecovery(

@@ -44,6 +44,11 @@ def test_recovery_at_cutoff_reads_the_first_band_below_cutoff():
     assert (r.height_m, r.dilution_pct, r.metal_recovery_pct) == (20, 50, 30)
     with pytest.raises(ValueError, match="never falls below"):
         recovery_at_cutoff(curve, 0.1)
+    # a dilution limit reads the same curve: 40 % is first reached in the 30 m band
+    d = recovery_at_cutoff(curve, dilution_limit_pct=40)
+    assert (d.height_m, d.metal_recovery_pct) == (20, 30)
+    with pytest.raises(ValueError, match="one of"):
+        recovery_at_cutoff(curve)
 
 
 def test_achieved_recovery_matches_the_draw(run):

@@ -117,3 +117,21 @@ def ore_columns(grid: GridState, dilution_codes: np.ndarray, influence: np.ndarr
         col_t = np.where(above, ore_mass[i], 0.0).sum(axis=1)
         np.add.at(ore_column, owner[valid], col_t[valid])
     return ore_column
+
+
+def tonnes_per_metre(grid: GridState, influence: np.ndarray, level: np.ndarray) -> np.ndarray:
+    """Broken tonnes per metre of extracted height of each drawpoint's column (t/m).
+
+    The in-situ mass at or above the drawpoint's level in its area of influence, over the
+    height of that column: area x mean broken density. Extracted height (m) is cumulative
+    tonnes over this (seed, "FlowSim: a tool for determining drawpoint spacing")."""
+    geom = grid.geometry
+    nz = geom.shape[2]
+    # mass of each column from level k up: a reversed cumulative sum along z
+    above = np.cumsum(grid.insitu_mass.reshape(geom.shape)[:, :, ::-1], axis=2, dtype=np.float64)[:, :, ::-1]
+    owned = influence >= 0
+    owner = influence[owned]
+    from_level = above[owned][np.arange(len(owner)), level[owner]]
+    mass = np.bincount(owner, weights=from_level, minlength=len(level))
+    height = (nz - level) * geom.cell_size[2]
+    return np.where(np.bincount(owner, minlength=len(level)) > 0, mass / height, 0.0)

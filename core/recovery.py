@@ -30,32 +30,7 @@ import numpy as np
 import pandas as pd
 
 from .engine import RunResult
-
-
-@dataclass(frozen=True)
-class ColumnBasis:
-    """Per drawpoint: tonnes per metre of extracted height (t/m) and in-situ level (k)."""
-
-    t_per_m: np.ndarray
-    level: np.ndarray
-
-
-def column_basis(result: RunResult) -> ColumnBasis:
-    """Tonnes per metre of each drawpoint's column: area of influence x mean broken density."""
-    ctx = result.context
-    grid, fp = ctx.grid, ctx.footprint
-    geom = grid.geometry
-    nz = geom.shape[2]
-    mass = grid.insitu_mass.reshape(geom.shape).astype(np.float64)
-    k = np.arange(nz)
-    t_per_m = np.zeros(fp.n)
-    for d in range(fp.n):
-        own = fp.influence == d
-        above = k >= fp.level[d]
-        cells = own.sum() * above.sum()
-        if cells:
-            t_per_m[d] = mass[own][:, above].sum() / (above.sum() * geom.cell_size[2])
-    return ColumnBasis(t_per_m, fp.level.astype(np.int64))
+from .footprint import tonnes_per_metre
 
 
 def _drawn(result: RunResult, slice_m: float) -> pd.DataFrame:
@@ -64,7 +39,8 @@ def _drawn(result: RunResult, slice_m: float) -> pd.DataFrame:
     grid = ctx.grid
     nz = grid.geometry.shape[2]
     dz = grid.geometry.cell_size[2]
-    basis = column_basis(result)
+    t_per_m = tonnes_per_metre(grid, ctx.footprint.influence, ctx.footprint.level)
+    level = ctx.footprint.level.astype(np.int64)
     ext = result.extraction
     dp = ext["dp"].to_numpy(np.int64)
     o = ext["origin"].to_numpy(np.int64)
@@ -72,8 +48,8 @@ def _drawn(result: RunResult, slice_m: float) -> pd.DataFrame:
     order = np.argsort(dp, kind="stable")  # extraction order within each drawpoint is kept
     cum = np.empty(len(dp))
     cum[order] = pd.Series(m[order]).groupby(dp[order]).cumsum().to_numpy()
-    height = np.divide(cum, basis.t_per_m[dp], out=np.zeros(len(dp)), where=basis.t_per_m[dp] > 0)
-    k_above = o % nz - basis.level[dp]
+    height = np.divide(cum, t_per_m[dp], out=np.zeros(len(dp)), where=t_per_m[dp] > 0)
+    k_above = o % nz - level[dp]
     is_dil = np.isin(grid.insitu_material[o], ctx.dilution_codes)
     return pd.DataFrame({"dp": dp, "height_m": height, "slice": np.floor(k_above * dz / slice_m).astype(np.int64),
                          "mass_t": m, "metal": m * grid.insitu_grade[o], "dilution_t": m * is_dil,
@@ -186,16 +162,15 @@ def achieved_recovery(result: RunResult) -> dict[str, float]:
     insitu = _insitu_slices(result, 1e9).sum()
     ev = result.events
     shut = ev[ev["kind"] == "shut_off"]
-    draw = result.draw
-    last = (draw[draw["tonnes"] > 0].merge(shut[["drawpoint", "shift"]], on=["drawpoint", "shift"]))
-    basis = column_basis(result)
-    ids = {d: i for i, d in enumerate(result.context.footprint.ids)}
-    heights = [draw.loc[(draw["drawpoint"] == d) & (draw["shift"] <= s), "tonnes"].sum() / basis.t_per_m[ids[d]]
-               for d, s in zip(shut["drawpoint"], shut["shift"], strict=True)]
+    fp = result.context.footprint
+    t_per_m = pd.Series(tonnes_per_metre(result.context.grid, fp.influence, fp.level), index=fp.ids)
+    # each drawpoint's row of the shift it shut in: what it had drawn then, and that shift's dilution
+    at_shut = result.draw.merge(shut[["drawpoint", "shift"]], on=["drawpoint", "shift"])
+    heights = (at_shut["cum_tonnes"] / t_per_m.reindex(at_shut["drawpoint"]).to_numpy()).tolist()
     return {
         "ore_recovery_pct": 100 * float(drawn["ore_t"].sum()) / float(insitu["insitu_ore_t"]),
         "metal_recovery_pct": 100 * float(drawn["metal"].sum()) / float(insitu["insitu_metal"]),
-        "dilution_at_shutoff_pct": float(last["dilution_pct"].mean()) if len(last) else float("nan"),
+        "dilution_at_shutoff_pct": float(at_shut["dilution_pct"].mean()) if len(at_shut) else float("nan"),
         "height_at_shutoff_m": float(np.mean(heights)) if heights else float("nan"),
         "drawpoints_shut": int(len(shut)),
     }

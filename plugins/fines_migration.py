@@ -28,6 +28,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from caveflow.core.errors import CaseError
+from caveflow.core.footprint import tonnes_per_metre
 from caveflow.core.grid import GRANULAR
 from caveflow.core.hookspecs import hookimpl
 from caveflow.core.kernel_template import next_uniform, stream_state
@@ -102,7 +104,6 @@ class FinesMigration(RuleSet):
         names = self.settings["materials"] or tuple(run.config["dilution_materials"])
         unknown = sorted(set(names) - set(grid.materials))
         if unknown:
-            from caveflow.core.errors import CaseError
             raise CaseError(run.case.path, f"rule '{self.name}': unknown material(s) {unknown}; the block "
                             f"model has {grid.materials}", column=f"rules.{self.name}.materials")
         fine_code = np.zeros(len(grid.materials), bool)
@@ -111,21 +112,7 @@ class FinesMigration(RuleSet):
         self.fine = fine_code[grid.insitu_material]
         self.columns = self.settings["scope"].columns(run, self.name)
         fp = run.footprint
-        geom = grid.geometry
-        nx, ny, nz = geom.shape
-        dx, dy, _ = geom.cell_size
-        # area (m2) and mean broken density (t/m3) of each drawpoint's column, for height of draw
-        area = np.bincount(fp.influence[fp.influence >= 0], minlength=fp.n) * dx * dy
-        mass = grid.insitu_mass.reshape(geom.shape).astype(np.float64)
-        k = np.arange(nz)
-        col_mass = np.zeros(fp.n)
-        col_cells = np.zeros(fp.n)
-        for d in range(fp.n):
-            own = fp.influence == d
-            above = k >= fp.level[d]
-            col_mass[d] = mass[own][:, above].sum()
-            col_cells[d] = own.sum() * above.sum()
-        self.t_per_m = np.where(col_cells > 0, col_mass / np.maximum(col_cells, 1) / geom.cell_volume, 0) * area
+        self.t_per_m = tonnes_per_metre(grid, fp.influence, fp.level)
         self.floor = int(fp.level.min())
         self.before = grid.origin.copy()
         self.dropped = 0

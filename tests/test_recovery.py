@@ -8,6 +8,7 @@ import pytest
 
 from caveflow.core.case import load_case
 from caveflow.core.engine import simulate
+from caveflow.core.footprint import tonnes_per_metre
 from caveflow.core.recovery import achieved_recovery, mixing_and_recovery, recovery_at_cutoff
 from conftest import write_case
 
@@ -49,6 +50,12 @@ def test_recovery_at_cutoff_reads_the_first_band_below_cutoff():
     assert (d.height_m, d.metal_recovery_pct) == (20, 30)
     with pytest.raises(ValueError, match="one of"):
         recovery_at_cutoff(curve)
+
+
+def test_tonnes_per_metre_is_area_times_density(run):
+    fp = run.context.footprint
+    # each of the two drawpoints owns 48 columns of 1 x 1 m at 2 t/m3: 96 t per metre drawn
+    np.testing.assert_allclose(tonnes_per_metre(run.context.grid, fp.influence, fp.level), [96.0, 96.0])
 
 
 def test_achieved_recovery_matches_the_draw(run):

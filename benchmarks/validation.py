@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -31,58 +30,17 @@ import numpy as np  # noqa: E402
 
 from caveflow.core.case import load_case  # noqa: E402
 from caveflow.core.engine import simulate  # noqa: E402
-from caveflow.core.hookspecs import hookimpl  # noqa: E402
 from caveflow.core.layouts import layout_case, ped  # noqa: E402
 from caveflow.core.recovery import mixing_and_recovery, recovery_at_cutoff  # noqa: E402
-from caveflow.core.registry import load_registry  # noqa: E402
-from caveflow.core.zones import displacement_spread, movement_zone  # noqa: E402
+from caveflow.core.zones import flow_zone_ratio, kinematic_growth  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))
-from conftest import write_case  # noqa: E402
-
-
-class _FirstReach:
-    def __init__(self, centre: int, height: int) -> None:
-        self.centre, self.height, self.width = centre, height, None
-
-    @hookimpl
-    def caveflow_shift_finished(self, run, tally):
-        if self.width is None:
-            z = movement_zone(run.grid, self.centre, self.centre)
-            if z.height >= self.height:
-                self.width = z.width
 
 
 def kinematic_exponent(tmp: Path, seeds) -> dict:
-    rules = "[rules.arching]\nenabled = false\n[rules.surface_flow]\nenabled = false\n"
-    exps, profiles = [], []
-    levels = np.arange(5, 70)
-    for seed in seeds:
-        folder = write_case(tmp / f"kin{seed}", nx=41, ny=41, nz=80, cell=(1.0, 1.0, 1.0), contact_k=79,
-                            drawpoints=((20.5, 20.5),), width=1.0, shifts=10, tonnes=20.0, rules=rules)
-        sigma = displacement_spread(simulate(load_case(folder), seed=seed).context.grid, 20, 20, levels)
-        exps.append(float(np.polyfit(np.log(levels + 0.5), np.log(sigma), 1)[0]))
-        profiles.append(sigma)
-    return {"levels": levels + 0.5, "sigma": np.mean(profiles, axis=0), "exponents": exps}
-
-
-def flow_zone_ratio(tmp: Path, n: float, threshold: int, seeds, opening: int = 3) -> list[float]:
-    out = []
-    for seed in seeds:
-        folder = write_case(tmp / "fz", nx=41, ny=41, nz=40, cell=(1.0, 1.0, 1.0), contact_k=39,
-                            drawpoints=((20.5, 20.5),), width=float(opening), shifts=90, tonnes=8.0,
-                            rules=f"[rules.surface_flow]\nenabled = false\n[rules.arching]\nthreshold = {threshold}\n",
-                            extra="")
-        toml = (folder / "case.toml").read_text().replace("n = 2.0", f"n = {n}")
-        (folder / "case.toml").write_text(toml)
-        registry = load_registry()
-        probe = _FirstReach(20, 6 * opening)
-        registry.manager.register(probe)
-        simulate(load_case(folder), seed=seed, registry=registry)
-        if probe.width is not None:
-            out.append(probe.width / opening)
-    return out
+    fits = [kinematic_growth(tmp / f"kin{seed}", seed=seed) for seed in seeds]
+    levels = np.arange(5, 70) + 0.5
+    return {"levels": levels, "sigma": np.mean([f[1] for f in fits], axis=0), "exponents": [f[0] for f in fits]}
 
 
 def main() -> None:
@@ -117,7 +75,8 @@ def main() -> None:
         table = {}
         for n in ns:
             for thr in thresholds:
-                r = flow_zone_ratio(tmp, n, thr, seeds)
+                r = [x for x in (flow_zone_ratio(tmp / f"fz{n:g}_{thr}_{seed}", n=n, threshold=thr, seed=seed)
+                                 for seed in seeds) if x is not None]
                 table[f"n={n:g},threshold={thr}"] = {"mean": float(np.mean(r)), "std": float(np.std(r)),
                                                      "seeds": len(r)}
         report["flow_zone_ratio"] = {"table": table, "expected": "2.7-3 (Sanchez, Castro & Palma 2019)",

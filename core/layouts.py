@@ -1,5 +1,8 @@
 """Generated production-level layouts: for the validation suite and design sweeps.
 
+`isolated_case` writes one drawpoint in the middle of a wide grid (isolated draw, as in the
+large physical model of Castro et al. 2007).
+
 `layout_case` writes a case like the seed's design study: a rectangular array of drawpoints
 spaced `spacing_x` by `spacing_y` metres, uniform ore of grade 1 up to a contact, zero-grade
 waste above, broken density 2 t/m3, 1 m cells, and an even schedule (every drawpoint drawn
@@ -52,6 +55,34 @@ default_density = {DENSITY}
 threshold_pct = 10.0
 window_shifts = 3
 {"" if "rules.surface_flow" in rules else SURFACE}
+{rules}
+""")
+    return folder
+
+
+def isolated_case(folder: Path, *, size: int = 41, nz: int = 40, width: float = 3.0, shifts: int = 70,
+                  tonnes_per_shift: float = 8.0, n: float = 2.0, rules: str = "") -> Path:
+    """One drawpoint `width` m wide at the centre of a `size` x `size` x `nz` grid of 1 m cells,
+    ore up to the top level, which is waste (a dilution material must exist), 2 t/m3."""
+    folder.mkdir(parents=True, exist_ok=True)
+    X, Y, Z = np.meshgrid(0.5 + np.arange(size), 0.5 + np.arange(size), 0.5 + np.arange(nz), indexing="ij")
+    ore = Z.ravel() < nz - 1
+    pd.DataFrame({"x": X.ravel(), "y": Y.ravel(), "z": Z.ravel(), "grade": np.where(ore, 1.0, 0.0),
+                  "material": np.where(ore, "ore", "waste")}).to_csv(folder / "block_model.csv", index=False)
+    pd.DataFrame({"id": ["DP1"], "x": [size / 2], "y": [size / 2], "z": [0.0], "width": [width]}) \
+        .to_csv(folder / "drawpoints.csv", index=False)
+    pd.DataFrame({"shift": range(shifts), "drawpoint": "DP1", "tonnes": tonnes_per_shift}) \
+        .to_csv(folder / "schedule.csv", index=False)
+    (folder / "case.toml").write_text(f"""name = "{folder.name}"
+dilution_materials = ["waste"]
+[tables]
+block_model = "block_model.csv"
+drawpoints = "drawpoints.csv"
+schedule = "schedule.csv"
+[grid]
+default_density = {DENSITY}
+[flow]
+n = {n}
 {rules}
 """)
     return folder

@@ -17,10 +17,12 @@ the extraction level. Multiply by the cell size for metres.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from .grid import GridState
+from .hookspecs import hookimpl
 
 
 def moved_mask(grid: GridState) -> np.ndarray:
@@ -85,3 +87,57 @@ def displacement_spread(grid: GridState, ci: int, cj: int, levels: np.ndarray) -
         if w.sum() > 0:
             out[n] = np.sqrt((w * r2).sum() / w.sum())
     return out
+
+
+class ZoneWidthAtHeight:
+    """Run observer: the movement zone's width (cells) the first time its height reaches
+    `height` cells, around column (ci, cj); `width` stays None if it never does."""
+
+    def __init__(self, ci: int, cj: int, height: int) -> None:
+        self.ci, self.cj, self.height = ci, cj, height
+        self.width: float | None = None
+
+    @hookimpl
+    def caveflow_shift_finished(self, run, tally):
+        if self.width is None:
+            z = movement_zone(run.grid, self.ci, self.cj)
+            if z.height >= self.height:
+                self.width = z.width
+
+
+def flow_zone_ratio(folder: Path, *, n: float, threshold: int, seed: int, opening: int = 3,
+                    stage: int = 6) -> float | None:
+    """Flow-zone width over drawpoint width for isolated draw with exponent `n` and arching
+    `threshold`, taken when the movement zone first reaches `stage` opening widths high (the
+    validation's measure against Sanchez, Castro & Palma 2019); None if it never gets there."""
+    from .case import load_case
+    from .engine import simulate
+    from .layouts import isolated_case
+    from .registry import load_registry
+
+    size = 41
+    case = isolated_case(folder, size=size, nz=max(40, stage * opening + 10), width=float(opening), n=n,
+                         rules=f"[rules.surface_flow]\nenabled = false\n[rules.arching]\nthreshold = {threshold}\n")
+    registry = load_registry()
+    probe = ZoneWidthAtHeight(size // 2, size // 2, stage * opening)
+    registry.manager.register(probe)
+    simulate(load_case(case), seed=seed, registry=registry)
+    return None if probe.width is None else probe.width / opening
+
+
+def kinematic_growth(folder: Path, *, seed: int, levels: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+    """Isolated draw of 100 cells from a one-cell opening with arching and surface flow off;
+    return the exponent b of the fit sigma ~ height^b of `displacement_spread` over `levels`
+    (default 5-69 cells) and the spreads. The kinematic model (Nedderman & Tuzun 1978) says 0.5.
+    So little is drawn that displacements stay small against the heights measured."""
+    from .case import load_case
+    from .engine import simulate
+    from .layouts import isolated_case
+
+    levels = np.arange(5, 70) if levels is None else np.asarray(levels)
+    size = 41
+    case = isolated_case(folder, size=size, nz=80, width=1.0, shifts=10, tonnes_per_shift=20.0,
+                         rules="[rules.arching]\nenabled = false\n[rules.surface_flow]\nenabled = false\n")
+    grid = simulate(load_case(case), seed=seed).context.grid
+    sigma = displacement_spread(grid, size // 2, size // 2, levels)
+    return float(np.polyfit(np.log(levels + 0.5), np.log(sigma), 1)[0]), sigma

@@ -170,8 +170,10 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
 
     for r in rules:
         _call(r, "setup", ctx)
-    # set-up rules may change the in-situ rock (an exhausted sector): recount the ore columns
-    fp.ore_column_t = ore_columns(grid, dilution_codes, fp.influence, fp.level)
+    # a rule that declares it writes the in-situ rock (an exhausted sector) changes what
+    # counts as ore: recount the ore columns after set-up
+    if any(set(r.writes) & {"insitu_material", "insitu_mass"} for r in rules):
+        fp.ore_column_t = ore_columns(grid, dilution_codes, fp.influence, fp.level)
     registry.manager.hook.caveflow_run_started(run=ctx)
 
     n_dp = fp.n

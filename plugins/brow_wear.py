@@ -59,7 +59,6 @@ class BrowWear(RuleSet):
             grown = np.full((fp.n, need), -1, np.int64)
             grown[:, : fp.openings.shape[1]] = fp.openings
             fp.openings = grown
-        self.n_cells = (fp.openings >= 0).sum(axis=1)
 
     def before_shift(self, run, shift: int) -> None:
         fp = run.footprint
@@ -70,14 +69,13 @@ class BrowWear(RuleSet):
             fp.width[d] = grown[d]
             cells = opening_cells(run.grid.geometry, float(dps["x"].iloc[d]), float(dps["y"].iloc[d]),
                                   grown[d], int(fp.level[d]))
-            if len(cells) == self.n_cells[d]:
+            if len(cells) == (fp.openings[d] >= 0).sum():
                 continue
             flat_state = run.grid.state.reshape(-1)
             worn = cells[flat_state[cells] == SOLID]
             flat_state[worn] = GRANULAR  # the brow rock joins the flow, as its own in-situ rock
             fp.openings[d, :] = -1
             fp.openings[d, : len(cells)] = cells
-            self.n_cells[d] = len(cells)
             run.add_event(d, "brow_worn", grown[d],
                           f"opening widened to {grown[d]:.1f} m ({len(cells)} cells) after "
                           f"{run.cum_tonnes[d]:.0f} t")

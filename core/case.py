@@ -32,12 +32,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from .block_model import BlockModel, read_block_model
 from .errors import CaseError
-from .grid import AIR_MATERIAL, SOLID_MATERIAL, GridGeometry, infer_geometry
+from .grid import AIR_MATERIAL, SOLID_MATERIAL, GridGeometry
 from .tables import (
     ROW,
     check_references,
-    read_block_model,
     read_drawpoints,
     read_recorded,
     read_schedule,
@@ -68,12 +68,14 @@ class Case:
 
     path: Path
     config: dict[str, Any]
-    block_model: pd.DataFrame
+    block_model: BlockModel  # the in-situ fields on the grid (read in chunks, see block_model)
     drawpoints: pd.DataFrame
     schedule: pd.DataFrame
     recorded: pd.DataFrame | None
-    geometry: GridGeometry
-    cell_index: np.ndarray  # (n_rows, 3) grid index of every block-model row
+
+    @property
+    def geometry(self) -> GridGeometry:
+        return self.block_model.geometry
 
     @property
     def folder(self) -> Path:
@@ -198,11 +200,11 @@ def load_case(path: str | Path, overrides: list[str] | None = None) -> Case:
     folder = toml_path.parent
     cols = config["columns"]
     bm_path = folder / config["tables"]["block_model"]
-    bm = read_block_model(bm_path, cols["block_model"])
     cell_size = tuple(config["grid"]["cell_size"]) if config["grid"]["cell_size"] else None
-    geometry, ijk = infer_geometry(bm_path, bm, cell_size)
+    bm = read_block_model(bm_path, cols["block_model"], cell_size, config["grid"]["default_density"])
+    geometry = bm.geometry
 
-    materials = set(bm["material"])
+    materials = set(bm.materials)
     for m in config["dilution_materials"]:
         if m not in materials:
             raise CaseError(toml_path, f"dilution material '{m}' does not occur in the block model "
@@ -224,7 +226,7 @@ def load_case(path: str | Path, overrides: list[str] | None = None) -> Case:
         rec_path = folder / config["tables"]["recorded"]
         recorded = read_recorded(rec_path, cols["recorded"])
         check_references(rec_path, recorded, "drawpoint", set(dps["id"]), "drawpoint")
-    return Case(toml_path, config, bm, dps, schedule, recorded, geometry, ijk)
+    return Case(toml_path, config, bm, dps, schedule, recorded)
 
 
 def check_drawpoints_inside(path: Path, dps: pd.DataFrame, geometry: GridGeometry) -> None:

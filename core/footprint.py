@@ -106,15 +106,16 @@ def ore_columns(grid: GridState, dilution_codes: np.ndarray, influence: np.ndarr
     not_ore[dilution_codes] = True
     if AIR_MATERIAL in grid.materials:
         not_ore[grid.material_code(AIR_MATERIAL)] = True
-    ore_mass = np.where(not_ore[grid.insitu_material], 0.0, grid.insitu_mass.astype(np.float64))
-    ore_mass = ore_mass.reshape(geom.shape)
+    material = grid.insitu_material.reshape(geom.shape)
+    mass = grid.insitu_mass.reshape(geom.shape)
     ore_column = np.zeros(len(level))
     k = np.arange(nz)
-    for i in range(nx):
+    for i in range(nx):  # one x-slice at a time: no whole-grid temporary
         owner = influence[i]
         valid = owner >= 0
         above = k[None, :] >= level[np.where(valid, owner, 0)][:, None]
-        col_t = np.where(above, ore_mass[i], 0.0).sum(axis=1)
+        ore_mass = np.where(not_ore[material[i]], 0.0, mass[i].astype(np.float64))
+        col_t = np.where(above, ore_mass, 0.0).sum(axis=1)
         np.add.at(ore_column, owner[valid], col_t[valid])
     return ore_column
 
@@ -126,12 +127,16 @@ def tonnes_per_metre(grid: GridState, influence: np.ndarray, level: np.ndarray) 
     height of that column: area x mean broken density. Extracted height (m) is cumulative
     tonnes over this (seed, "FlowSim: a tool for determining drawpoint spacing")."""
     geom = grid.geometry
-    nz = geom.shape[2]
-    # mass of each column from level k up: a reversed cumulative sum along z
-    above = np.cumsum(grid.insitu_mass.reshape(geom.shape)[:, :, ::-1], axis=2, dtype=np.float64)[:, :, ::-1]
-    owned = influence >= 0
-    owner = influence[owned]
-    from_level = above[owned][np.arange(len(owner)), level[owner]]
-    mass = np.bincount(owner, weights=from_level, minlength=len(level))
+    nx, _, nz = geom.shape
+    cells = grid.insitu_mass.reshape(geom.shape)
+    k = np.arange(nz)
+    mass = np.zeros(len(level))
+    for i in range(nx):  # one x-slice at a time: no whole-grid temporary
+        owner = influence[i]
+        valid = owner >= 0
+        above = k[None, :] >= level[np.where(valid, owner, 0)][:, None]
+        col_t = np.where(above, cells[i], 0.0).sum(axis=1, dtype=np.float64)
+        np.add.at(mass, owner[valid], col_t[valid])
+    owner = influence[influence >= 0]
     height = (nz - level) * geom.cell_size[2]
     return np.where(np.bincount(owner, minlength=len(level)) > 0, mass / height, 0.0)

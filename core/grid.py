@@ -18,13 +18,8 @@ and write:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
-import pandas as pd
-
-from .errors import CaseError
-from .tables import ROW, source_column
 
 GRANULAR = np.int8(0)
 VOID = np.int8(1)   # a void inside the broken mass (e.g. held by an arch)
@@ -92,67 +87,6 @@ class GridGeometry:
         return (np.asarray(i, np.int64) * ny + j) * nz + k
 
 
-def infer_geometry(path: Path, bm: pd.DataFrame,
-                   cell_size: tuple[float, float, float] | None) -> tuple[GridGeometry, np.ndarray]:
-    """Infer the grid from block-model centroids; return it and each row's (i, j, k).
-
-    Spacing along an axis is the median gap between distinct centroid coordinates unless
-    `cell_size` is given. A centroid off that lattice, a repeated cell, or a cell missing from
-    the bounding box is a `CaseError` naming the first offending row (or the missing centroid).
-    """
-    origin, sizes, counts, index = [], [], [], []
-    for axis, name in enumerate("xyz"):
-        values = bm[name].to_numpy(float)
-        unique = np.unique(values)
-        if cell_size is not None:
-            d = float(cell_size[axis])
-        elif len(unique) > 1:
-            # the median gap: one stray off-grid value cannot shrink the inferred spacing
-            d = float(np.median(np.diff(unique)))
-        else:
-            raise CaseError(path, f"one layer of cells along {name}: the cell size cannot be inferred; "
-                            "give grid.cell_size = [dx, dy, dz] in case.toml", column=source_column(bm, name))
-        lo = float(unique[0])
-        steps = (values - lo) / d
-        idx = np.round(steps)
-        off = np.abs(steps - idx) > 1e-3
-        if off.any():
-            r = int(np.flatnonzero(off)[0])
-            raise CaseError(path, f"centroid {name} = {values[r]} is off the grid (cells start at "
-                            f"{lo} with spacing {d} m): the grid must be regular",
-                            row=int(bm[ROW].iloc[r]), column=source_column(bm, name))
-        origin.append(lo)
-        sizes.append(d)
-        counts.append(int(idx.max()) + 1)
-        index.append(idx.astype(np.int64))
-    geom = GridGeometry(tuple(origin), tuple(sizes), tuple(counts))
-    ijk = np.column_stack(index)
-    flat = geom.flat_index(ijk[:, 0], ijk[:, 1], ijk[:, 2])
-    order = np.argsort(flat, kind="stable")
-    sorted_flat = flat[order]
-    dup = np.flatnonzero(sorted_flat[1:] == sorted_flat[:-1])
-    if len(dup):
-        rows = bm[ROW].to_numpy()
-        pairs = [(order[d], order[d + 1]) for d in dup]
-        first, second = min(pairs, key=lambda p: max(p))
-        a, b = sorted((int(rows[first]), int(rows[second])))
-        r = first if rows[first] == b else second
-        raise CaseError(path, f"duplicate cell: the centroid ({bm['x'].iloc[r]}, {bm['y'].iloc[r]}, "
-                        f"{bm['z'].iloc[r]}) is also given in row {a}", row=b)
-    if len(flat) != geom.n_cells:
-        present = np.zeros(geom.n_cells, bool)
-        present[flat] = True
-        miss = int(np.flatnonzero(~present)[0])
-        nx, ny, nz = geom.shape
-        i, rem = divmod(miss, ny * nz)
-        j, k = divmod(rem, nz)
-        xyz = [geom.origin[a] + geom.cell_size[a] * v for a, v in enumerate((i, j, k))]
-        raise CaseError(path, f"the grid is incomplete: no row for the cell centred at "
-                        f"x={xyz[0]:g}, y={xyz[1]:g}, z={xyz[2]:g}; a {nx} x {ny} x {nz} grid over the "
-                        f"bounding box needs {geom.n_cells} rows, found {len(flat)}")
-    return geom, ijk
-
-
 class GridState:
     """The automaton's state: the fields declared in `FIELDS`, plus the material names.
 
@@ -194,32 +128,26 @@ class GridState:
                    np.zeros(n, np.uint8), np.zeros(n, np.float32), np.full(n, mass, np.float32))
 
     @classmethod
-    def from_block_model(cls, geometry: GridGeometry, ijk: np.ndarray, bm: pd.DataFrame,
-                         default_density: float) -> GridState:
-        """Lay the block model on the grid: `air` cells are air, `solid` cells solid."""
-        materials = sorted(set(bm["material"]))
-        if len(materials) > 255:
-            raise CaseError("block model", f"{len(materials)} materials: at most 255 are supported")
-        code = {m: c for c, m in enumerate(materials)}
-        flat = geometry.flat_index(ijk[:, 0], ijk[:, 1], ijk[:, 2])
+    def from_block_model(cls, bm, *, copy_insitu: bool = False) -> GridState:
+        """Lay a `block_model.BlockModel` on its grid: `air` cells are air, `solid` cells solid.
+
+        The in-situ arrays are the block model's own, shared by every run of the case, unless
+        `copy_insitu` (for a run whose rules rewrite the in-situ rock)."""
+        geometry = bm.geometry
         n = geometry.n_cells
-        mat = np.zeros(n, np.uint8)
-        mat[flat] = bm["material"].map(code).to_numpy(np.uint8)
-        grade = np.zeros(n, np.float32)
-        grade[flat] = bm["grade"].to_numpy(np.float32)
-        density = bm["density"].to_numpy(float) if "density" in bm else np.full(len(bm), default_density)
-        mass = np.zeros(n, np.float32)
-        mass[flat] = (density * geometry.cell_volume).astype(np.float32)
         state = np.zeros(n, np.int8)
         origin = np.arange(n, dtype=np.int32)
-        if AIR_MATERIAL in code:
-            air = mat == code[AIR_MATERIAL]
+        if AIR_MATERIAL in bm.materials:
+            air = bm.material == bm.materials.index(AIR_MATERIAL)
             state[air] = AIR
             origin[air] = -1
-        if SOLID_MATERIAL in code:
-            state[mat == code[SOLID_MATERIAL]] = SOLID
-        return cls(geometry, materials, state.reshape(geometry.shape), origin.reshape(geometry.shape),
-                   mat, grade, mass)
+            del air
+        if SOLID_MATERIAL in bm.materials:
+            state[bm.material == bm.materials.index(SOLID_MATERIAL)] = SOLID
+        insitu = [bm.material, bm.grade, bm.mass]
+        if copy_insitu:
+            insitu = [a.copy() for a in insitu]
+        return cls(geometry, bm.materials, state.reshape(geometry.shape), origin.reshape(geometry.shape), *insitu)
 
     @property
     def insitu_density(self) -> np.ndarray:

@@ -62,18 +62,28 @@ def _insitu_slices(result: RunResult, slice_m: float) -> pd.DataFrame:
     grid, fp = ctx.grid, ctx.footprint
     geom = grid.geometry
     nx, ny, nz = geom.shape
-    owner = np.broadcast_to(fp.influence[:, :, None], geom.shape)
-    k = np.broadcast_to(np.arange(nz)[None, None, :], geom.shape)
-    valid = owner >= 0
-    above = k - fp.level[np.where(valid, owner, 0)]
-    keep = valid & (above >= 0)
-    flat = np.flatnonzero(keep.ravel())
-    mass = grid.insitu_mass[flat].astype(np.float64)
-    is_dil = np.isin(grid.insitu_material[flat], ctx.dilution_codes)
-    sl = np.floor(above.ravel()[flat] * geom.cell_size[2] / slice_m).astype(np.int64)
-    df = pd.DataFrame({"slice": sl, "insitu_t": mass, "insitu_ore_t": mass * ~is_dil,
-                       "insitu_metal": mass * grid.insitu_grade[flat]})
-    return df.groupby("slice").sum()
+    material = grid.insitu_material.reshape(geom.shape)
+    mass_cells = grid.insitu_mass.reshape(geom.shape)
+    grade_cells = grid.insitu_grade.reshape(geom.shape)
+    is_dil_code = np.zeros(len(grid.materials), bool)
+    is_dil_code[ctx.dilution_codes] = True
+    k = np.arange(nz)
+    parts = []
+    for i in range(nx):  # one x-slice at a time: no whole-grid temporary
+        owner = fp.influence[i]
+        valid = owner >= 0
+        above = k[None, :] - fp.level[np.where(valid, owner, 0)][:, None]
+        keep = valid[:, None] & (above >= 0)
+        if not keep.any():
+            continue
+        mass = mass_cells[i][keep].astype(np.float64)
+        is_dil = is_dil_code[material[i][keep]]
+        sl = np.floor(above[keep] * geom.cell_size[2] / slice_m).astype(np.int64)
+        parts.append(pd.DataFrame({"slice": sl, "insitu_t": mass, "insitu_ore_t": mass * ~is_dil,
+                                   "insitu_metal": mass * grade_cells[i][keep]}).groupby("slice").sum())
+    df = pd.concat(parts).groupby(level=0).sum()
+    df.index.name = "slice"
+    return df
 
 
 def mixing_and_recovery(result: RunResult, slice_m: float = 10.0, band_m: float = 5.0

@@ -81,6 +81,46 @@ def _first_bad(mask: np.ndarray) -> int:
     return int(np.flatnonzero(mask)[0])
 
 
+def coerce_column(path: Path, raw: pd.Series, spec: ColumnSpec, shown: str, offset: int = 0) -> pd.Series:
+    """Convert one column to its contract type; name the first row that does not convert.
+
+    `offset` is the number of data rows before `raw` in the file (for chunked reading)."""
+    try:
+        return _coerce(path, raw, spec, shown)
+    except CaseError as exc:
+        if offset and exc.row is not None:
+            raise CaseError(exc.path, exc.message, row=exc.row + offset, column=exc.column) from None
+        raise
+
+
+def resolve_columns(path: Path, header: list[str], specs: tuple[ColumnSpec, ...],
+                    mapping: Mapping[str, str] | None, *, what: str) -> dict[str, str]:
+    """Contract name -> the file's column, through the mapping and a case-insensitive match."""
+    mapping = dict(mapping or {})
+    known = {s.name for s in specs}
+    for name in mapping:
+        if name not in known:
+            raise CaseError(path, f"the column mapping in case.toml names '{name}', which is not a "
+                            f"{what} column (expected one of {sorted(known)})")
+    found: dict[str, str] = {}
+    for spec in specs:
+        source = mapping.get(spec.name, spec.name)
+        if source not in header:
+            # case-insensitive fallback: exports vary in case (X vs x)
+            matches = [c for c in header if c.lower() == source.lower()]
+            if matches:
+                source = matches[0]
+            elif spec.required:
+                hint = f" (mapped from '{spec.name}' in case.toml)" if spec.name in mapping else ""
+                raise CaseError(path, f"missing required column '{source}'{hint}; the {what} needs "
+                                f"{[s.name for s in specs if s.required]}; found {list(header)}",
+                                column=source)
+            else:
+                continue
+        found[spec.name] = source
+    return found
+
+
 def _coerce(path: Path, raw: pd.Series, spec: ColumnSpec, shown: str) -> pd.Series:
     """Convert one column to its contract type; name the first row that does not convert."""
     if spec.kind == "str":
@@ -131,31 +171,15 @@ def read_table(
     Columns of the file that the contract does not name are kept as they are (extra
     attributes are welcome) unless they collide with a contract name.
     """
-    mapping = dict(mapping or {})
     raw = read_raw(path)
     raw.columns = [str(c).strip() for c in raw.columns]
     known = {s.name for s in specs}
-    for name in mapping:
-        if name not in known:
-            raise CaseError(path, f"the column mapping in case.toml names '{name}', which is not a "
-                            f"{what} column (expected one of {sorted(known)})")
+    source = resolve_columns(path, list(raw.columns), specs, mapping, what=what)
     out = pd.DataFrame(index=raw.index)
     for spec in specs:
-        source = mapping.get(spec.name, spec.name)
-        if source not in raw.columns:
-            # case-insensitive fallback: exports vary in case (X vs x)
-            matches = [c for c in raw.columns if c.lower() == source.lower()]
-            if matches:
-                source = matches[0]
-            elif spec.required:
-                hint = f" (mapped from '{spec.name}' in case.toml)" if spec.name in mapping else ""
-                raise CaseError(path, f"missing required column '{source}'{hint}; the {what} needs "
-                                f"{[s.name for s in specs if s.required]}; found {list(raw.columns)}",
-                                column=source)
-            else:
-                continue
-        out[spec.name] = _coerce(path, raw[source], spec, source)
-        out.attrs.setdefault("source_columns", {})[spec.name] = source
+        if spec.name in source:
+            out[spec.name] = _coerce(path, raw[source[spec.name]], spec, source[spec.name])
+            out.attrs.setdefault("source_columns", {})[spec.name] = source[spec.name]
     used = set(out.attrs.get("source_columns", {}).values())
     for c in raw.columns:
         if c not in used and c not in known and c != ROW:
@@ -178,16 +202,6 @@ def fail_at(path: Path, df: pd.DataFrame, mask: np.ndarray, column: str, message
         i = _first_bad(mask)
         raise CaseError(path, message.format(value=df[column].iloc[i]),
                         row=int(df[ROW].iloc[i]), column=source_column(df, column))
-
-
-def read_block_model(path: Path, mapping: Mapping[str, str] | None = None) -> pd.DataFrame:
-    """Block model: one row per cell centroid, with grade >= 0 and density > 0 where given."""
-    df = read_table(path, BLOCK_MODEL_COLUMNS, mapping, what="block model")
-    fail_at(path, df, df["grade"].to_numpy() < 0, "grade", "grade {value} is negative: expected >= 0")
-    if "density" in df:
-        fail_at(path, df, df["density"].to_numpy() <= 0, "density",
-                "density {value} t/m3: expected > 0")
-    return df
 
 
 def read_drawpoints(path: Path, mapping: Mapping[str, str] | None = None) -> pd.DataFrame:

@@ -30,6 +30,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from .case import Case
+from .draw import ShiftDrawer
 from .errors import CaseError, PluginError
 from .flow_probabilities import climb_probabilities
 from .footprint import Footprint, build_footprint, ore_columns
@@ -62,6 +63,11 @@ class RunContext:
     # events of the run so far: (shift, drawpoint index, kind, value, detail); rules may add
     # their own kinds (e.g. `brow_worn`) with `add_event`
     events: list[tuple[int, int, str, float, str]] = field(default_factory=list)
+    # the walk's void counts for the arching rule (kernel_template.void_counts), when it is on
+    void_counts: np.ndarray | None = None
+    # 1 for every column (flat index i * ny + j) in which the walk changed a cell during the
+    # shift in progress; cleared before each shift's draw. Rules acting on the surface read it
+    touched_columns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint8))
 
     def add_event(self, drawpoint: int, kind: str, value: float, detail: str) -> None:
         self.events.append((self.shift, int(drawpoint), kind, float(value), detail))
@@ -95,6 +101,9 @@ class RunResult:
     wall_s: float
     void_steps: int
     rules: list[dict[str, Any]] = field(default_factory=list)
+    # where the wall time went (s): `setup` (grid, footprint, rules' set-up), `void_walk` (the
+    # compiled kernel), `rule:NAME` (each rule's hooks between shifts), `tally` (the rest)
+    timing: dict[str, float] = field(default_factory=dict)
 
 
 def instantiate_rules(case: Case, registry: Registry) -> list[RuleSet]:
@@ -134,37 +143,49 @@ def interleave(counts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return idx[np.argsort(times, kind="stable")]
 
 
-def _call(rule: RuleSet, hook: str, *args: Any) -> None:
+def _call(rule: RuleSet, hook: str, *args: Any, timing: dict[str, float] | None = None) -> None:
+    t = time.perf_counter()
     try:
         getattr(rule, hook)(*args)
     except CaseError:
         raise
     except Exception as exc:
         raise PluginError(f"rule set '{rule.name}' failed in {hook}: {exc!r}") from exc
+    if timing is not None:
+        key = f"rule:{rule.name}"
+        timing[key] = timing.get(key, 0.0) + time.perf_counter() - t
 
 
 def simulate(case: Case, *, seed: int | None = None, registry: Registry | None = None,
-             progress: bool | None = False) -> RunResult:
-    """Replay `case`'s schedule; `seed` overrides the case's. `progress=None` shows a bar on a TTY."""
+             progress: bool | None = False, threads: int | None = None) -> RunResult:
+    """Replay `case`'s schedule; `seed` overrides the case's. `progress=None` shows a bar on a TTY.
+
+    `threads` caps the threads that draw a wide footprint's bands at once (default: all
+    cores); it never changes the result (see `draw`)."""
     t0 = time.perf_counter()
     registry = registry or load_registry()
     seed = int(case.config["seed"] if seed is None else seed)
     config = case.config
-    grid = GridState.from_block_model(case.geometry, case.cell_index, case.block_model,
-                                      config["grid"]["default_density"])
+    rules = instantiate_rules(case, registry)
+    rewrites_insitu = any(set(r.writes) & {"insitu_material", "insitu_grade", "insitu_mass"} for r in rules)
+    grid = GridState.from_block_model(case.block_model, copy_insitu=rewrites_insitu)
     dilution_codes = np.array([grid.material_code(m) for m in config["dilution_materials"]], np.int64)
     is_dilution = np.zeros(len(grid.materials), bool)
     is_dilution[dilution_codes] = True
     fp = build_footprint(case, grid, dilution_codes)
-    rules = instantiate_rules(case, registry)
-    ctx = RunContext(case, config, grid, fp, seed, rules, dilution_codes, cum_tonnes=np.zeros(fp.n))
+    ctx = RunContext(case, config, grid, fp, seed, rules, dilution_codes, cum_tonnes=np.zeros(fp.n),
+                     touched_columns=np.zeros(grid.geometry.shape[0] * grid.geometry.shape[1], np.uint8))
 
     gates = [r for r in rules if r.kernel_gate]
     kernel = load_kernel([r.kernel_gate for r in gates], [r.gate_releasable for r in gates])
     # one float64 array per gate, in a tuple: the composed gate indexes it with constants, so
     # no array view is made per void step
     rule_params = tuple(r.kernel_params() for r in gates) or (np.zeros(1),)
-    queued = np.zeros(grid.geometry.shape if gates else (1, 1, 1), np.uint8)
+    counted = [r for r in rules if r.kernel_void_threshold]
+    if len(counted) > 1:
+        raise CaseError(case.path, f"rules {[r.name for r in counted]} both set the walk's arching "
+                        "threshold; switch one off", column="rules")
+    arch_threshold = int(counted[0][counted[0].kernel_void_threshold]) if counted else 0
     dx, dy, dz = grid.geometry.cell_size
     weights = climb_probabilities(config["flow"]["n"], dx, dy, dz).table()
 
@@ -172,9 +193,14 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         _call(r, "setup", ctx)
     # a rule that declares it writes the in-situ rock (an exhausted sector) changes what
     # counts as ore: recount the ore columns after set-up
-    if any(set(r.writes) & {"insitu_material", "insitu_mass"} for r in rules):
+    if rewrites_insitu:
         fp.ore_column_t = ore_columns(grid, dilution_codes, fp.influence, fp.level)
     registry.manager.hook.caveflow_run_started(run=ctx)
+    drawer = ShiftDrawer(kernel, grid, fp, weights, rule_params, arch_threshold, np.uint64(seed),
+                         rules_write_state=any("state" in r.writes for r in rules),
+                         has_gates=bool(gates), threads=threads, touched=ctx.touched_columns)
+    ctx.void_counts = drawer.counts.counts if arch_threshold else None
+    timing: dict[str, float] = {"setup": time.perf_counter() - t0, "void_walk": 0.0}
 
     n_dp = fp.n
     dp_index = {d: i for i, d in enumerate(fp.ids)}
@@ -193,9 +219,8 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     entered = np.zeros(n_dp, bool)
     not_drawn_after_shut = np.zeros(n_dp)
     window = DrawRules(config, n_dp)
-    mass = grid.insitu_mass.astype(np.float64)
-    grade = grid.insitu_grade.astype(np.float64)
-    dil_of_origin = is_dilution[grid.insitu_material]
+    # looked up per drawn cell, never copied whole: a mine's grid has hundreds of millions
+    mass, grade, material = grid.insitu_mass, grid.insitu_grade, grid.insitu_material
     ore_col = np.where(fp.ore_column_t > 0, fp.ore_column_t, np.nan)
 
     rows: list[dict[str, np.ndarray]] = []
@@ -209,7 +234,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         shift = int(shifts[a])
         ctx.shift = shift
         for r in rules:
-            _call(r, "before_shift", ctx, shift)
+            _call(r, "before_shift", ctx, shift, timing=timing)
         scheduled = np.zeros(n_dp)
         listed = np.zeros(n_dp, bool)
         scheduled[sched_dp[a:b]] = sched_t[a:b]
@@ -222,31 +247,19 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         order = interleave(want.astype(np.int64), rng)
         releases = np.zeros(n_dp, np.int64)
         blocked = np.zeros(n_dp, np.uint8)
-        logs_dp, logs_origin = [], []
-        while True:
-            cap = len(order) + 4 * n_dp + 64
-            log_dp = np.empty(cap, np.int32)
-            log_origin = np.empty(cap, np.int32)
-            n, steps, full = kernel.draw_shift(grid.state, grid.origin, grid.insitu_mass, weights,
-                                               fp.openings, order, owed, draw_count, np.uint64(seed),
-                                               rule_params, queued, log_dp, log_origin, releases,
-                                               blocked)
-            steps_total += steps
-            logs_dp.append(log_dp[:n])
-            logs_origin.append(log_origin[:n])
-            if not full:
-                break
-            order = np.zeros(0, np.int64)  # the interleaved part is done; finish the top-ups
-        d_log = np.concatenate(logs_dp)
-        o_log = np.concatenate(logs_origin)
+        t_walk = time.perf_counter()
+        ctx.touched_columns[:] = 0
+        d_log, o_log, steps = drawer.draw(order, owed, draw_count, releases, blocked)
+        timing["void_walk"] += time.perf_counter() - t_walk
+        steps_total += steps
         ext_shift.append(np.full(len(d_log), shift, np.int32))
         ext_dp.append(d_log)
         ext_origin.append(o_log)
 
-        m_log = mass[o_log]
+        m_log = mass[o_log].astype(np.float64)
         tonnes = np.bincount(d_log, weights=m_log, minlength=n_dp)
         metal = np.bincount(d_log, weights=m_log * grade[o_log], minlength=n_dp)
-        dil_t = np.bincount(d_log, weights=m_log * dil_of_origin[o_log], minlength=n_dp)
+        dil_t = np.bincount(d_log, weights=m_log * is_dilution[material[o_log]], minlength=n_dp)
         drew = tonnes > 0
         cum += tonnes  # in place: ctx.cum_tonnes
         pct = 100 * cum / ore_col
@@ -288,7 +301,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
                      "cum_tonnes": cum[idx], "pct_column": pct[idx],
                      "status": row_status[idx]})
         for r in rules:
-            _call(r, "after_shift", ctx, shift)
+            _call(r, "after_shift", ctx, shift, timing=timing)
         registry.manager.hook.caveflow_shift_finished(
             run=ctx, tally=ShiftTally(shift, scheduled, tonnes, shift_grade, shift_dil, cum.copy(),
                                       pct, row_status))
@@ -296,6 +309,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
             bar.update(1)
     if bar is not None:
         bar.close()
+    drawer.close()
 
     last_shift = int(shifts[-1])
     for d in np.flatnonzero(not_drawn_after_shut > 0):
@@ -310,7 +324,9 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
                                "origin": np.concatenate(ext_origin)})
     info = [{"name": r.name, "origin": registry.origins.get(r.name, ""), "parameters": r.values, "options": r.option_values,
              "kernel_gate": r.kernel_gate} for r in rules]
-    result = RunResult(draw, ev, extraction, ctx, time.perf_counter() - t0, steps_total, info)
+    wall = time.perf_counter() - t0
+    timing["tally"] = wall - sum(timing.values())
+    result = RunResult(draw, ev, extraction, ctx, wall, steps_total, info, timing)
     registry.manager.hook.caveflow_run_finished(run=ctx, result=result)
     return result
 

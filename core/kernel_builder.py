@@ -23,6 +23,7 @@ from pathlib import Path
 from types import ModuleType
 
 import numba
+import numpy as np
 
 from . import kernel_template
 from .rules import resolve_gate
@@ -52,7 +53,7 @@ def _module_source(obj: object) -> str:
 
 
 def _gate_function(name: str, doc: str, calls: list[int]) -> list[str]:
-    lines = ["", "", "@numba.njit(cache=True)",
+    lines = ["", "", '@numba.njit(cache=True, inline="always")',
              f"def {name}(state, origin, i, j, k, rule_params):  # noqa: F811", f'    """{doc}"""']
     for r in calls:
         lines += [f"    if not _gate_{r}(state, origin, i, j, k, rule_params[{r}]):", "        return False"]
@@ -73,12 +74,20 @@ def composed_source(gates: list[str], releasable: list[bool] | None = None) -> s
     lines = ["", "", "# ---- composed by caveflow.core.kernel_builder ----"]
     for r, path in enumerate(gates):
         module_name, _, func = path.partition(":")
-        lines.append(f"from {module_name} import {func} as _gate_{r}")
+        # the gate's Python source is compiled again, inlined into the walk: a call per void
+        # step with array arguments would cost reference counting
+        lines.append(f"from {module_name} import {func} as _imported_gate_{r}")
+        lines.append(f'_gate_{r} = numba.njit(inline="always", nogil=True)(_imported_gate_{r}.py_func)')
     lines += ["", "HAS_GATE_RULES = True"]
     lines += _gate_function("climb_gate", "Every composed gate must allow the climb.", list(range(len(gates))))
     lines += _gate_function("hard_gate", "The gates a forced release must obey.",
                             [r for r in range(len(gates)) if not releasable[r]])
     return src + "\n".join(lines) + "\n"
+
+
+def queue_bits(n_cells: int) -> np.ndarray:
+    """The kernel's wake-queue flags: one bit per cell (n_cells / 8 bytes), all clear."""
+    return np.zeros((n_cells + 7) // 8, np.uint8)
 
 
 def load_kernel(gates: list[str], releasable: list[bool] | None = None) -> ModuleType:

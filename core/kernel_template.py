@@ -48,13 +48,13 @@ SOLID = -1
 HAS_GATE_RULES = False
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def climb_gate(state, origin, i, j, k, rule_params):  # pragma: no cover - replaced when composed
     """May the void at (i, j, k) climb? The bare walk has no gate."""
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def hard_gate(state, origin, i, j, k, rule_params):  # pragma: no cover - replaced when composed
     """The gates a forced release must still obey (physical barriers, not arches)."""
     return True
@@ -91,7 +91,7 @@ def next_uniform(s):
 WAKE_MAX = 27  # most voids one move can wake: 18 round the new void, 9 below the filled cell
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _reserve(stack, sp, extra):
     """`stack`, grown if fewer than `extra` free places are left (rarely: it doubles)."""
     if sp + extra > stack.shape[0]:
@@ -101,35 +101,126 @@ def _reserve(stack, sp, extra):
     return stack
 
 
-@numba.njit(cache=True)
-def _wake(state, queued, stack, sp, i, j, k, ni, nj):
-    """Queue stalled voids whose neighbourhood changed when a void moved (i,j,k)->(ni,nj,k+1).
+@numba.njit(cache=True, nogil=True)
+def _count_add(void_count, nx, ny, nz, i, j, k, delta):
+    """A cell (i, j, k) became void (delta 1) or rock (delta -1): update the void counts of
+    the 3 x 3 cells round it at level k (`void_count`, see `void_counts`)."""
+    for ii in range(max(i - 1, 0), min(i + 2, nx)):
+        for jj in range(max(j - 1, 0), min(j + 2, ny)):
+            q = (ii * ny + jj) * nz + k
+            void_count[q] = void_count[q] + delta
 
-    The caller reserves WAKE_MAX free places; returns the new stack pointer. (Returning only
-    an int keeps array reference counting out of the per-step path.)"""
-    nx, ny, nz = state.shape
-    for kk in range(k, min(k + 2, nz)):
-        for ii in range(max(ni - 1, 0), min(ni + 2, nx)):
-            for jj in range(max(nj - 1, 0), min(nj + 2, ny)):
-                if state[ii, jj, kk] == VOID and queued[ii, jj, kk] == 0:
-                    if not (ii == ni and jj == nj and kk == k + 1):
-                        queued[ii, jj, kk] = 1
-                        stack[sp] = ((ii * ny + jj) * nz + kk) * 2
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _arch_count(void_count, nz, f, k):
+    """Seed eq. 5's C_v of the cell at flat index f, level k: voids in its 3 x 3 x 2 block."""
+    if k + 1 < nz:
+        return np.int64(void_count[f]) + np.int64(void_count[f + 1])
+    return np.int64(void_count[f])
+
+
+@numba.njit(cache=True, nogil=True)
+def _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk, ci, cj, ei, ej, skip, void_count, thr):
+    """Queue the voids at level kk within one cell of column (ci, cj), except those within one
+    cell of column (ei, ej) (pass ei = -2 to except none) and the cell at flat index `skip`.
+    A void is queued once: `queued` holds one bit per cell. With the counted arching rule
+    (thr > 0) only voids whose count now reaches the threshold are queued: no other can climb."""
+    if kk < 0 or kk >= nz:
+        return sp
+    for ii in range(max(ci - 1, 0), min(ci + 2, nx)):
+        far_i = ii < ei - 1 or ii > ei + 1
+        for jj in range(max(cj - 1, 0), min(cj + 2, ny)):
+            if far_i or jj < ej - 1 or jj > ej + 1:
+                f = (ii * ny + jj) * nz + kk
+                if f != skip and sflat[f] == VOID and (thr == 0 or _arch_count(void_count, nz, f, kk) >= thr):
+                    byte = f >> 3
+                    bit = np.uint8(1 << (f & 7))
+                    if (queued[byte] & bit) == 0:
+                        queued[byte] |= bit
+                        stack[sp] = f * 2
                         sp += 1
-    if k >= 1:
-        for ii in range(max(i - 1, 0), min(i + 2, nx)):
-            for jj in range(max(j - 1, 0), min(j + 2, ny)):
-                if state[ii, jj, k - 1] == VOID and queued[ii, jj, k - 1] == 0:
-                    queued[ii, jj, k - 1] = 1
-                    stack[sp] = ((ii * ny + jj) * nz + k - 1) * 2
-                    sp += 1
     return sp
 
 
-@numba.njit(cache=True)
-def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s):
-    """Climb every queued void until each stalls or reaches air; return (stack, s, steps)."""
+@numba.njit(cache=True, nogil=True)
+def _wake(sflat, queued, stack, sp, nx, ny, nz, i, j, k, ni, nj, void_count, thr):
+    """Queue the stalled voids a move (i, j, k) -> (ni, nj, k + 1) may have freed.
+
+    The move fills X = (i, j, k) with rock and opens Y = (ni, nj, k + 1). A stalled void's
+    3 x 3 x 2 block (its level and the one above) holds one more void only if it contains Y
+    but not X: the voids at level k + 1 round Y, and those at level k round Y but not round X.
+    A void waiting under voids can fall only if rock arrived above it: the voids at level
+    k - 1 round X. No other stalled void's neighbourhood changed. The caller reserves
+    WAKE_MAX free places; returns the new stack pointer."""
+    y = (ni * ny + nj) * nz + k + 1
+    sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k + 1, ni, nj, -2, -2, y, void_count, thr)
+    sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k, ni, nj, i, j, y, void_count, thr)
+    sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k - 1, i, j, -2, -2, y, void_count, thr)
+    return sp
+
+
+@numba.njit(cache=True, nogil=True)
+def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s, void_count, thr, lo, hi, touched):
+    """Climb every queued void until each stalls or reaches air; return (stack, sp, s, steps).
+
+    sp > 0 on return means the walk was parked: a void had to step where columns outside
+    [lo - 2, hi + 2] would be touched (another region's, see `draw_shift`); stack[:sp] then
+    holds the voids still to climb, the parked one on top. The stack grows here, between
+    calls of `_climb_some`, so the walk itself never reassigns an array (which would cost
+    reference counting on every step)."""
+    steps = 0
+    while True:
+        sp, s, st, status = _climb_some(state, origin, weights, rule_params, queued, stack, sp, s,
+                                        void_count, thr, lo, hi, touched)
+        steps += st
+        if status == 0:
+            return stack, 0, s, steps
+        if status == 2:
+            return stack, sp, s, steps
+        stack = _reserve(stack, sp, 4 * WAKE_MAX)
+
+
+@numba.njit(cache=True, nogil=True)
+def _climb_some(state, origin, weights, rule_params, queued, stack, sp, s, void_count, thr, lo, hi, touched):
+    """Climb queued voids until the stack is empty, or until it has too little room for the
+    voids the next step may wake: then the climbing void goes back on top of the stack and
+    the call returns (sp, s, steps, 1) to have the stack grown; the walk resumes exactly
+    where it stopped, with the same random stream. Status 2: parked at a region's edge (the
+    void on top of the stack, its queue bit set), see `_climb_all`; 0: all done.
+
+    The walk works on flat views of the grid: the nine cells above flat index f are
+    f + 1 + di * ny * nz + dj * nz. Away from the grid's sides no bounds are checked; one
+    pass over the nine cells builds the cumulative weights of the granular ones, and the
+    random number picks among them (seed eqs. 2-4, renormalised)."""
     nx, ny, nz = state.shape
+    sflat = state.reshape(-1)
+    oflat = origin.reshape(-1)
+    sx = ny * nz
+    w9 = np.empty(9)
+    off9 = np.empty(9, np.int64)
+    for c in range(9):
+        w9[c] = weights[c // 3, c % 3]
+        off9[c] = (c // 3 - 1) * sx + (c % 3 - 1) * nz + 1
+    cum = np.empty(9)
+    pick_c = np.empty(9, np.int64)
+    # lateral offsets of the 3 x 3 columns round a cell, and for each move direction which
+    # of the cells round the new void at the old level are not also round the filled cell
+    lat9 = np.empty(9, np.int64)
+    for c in range(9):
+        lat9[c] = (c // 3 - 1) * sx + (c % 3 - 1) * nz
+    far_off = np.zeros((9, 9), np.int64)
+    n_far = np.zeros(9, np.int64)
+    for mv in range(9):
+        for c in range(9):
+            a = mv // 3 - 1 + c // 3 - 1
+            b = mv % 3 - 1 + c % 3 - 1
+            if a < -1 or a > 1 or b < -1 or b > 1:
+                far_off[mv, n_far[mv]] = lat9[c]
+                n_far[mv] += 1
+    cap = stack.shape[0]
+    counted = thr > 0      # the seed's arching rule, eq. 5, from maintained counts
+    marks = touched.shape[0] > 1  # mark the columns whose cells change (for surface rules)
+    wakes = HAS_GATE_RULES or counted
     steps = 0
     while sp > 0:
         sp -= 1
@@ -137,18 +228,31 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s):
         # a released void (hang-up at the opening) ignores releasable gates on its first
         # step, and may collapse the stalled voids above it; past that step it is ordinary
         released = (entry & 1) == 1
-        flat = entry >> 1
-        k = flat % nz
-        j = (flat // nz) % ny
-        i = flat // (nz * ny)
-        if HAS_GATE_RULES:
-            queued[i, j, k] = 0
-        if state[i, j, k] != VOID:
+        f = entry >> 1
+        k = f % nz
+        j = (f // nz) % ny
+        i = f // sx
+        if wakes:
+            queued[f >> 3] &= np.uint8(255 - (1 << (f & 7)))
+        if sflat[f] != VOID:
             continue
         while True:
+            if sp + 3 * WAKE_MAX > cap:
+                stack[sp] = f * 2 + (1 if released else 0)
+                return sp + 1, s, steps, 1
+            if i < lo or i > hi:
+                stack[sp] = f * 2 + (1 if released else 0)
+                if wakes:
+                    queued[f >> 3] |= np.uint8(1 << (f & 7))
+                return sp + 1, s, steps, 2
             if k == nz - 1:
-                state[i, j, k] = AIR
+                sflat[f] = AIR
+                if marks:
+                    touched[f // nz] = 1
                 break
+            if counted and not released:
+                if _arch_count(void_count, nz, f, k) < thr:
+                    break
             if HAS_GATE_RULES:
                 if released:
                     if not hard_gate(state, origin, i, j, k, rule_params):
@@ -156,22 +260,34 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s):
                 elif not climb_gate(state, origin, i, j, k, rule_params):
                     break
             total = 0.0
+            n = 0
             waiting = False
-            for di in range(-1, 2):
-                ni = i + di
-                if ni < 0 or ni >= nx:
-                    continue
-                for dj in range(-1, 2):
-                    nj = j + dj
-                    if nj < 0 or nj >= ny:
-                        continue
-                    c = state[ni, nj, k + 1]
-                    if c == GRANULAR:
-                        total += weights[di + 1, dj + 1]
-                    elif c == VOID:
+            if i > 0 and i < nx - 1 and j > 0 and j < ny - 1:
+                for c in range(9):
+                    v = sflat[f + off9[c]]
+                    if v == GRANULAR:
+                        total += w9[c]
+                        cum[n] = total
+                        pick_c[n] = c
+                        n += 1
+                    elif v == VOID:
                         waiting = True
-            if total <= 0.0:
-                if HAS_GATE_RULES and waiting and released:
+            else:
+                for c in range(9):
+                    ni = i + c // 3 - 1
+                    nj = j + c % 3 - 1
+                    if ni < 0 or ni >= nx or nj < 0 or nj >= ny:
+                        continue
+                    v = sflat[f + off9[c]]
+                    if v == GRANULAR:
+                        total += w9[c]
+                        cum[n] = total
+                        pick_c[n] = c
+                        n += 1
+                    elif v == VOID:
+                        waiting = True
+            if n == 0:
+                if wakes and waiting and released:
                     # a released void under stalled voids: the arch above collapses and the
                     # first rock straight above falls through the loosened voids into this
                     # cell (barrier gates are checked at every level it passes)
@@ -179,60 +295,117 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s):
                     while kk < nz and state[i, j, kk] == VOID and hard_gate(state, origin, i, j, kk - 1, rule_params):
                         kk += 1
                     if kk < nz and state[i, j, kk] == GRANULAR and hard_gate(state, origin, i, j, kk - 1, rule_params):
-                        state[i, j, k] = GRANULAR
-                        origin[i, j, k] = origin[i, j, kk]
-                        state[i, j, kk] = VOID
-                        origin[i, j, kk] = -1
+                        g = f + kk - k
+                        sflat[f] = GRANULAR
+                        oflat[f] = oflat[g]
+                        sflat[g] = VOID
+                        oflat[g] = -1
                         steps += 1
-                        # wake the voids round the void's new cell and below the filled one
-                        stack = _reserve(stack, sp, 2 * WAKE_MAX)
-                        sp = _wake(state, queued, stack, sp, i, j, kk - 1, i, j)
-                        sp = _wake(state, queued, stack, sp, i, j, k, i, j)
+                        if marks:
+                            touched[f // nz] = 1
+                        if counted:
+                            _count_add(void_count, nx, ny, nz, i, j, k, -1)
+                            _count_add(void_count, nx, ny, nz, i, j, kk, 1)
+                        # wake every void round the two changed cells (a superset of those freed)
+                        sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk - 1, i, j, -2, -2, g, void_count, thr)
+                        sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk, i, j, -2, -2, g, void_count, thr)
+                        sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k - 1, i, j, -2, -2, g, void_count, thr)
+                        f = g
                         k = kk
                         released = False
                         continue
                 elif not waiting:
-                    state[i, j, k] = AIR
+                    sflat[f] = AIR
+                    if marks:
+                        touched[f // nz] = 1
                 break
             s, u = next_uniform(s)
             target = u * total
-            acc = 0.0
-            pi = -1
-            pj = -1
-            for di in range(-1, 2):
-                ni = i + di
-                if ni < 0 or ni >= nx:
-                    continue
-                for dj in range(-1, 2):
-                    nj = j + dj
-                    if nj < 0 or nj >= ny:
-                        continue
-                    if state[ni, nj, k + 1] == GRANULAR:
-                        pi = ni
-                        pj = nj
-                        acc += weights[di + 1, dj + 1]
-                        if acc > target:
-                            break
-                if acc > target:
-                    break
-            # rock falls into (i, j, k); the void moves up to (pi, pj, k + 1)
-            state[i, j, k] = GRANULAR
-            origin[i, j, k] = origin[pi, pj, k + 1]
-            state[pi, pj, k + 1] = VOID
-            origin[pi, pj, k + 1] = -1
+            m = 0
+            while m < n - 1 and cum[m] <= target:
+                m += 1
+            c = pick_c[m]
+            g = f + off9[c]
+            # rock falls into (i, j, k); the void moves up to g = (pi, pj, k + 1)
+            sflat[f] = GRANULAR
+            oflat[f] = oflat[g]
+            sflat[g] = VOID
+            oflat[g] = -1
             steps += 1
-            if HAS_GATE_RULES:
-                if sp + WAKE_MAX > stack.shape[0]:
-                    stack = _reserve(stack, sp, WAKE_MAX)
-                sp = _wake(state, queued, stack, sp, i, j, k, pi, pj)
+            if marks:
+                touched[f // nz] = 1
+                touched[g // nz] = 1
+            pi = i + c // 3 - 1
+            pj = j + c % 3 - 1
+            if wakes:
+                if k >= 1 and k + 2 < nz and i > 1 and i < nx - 2 and j > 1 and j < ny - 2:
+                    # no bounds to check: every cell round X and Y is in the grid
+                    if counted:
+                        for c in range(9):
+                            void_count[f + lat9[c]] -= 1
+                            void_count[g + lat9[c]] += 1
+                    mv = pick_c[m]
+                    # the voids round Y at level k + 1, round Y but not X at level k, round X
+                    # at level k - 1 (see _wake)
+                    for w in range(9 + n_far[mv] + 9):
+                        if w < 9:
+                            q = g + lat9[w]
+                        elif w < 9 + n_far[mv]:
+                            q = g - 1 + far_off[mv, w - 9]
+                        else:
+                            q = f - 1 + lat9[w - 9 - n_far[mv]]
+                        if sflat[q] == VOID and q != g:
+                            if counted and np.int64(void_count[q]) + np.int64(void_count[q + 1]) < thr:
+                                continue
+                            byte = q >> 3
+                            bit = np.uint8(1 << (q & 7))
+                            if (queued[byte] & bit) == 0:
+                                queued[byte] |= bit
+                                stack[sp] = q * 2
+                                sp += 1
+                else:
+                    if counted:
+                        _count_add(void_count, nx, ny, nz, i, j, k, -1)
+                        _count_add(void_count, nx, ny, nz, pi, pj, k + 1, 1)
+                    sp = _wake(sflat, queued, stack, sp, nx, ny, nz, i, j, k, pi, pj, void_count, thr)
+            f = g
             i = pi
             j = pj
             k = k + 1
             released = False
-    return stack, s, steps
+    return sp, s, steps, 0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
+def void_counts(state, void_count):
+    """Fill `void_count` (uint8, one per cell, flat) with the number of voids (state > 0: void
+    or air) among the 3 x 3 cells round each cell at its own level, cells outside the grid not
+    counted. Seed eq. 5's C_v of a cell is its count plus the count of the cell above: the
+    walk keeps these counts as voids move, so the arching rule costs two reads a step."""
+    nx, ny, nz = state.shape
+    sflat = state.reshape(-1)
+    void_count[:] = 0
+    for f in range(sflat.shape[0]):
+        if sflat[f] > 0:
+            _count_add(void_count, nx, ny, nz, f // (ny * nz), (f // nz) % ny, f % nz, 1)
+
+
+@numba.njit(cache=True, nogil=True)
+def refresh_void_counts(state, before, void_count, words):
+    """Bring `void_count` up to date after rules changed the grid between draws: `before` is
+    the state the counts were right for, `words` the indices of the 8-cell words that differ."""
+    nx, ny, nz = state.shape
+    sflat = state.reshape(-1)
+    bflat = before.reshape(-1)
+    n = sflat.shape[0]
+    for w in range(words.shape[0]):
+        for f in range(words[w] * 8, min(words[w] * 8 + 8, n)):
+            now = sflat[f] > 0
+            if now != (bflat[f] > 0):
+                _count_add(void_count, nx, ny, nz, f // (ny * nz), (f // nz) % ny, f % nz, 1 if now else -1)
+
+
+@numba.njit(cache=True, nogil=True)
 def _pick_opening_cell(state, cells, s):
     """A granular cell of the opening at random, or -1; also return the count of stalled voids."""
     n_granular = 0
@@ -261,11 +434,32 @@ def _pick_opening_cell(state, cells, s):
     return -1, n_void, s
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
+def _park(stack, sp, s, park):
+    """Keep a parked walk (stack[:sp] and its random state s) in `park`, growing it."""
+    entries, meta, n_seg, n_ent = park
+    if n_ent + sp > entries.shape[0]:
+        grown = np.empty(2 * entries.shape[0] + sp, np.int64)
+        grown[:n_ent] = entries[:n_ent]
+        entries = grown
+    if 3 * (n_seg + 1) > meta.shape[0]:
+        grown_m = np.empty(2 * meta.shape[0] + 3, np.int64)
+        grown_m[:3 * n_seg] = meta[:3 * n_seg]
+        meta = grown_m
+    entries[n_ent:n_ent + sp] = stack[:sp]
+    meta[3 * n_seg] = n_ent
+    meta[3 * n_seg + 1] = sp
+    meta[3 * n_seg + 2] = np.int64(s)  # the bits of the uint64 random state
+    return entries, meta, n_seg + 1, n_ent + sp
+
+
+@numba.njit(cache=True, nogil=True)
 def _draw_one(d, state, origin, insitu_mass, weights, openings, owed, draw_count, seed,
-              rule_params, queued, stack, log_dp, log_origin, n_log, releases, blocked):
-    """One draw at drawpoint d. Returns (status, stack, n_log, steps): status 1 drew,
-    0 owed less than half the cell, -1 nothing drawable."""
+              rule_params, queued, stack, log_dp, log_origin, n_log, releases, blocked, void_count, thr,
+              lo, hi, park, mass_mask, touched):
+    """One draw at drawpoint d. Returns (status, stack, n_log, steps, park): status 1 drew,
+    0 owed less than half the cell, -1 nothing drawable; walks parked at the region's edge
+    are added to `park`."""
     s = stream_state(seed, d, draw_count[d])
     steps = 0
     cells = openings[d]
@@ -281,7 +475,10 @@ def _draw_one(d, state, origin, insitu_mass, weights, openings, owed, draw_count
             if state.flat[g] == VOID:
                 stack[sp] = g * 2 + 1
                 sp += 1
-        stack, s, st = _climb_all(state, origin, weights, rule_params, queued, stack, sp, s)
+        stack, sp, s, st = _climb_all(state, origin, weights, rule_params, queued, stack, sp, s, void_count, thr,
+                                      lo, hi, touched)
+        if sp > 0:
+            park = _park(stack, sp, s, park)
         steps += st
         releases[d] += 1
         draw_count[d] += 1
@@ -289,11 +486,11 @@ def _draw_one(d, state, origin, insitu_mass, weights, openings, owed, draw_count
         f, n_void, s = _pick_opening_cell(state, cells, s)
     if f < 0:
         blocked[d] = 1
-        return -1, stack, n_log, steps
+        return -1, stack, n_log, steps, park
     o = origin.flat[f]
-    m = insitu_mass[o]
+    m = insitu_mass[o & mass_mask]
     if owed[d] < 0.5 * m:
-        return 0, stack, n_log, steps
+        return 0, stack, n_log, steps, park
     owed[d] -= m
     draw_count[d] += 1
     log_dp[n_log] = d
@@ -301,27 +498,54 @@ def _draw_one(d, state, origin, insitu_mass, weights, openings, owed, draw_count
     n_log += 1
     state.flat[f] = VOID
     origin.flat[f] = -1
+    if touched.shape[0] > 1:
+        touched[f // state.shape[2]] = 1
+    if thr > 0:
+        nx, ny, nz = state.shape
+        _count_add(void_count, nx, ny, nz, f // (ny * nz), (f // nz) % ny, f % nz, 1)
     stack[0] = f * 2  # the stack is empty between draws and never shorter than 1024
-    stack, s, st = _climb_all(state, origin, weights, rule_params, queued, stack, 1, s)
-    return 1, stack, n_log, steps + st
+    stack, sp, s, st = _climb_all(state, origin, weights, rule_params, queued, stack, 1, s, void_count, thr,
+                                  lo, hi, touched)
+    if sp > 0:
+        park = _park(stack, sp, s, park)
+    return 1, stack, n_log, steps + st, park
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def draw_shift(state, origin, insitu_mass, weights, openings, order, owed, draw_count, seed,
-               rule_params, queued, log_dp, log_origin, releases, blocked):
+               rule_params, queued, log_dp, log_origin, releases, blocked, void_count, arch_threshold,
+               mine, lo, hi, mass_mask, touched):
     """Draw one shift: the interleaved `order` of drawpoint indices, then top up each
     drawpoint until it owes less than half a cell.
 
     `rule_params` is a tuple with one float64 array per composed gate (its parameters in
-    declared order); `queued` is a uint8 grid when gates are composed, else shape (1, 1, 1).
+    declared order); `queued` is the wake queue's bit set (`kernel_builder.queue_bits`: one bit
+    per cell when gates or counted arching are on, else one byte). `arch_threshold` > 0 applies
+    the seed's arching rule (eq. 5) from `void_count` (see `void_counts`), kept up to date here;
+    0 leaves it off (then `void_count` may have one element).
 
     Arrays are changed in place: state and origin (the grid), owed (t still to draw per
     drawpoint, carried between shifts), draw_count (draws so far per drawpoint: the random
     stream counter), releases (arches broken at the opening), blocked (1 where nothing
     could be drawn). The draws are logged as (drawpoint, in-situ origin) pairs. Returns
-    (number logged, void steps, 1 if the log filled up before the shift was done).
+    (number logged, void steps, 1 if the log filled up before the shift was done, parked
+    walks: entries, meta (start, count, random state per walk), number of walks).
+
+    `touched` (uint8, one per column i * ny + j, or one element for none) gets 1 in every
+    column where a cell changed, for rules that act on the surface between shifts.
+
+    `insitu_mass[o & mass_mask]` is the mass of in-situ cell o: mass_mask is -1 (all bits)
+    for a mass per cell, 0 for one mass for every cell (then insitu_mass has one element).
+
+    Regions: only drawpoints with `mine[d]` = 1 are topped up, and voids act only in columns
+    lo..hi (i index): a void that would touch a column outside [lo - 2, hi + 2] is parked
+    and its walk handed back. Regions of the grid that keep 5 columns apart are then drawn
+    at the same time on different threads, touching disjoint cells, and the parked walks
+    are finished after, in a fixed order (`resume_parked`): the result does not depend on
+    the number of threads. One region spanning the grid is the plain serial draw.
     """
     stack = np.empty(1024, np.int64)
+    park = (np.empty(64, np.int64), np.empty(30, np.int64), 0, 0)
     n_log = 0
     steps = 0
     cap = log_dp.shape[0]
@@ -331,21 +555,49 @@ def draw_shift(state, origin, insitu_mass, weights, openings, order, owed, draw_
         if done[d] == 1 or blocked[d] == 1:
             continue
         if n_log >= cap:
-            return n_log, steps, 1
-        status, stack, n_log, st = _draw_one(d, state, origin, insitu_mass, weights, openings,
-                                             owed, draw_count, seed, rule_params, queued, stack,
-                                             log_dp, log_origin, n_log, releases, blocked)
+            return n_log, steps, 1, park[0], park[1], park[2]
+        status, stack, n_log, st, park = _draw_one(d, state, origin, insitu_mass, weights, openings,
+                                                   owed, draw_count, seed, rule_params, queued, stack,
+                                                   log_dp, log_origin, n_log, releases, blocked,
+                                                   void_count, arch_threshold, lo, hi, park, mass_mask,
+                                                   touched)
         steps += st
         if status == 0:
             done[d] = 1
     for d in range(owed.shape[0]):
-        while blocked[d] == 0 and owed[d] > 0.0:
+        while mine[d] == 1 and blocked[d] == 0 and owed[d] > 0.0:
             if n_log >= cap:
-                return n_log, steps, 1
-            status, stack, n_log, st = _draw_one(d, state, origin, insitu_mass, weights, openings,
-                                                 owed, draw_count, seed, rule_params, queued,
-                                                 stack, log_dp, log_origin, n_log, releases, blocked)
+                return n_log, steps, 1, park[0], park[1], park[2]
+            status, stack, n_log, st, park = _draw_one(d, state, origin, insitu_mass, weights, openings,
+                                                       owed, draw_count, seed, rule_params, queued,
+                                                       stack, log_dp, log_origin, n_log, releases, blocked,
+                                                       void_count, arch_threshold, lo, hi, park, mass_mask,
+                                                   touched)
             steps += st
             if status != 1:
                 break
-    return n_log, steps, 0
+    return n_log, steps, 0, park[0], park[1], park[2]
+
+
+@numba.njit(cache=True, nogil=True)
+def resume_parked(state, origin, weights, rule_params, queued, entries, meta, walks, void_count,
+                  arch_threshold, touched, lo, hi):
+    """Finish the parked walks `walks` (indices into meta, see `draw_shift`) in that order,
+    voids acting in columns lo..hi (as in `draw_shift`); return (steps, walks parked again:
+    entries, meta, count)."""
+    stack = np.empty(1024, np.int64)
+    park = (np.empty(64, np.int64), np.empty(30, np.int64), 0, 0)
+    steps = 0
+    for t in range(walks.shape[0]):
+        w = walks[t]
+        start = meta[3 * w]
+        count = meta[3 * w + 1]
+        s = np.uint64(meta[3 * w + 2])
+        stack = _reserve(stack, 0, count + 4 * WAKE_MAX)
+        stack[:count] = entries[start:start + count]
+        stack, sp, s, st = _climb_all(state, origin, weights, rule_params, queued, stack, count, s,
+                                      void_count, arch_threshold, lo, hi, touched)
+        steps += st
+        if sp > 0:
+            park = _park(stack, sp, s, park)
+    return steps, park[0], park[1], park[2]

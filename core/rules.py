@@ -94,6 +94,10 @@ class RuleSet:
     reads: ClassVar[tuple[str, ...]] = ()
     writes: ClassVar[tuple[str, ...]] = ()
     kernel_gate: ClassVar[str | None] = None
+    # the name of an integer parameter that is the seed's arching threshold (eq. 5): the walk
+    # then applies the rule itself from void counts it keeps as voids move (much faster than a
+    # gate that counts the 3 x 3 x 2 block at every step); see kernel_template.void_counts
+    kernel_void_threshold: ClassVar[str | None] = None
     # may a forced release at a hung-up opening (secondary blasting) ignore this gate?
     # True for an arch, False for a physical barrier such as an unbroken cave back
     gate_releasable: ClassVar[bool] = True
@@ -198,6 +202,11 @@ def check_rule_set(cls: Any) -> RuleCheck:
     for f in (*cls.reads, *cls.writes):
         if f not in FIELDS:
             p.append(f"reads or writes unknown grid field '{f}' (known: {sorted(FIELDS)})")
+    if cls.kernel_void_threshold is not None:
+        par = next((q for q in cls.parameters if q.name == cls.kernel_void_threshold), None)
+        if par is None or not par.integer or par.lower < 1 or par.upper > 18:
+            p.append(f"kernel_void_threshold {cls.kernel_void_threshold!r} must name an integer "
+                     "parameter within [1, 18] (voids of a 3 x 3 x 2 block)")
     if cls.kernel_gate is not None:
         try:
             gate = resolve_gate(cls.kernel_gate)

@@ -9,8 +9,11 @@ stable low-density zone, until later voids arrive and break the arch. Cells outs
 do not count. Air (the gap above the pile) counts as void, so arching acts inside the mass.
 
 The threshold is an integer from 1 (no arching: every void climbs) to 18 (the whole
-neighbourhood void). The kernel wakes stalled voids whenever a neighbour's move changes
-their count, so the rule is applied exactly, event by event.
+neighbourhood void). The walk applies the rule itself (`kernel_void_threshold`): it keeps
+the count of voids round every cell as voids move, reads C_v in two look-ups, and wakes a
+stalled void exactly when a neighbour's move lifts its count to the threshold, so the rule is
+applied exactly, event by event. `void_may_climb` below is the same rule written as a plain
+gate: the reference the counted rule is tested against, and an example of a gate.
 """
 
 from __future__ import annotations
@@ -49,7 +52,7 @@ class Arching(RuleSet):
                   fittable=True, integer=True),
     )
     reads = ("state",)
-    kernel_gate = "caveflow.plugins.arching:void_may_climb"
+    kernel_void_threshold = "threshold"
     enabled_by_default = True
 
 

@@ -38,19 +38,63 @@ def _top(state, i, j, start):
     return 0
 
 
+AIR_WORD = np.uint64(0x0202020202020202)  # eight air cells
+
+
+@numba.njit(cache=True, nogil=True)
+def pile_heights(state):
+    """Pile height of every column (1 + index of its highest granular cell, 0 if none).
+
+    Scans each column down from the top; through the air gap it reads eight cells at a time
+    (one 64-bit word of the flat grid), which matters once a panel cave has drawn a deep gap."""
+    nx, ny, nz = state.shape
+    flat = state.reshape(-1)
+    n8 = flat.shape[0] // 8
+    words = flat[: n8 * 8].view(np.uint64)
+    h = np.zeros((nx, ny), np.int64)
+    for i in range(nx):
+        for j in range(ny):
+            base = (i * ny + j) * nz
+            f = base + nz - 1          # the cell being looked at
+            # single cells down to a word boundary, then whole words of air, then single cells
+            while f >= base and (f + 1) % 8 != 0 and flat[f] != GRANULAR:
+                f -= 1
+            if f >= base and flat[f] != GRANULAR:
+                w = (f + 1) // 8 - 1
+                while f - 7 >= base and w < n8 and words[w] == AIR_WORD:
+                    f -= 8
+                    w -= 1
+                while f >= base and flat[f] != GRANULAR:
+                    f -= 1
+            h[i, j] = f - base + 1
+    return h
+
+
 @numba.njit(cache=True)
-def relax_surface(state, origin, limit_x, limit_y, seed, shift):
+def column_height(state, i, j):
+    """Pile height of column (i, j), scanning down from the top (see `pile_heights`)."""
+    return _top(state, i, j, state.shape[2] - 1)
+
+
+@numba.njit(cache=True)
+def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full):
     """Slide top cells until every adjacent height difference is within the limits (in cells).
 
     limit_x / limit_y: largest stable difference, in cells, to neighbours along x / y (>= 1).
+    `h` holds the pile heights, kept here between calls: with `full` every column is measured
+    again, otherwise only the columns the walk changed (`touched`, one per column; the others'
+    cells did not change). Every column is visited, in random order, either way, so the
+    random numbers and the result do not depend on which columns were measured.
     Returns the number of cells moved.
     """
     nx, ny, nz = state.shape
     n = nx * ny
-    h = np.zeros((nx, ny), np.int64)
-    for i in range(nx):
-        for j in range(ny):
-            h[i, j] = _top(state, i, j, nz - 1)
+    if full:
+        h[:, :] = pile_heights(state)
+    else:
+        for c in range(n):
+            if touched[c] == 1:
+                h[c // ny, c % ny] = column_height(state, c // ny, c % ny)
     s = stream_state(seed, STREAM_SURFACE, shift)
     queue = np.arange(n)
     for a in range(n - 1, 0, -1):  # Fisher-Yates: visit columns in random order
@@ -144,10 +188,19 @@ class SurfaceFlow(RuleSet):
                           f"resolves ({finest:.1f} deg = atan(dz/dx)); the surface settles to one-cell "
                           "steps. Use cells with dz < dx tan(alpha).", stacklevel=2)
         self.moved = 0
+        nx, ny, _ = run.grid.geometry.shape
+        self.heights = np.zeros((nx, ny), np.int64)
+        self.full_next = True
+        # another rule that writes the state between shifts may change any column: then the
+        # whole surface is measured every shift; else only the columns the walk changed (the
+        # result is the same either way, only the time differs)
+        self.others_write_state = any("state" in r.writes for r in run.rules if r is not self)
 
     def after_shift(self, run, shift: int) -> None:
+        full = self.full_next or self.others_write_state or run.touched_columns.size == 0
         self.moved += relax_surface(run.grid.state, run.grid.origin, self.limit_x, self.limit_y,
-                                    np.uint64(run.seed), shift)
+                                    np.uint64(run.seed), shift, self.heights, run.touched_columns, full)
+        self.full_next = False
 
 
 @hookimpl

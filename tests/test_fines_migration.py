@@ -34,14 +34,13 @@ def test_a_moving_fine_rock_drops_one_cell_and_a_resting_one_does_not():
     assert percolate(state, origin, before.copy(), fine, np.ones((1, 1)), 2, np.uint64(1), 0) == 0
 
 
-def _tiny(tmp_path, name, rules):
+def _tiny(tmp_path, name, rules, seed=None):
     folder = write_case(tmp_path / name, nx=12, ny=8, nz=24, contact_k=12, drawpoints=((6.0, 4.0),),
                         width=2.0, shifts=150, tonnes=2.0, rules=rules)
-    return simulate(load_case(folder))
+    return simulate(load_case(folder), seed=seed)
 
 
 def test_fine_dilution_arrives_earlier_and_percolation_fades_with_height_of_draw(tmp_path):
-    base = _tiny(tmp_path, "off", "")
     on = _tiny(tmp_path, "on", "[rules.fines_migration]\nenabled = true\npercolation = 0.5\n")
     faded = _tiny(tmp_path, "faded", "[rules.fines_migration]\nenabled = true\npercolation = 0.5\n"
                   "fade_height_m = 1\n")
@@ -50,7 +49,11 @@ def test_fine_dilution_arrives_earlier_and_percolation_fades_with_height_of_draw
         d = r.draw
         return d.loc[d["dilution_pct"] > 0, "cum_tonnes"].min()
 
-    assert first_dilution(on) < first_dilution(base)
+    # on one tiny draw the first trace of waste is a matter of chance: compare over seeds
+    rules_on = "[rules.fines_migration]\nenabled = true\npercolation = 0.5\n"
+    with_fines = [first_dilution(_tiny(tmp_path, f"on{s}", rules_on, seed=s)) for s in range(1, 7)]
+    without = [first_dilution(_tiny(tmp_path, f"off{s}", "", seed=s)) for s in range(1, 7)]
+    assert np.mean(with_fines) < np.mean(without)
     rule = on.context.rule("fines_migration")
     assert rule.dropped > 0
     assert faded.context.rule("fines_migration").dropped < rule.dropped

@@ -117,7 +117,7 @@ def test_inline_custom_rule_changes_a_run_inside_the_kernel(tmp_path):
 
 def test_composed_kernel_source_calls_every_gate():
     src = composed_source(["a.b:gate_one", "c:gate_two"])
-    assert "from a.b import gate_one as _gate_0" in src and "_gate_1(state, origin, i, j, k, rule_params[1])" in src
+    assert "from a.b import gate_one as _imported_gate_0" in src and "inline=" in src and "_gate_1(state, origin, i, j, k, rule_params[1])" in src
     assert "HAS_GATE_RULES = True" in src
     assert load_kernel([]) is load_kernel([])  # one module per combination, reused
 

@@ -75,8 +75,20 @@ def test_relax_a_spike_conserves_rock_and_settles():
     before = np.sort(origin[origin >= 0])
     lim = stable_step_cells(REPOSE, 1.0, 0.5)  # floor(tan 37 / 0.5) = 1 cell
     assert lim == 1
-    moved = relax_surface(state, origin, lim, lim, np.uint64(3), 0)
+    heights = np.zeros((nx, ny), np.int64)
+    moved = relax_surface(state, origin, lim, lim, np.uint64(3), 0, heights, np.zeros(nx * ny, np.uint8), True)
     assert moved > 0
+    assert np.array_equal(heights, pile_tops(state))  # the heights it keeps are right
+    # a later relaxation that is told which column changed measures only that one: a pile
+    # raised on it spreads again, and the kept heights stay right
+    assert np.array_equal(np.sort(origin[origin >= 0]), before)
+    state[0, 0, 2:12] = GRANULAR
+    origin[0, 0, 2:12] = np.arange(10) + nx * ny * nz
+    before = np.sort(origin[origin >= 0])
+    touched = np.zeros(nx * ny, np.uint8)
+    touched[0] = 1
+    assert relax_surface(state, origin, lim, lim, np.uint64(3), 1, heights, touched, False) > 0
+    assert np.array_equal(heights, pile_tops(state))
     assert np.array_equal(np.sort(origin[origin >= 0]), before)
     assert np.all((state == GRANULAR) == (origin >= 0))
     h = pile_tops(state)

@@ -1,0 +1,246 @@
+"""The draw of one shift through the compiled walk: void counts, regions and threads.
+
+`ShiftDrawer` owns what the walk keeps between shifts and calls `kernel_template.draw_shift`:
+
+* the void counts of the seed's arching rule (`VoidCounts`), kept right when rules change
+  the grid between draws;
+* regions: on a wide footprint the grid is cut along x into bands (`plan_regions`) whose
+  drawpoints are drawn at the same time, one thread each. A band's voids touch only its own
+  columns; a walk that would cross is parked and finished after the bands, in a fixed order,
+  and drawpoints whose openings lie on a cut are drawn last. What a band draws depends only
+  on its own cells, so the result is the same on any number of threads: the number of
+  bands is a property of the case (the grid's width), never of the machine;
+* the random streams are per draw (kernel_template), so a draw's rock is the same whichever
+  thread runs it.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .footprint import Footprint
+from .grid import GridState
+from .kernel_builder import queue_bits
+
+FAR = 1 << 40
+# a band is at least this many cells wide along x; grids narrower than two bands draw serially
+MIN_BAND_CELLS = 64
+
+
+class VoidCounts:
+    """The void counts the walk's arching rule reads (`kernel_template.void_counts`).
+
+    When rules change the grid between draws, the state the counts were made for is kept,
+    and before each draw the 8-cell words that differ are found (numpy, a word at a time) and
+    only their cells re-counted. Nothing is kept when arching is off or no rule writes state."""
+
+    def __init__(self, kernel: Any, state: np.ndarray, threshold: int, rules_write_state: bool) -> None:
+        self.kernel = kernel
+        self.state = state
+        self.on = threshold > 0
+        self.counts = np.zeros(state.size if self.on else 1, np.uint8)
+        self.before: np.ndarray | None = None
+        if self.on:
+            kernel.void_counts(state, self.counts)
+            if rules_write_state:
+                self.before = state.copy()
+
+    def refresh(self) -> None:
+        if self.before is None:
+            return
+        n8 = self.state.size // 8 * 8
+        now = self.state.reshape(-1)
+        was = self.before.reshape(-1)
+        words = np.flatnonzero(now[:n8].view(np.uint64) != was[:n8].view(np.uint64))
+        if n8 < now.size and not np.array_equal(now[n8:], was[n8:]):
+            words = np.append(words, n8 // 8)
+        if len(words):
+            self.kernel.refresh_void_counts(self.state, self.before, self.counts, words)
+
+    def walked(self) -> None:
+        """The walk kept the counts right: the grid as it is now is what they count."""
+        if self.before is not None:
+            np.copyto(self.before, self.state)
+
+
+@dataclass(frozen=True)
+class Region:
+    """A band of columns: its voids act in columns lo..hi (i index); `mine` marks its drawpoints."""
+
+    lo: int
+    hi: int
+    mine: np.ndarray  # uint8 per drawpoint
+
+
+def plan_regions(nx: int, openings: np.ndarray, ny: int, nz: int, allowed: bool = True) -> tuple[list[Region], Region]:
+    """The bands of a grid nx columns wide, and the serial remainder (drawpoints on a cut).
+
+    Bands are cut at multiples of nx / R, R = nx // MIN_BAND_CELLS (at most 8). A band's voids
+    touch columns lo - 2 .. hi + 2; one column between neighbouring bands is touched by
+    neither (the wake queue's bit set packs 8 cells to a byte, and a byte may straddle two
+    columns). One band (R = 1) is the plain serial walk."""
+    n_dp = openings.shape[0]
+    every = Region(-FAR, FAR, np.ones(n_dp, np.uint8))
+    bands = min(8, nx // MIN_BAND_CELLS) if allowed else 1
+    if bands < 2:
+        return [every], Region(-FAR, FAR, np.zeros(n_dp, np.uint8))
+    cols = np.where(openings >= 0, openings // (ny * nz), -1)
+    lo_col = np.where(cols >= 0, cols, FAR).min(axis=1)
+    hi_col = cols.max(axis=1)
+    regions, taken = [], np.zeros(n_dp, bool)
+    for lo, hi in band_bounds([round(b * nx / bands) for b in range(bands + 1)]):
+        mine = (lo_col >= lo) & (hi_col <= hi)
+        taken |= mine
+        regions.append(Region(lo, hi, mine.astype(np.uint8)))
+    return regions, Region(-FAR, FAR, (~taken).astype(np.uint8))
+
+
+def band_bounds(cuts: list[int]) -> list[tuple[int, int]]:
+    """(lo, hi) of the bands between consecutive `cuts` (the first and last open-ended): a
+    band's voids act in lo..hi and touch lo - 2 .. hi + 2, leaving the column before each cut
+    to neither band."""
+    n = len(cuts) - 1
+    return [(-FAR if b == 0 else cuts[b] + 2, FAR if b == n - 1 else cuts[b + 1] - 4) for b in range(n)]
+
+
+def shifted_bands(nx: int, bands: int) -> list[tuple[int, int]]:
+    """Bands cut half a band away from the first cuts: a walk parked at a first cut lies well
+    inside one of these, so parked walks are finished in parallel too."""
+    return band_bounds([0] + [round((b + 0.5) * nx / bands) for b in range(bands)] + [nx])
+
+
+class ShiftDrawer:
+    """Draws shifts on `grid` with `kernel` (see the module docstring)."""
+
+    def __init__(self, kernel: Any, grid: GridState, fp: Footprint, weights: np.ndarray,
+                 rule_params: tuple, arch_threshold: int, seed: np.uint64, *,
+                 rules_write_state: bool, has_gates: bool, threads: int | None = None,
+                 touched: np.ndarray | None = None) -> None:
+        self.kernel = kernel
+        self.grid = grid
+        self.fp = fp
+        self.weights = weights
+        self.rule_params = rule_params
+        self.threshold = int(arch_threshold)
+        self.seed = seed
+        # one mass for every cell (a block model with no density column) is kept as one number
+        uniform = grid.insitu_mass.strides[0] == 0
+        self.mass = np.ascontiguousarray(grid.insitu_mass[:1]) if uniform else grid.insitu_mass
+        self.mass_mask = 0 if uniform else -1
+        self.queued = queue_bits(grid.geometry.n_cells if has_gates or self.threshold else 1)
+        # columns whose cells the walk changed (RunContext.touched_columns), or none kept
+        self.touched = touched if touched is not None else np.zeros(1, np.uint8)
+        self.counts = VoidCounts(kernel, grid.state, self.threshold, rules_write_state)
+        nx, ny, nz = grid.geometry.shape
+        # composed gates may read any cell: they keep the walk on one thread
+        self.regions, self.serial = plan_regions(nx, fp.openings, ny, nz, allowed=not has_gates)
+        self.shifted = shifted_bands(nx, len(self.regions)) if len(self.regions) > 1 else []
+        self.column_cells = ny * nz
+        workers = min(len(self.regions), threads or os.cpu_count() or 1)
+        self.pool = ThreadPoolExecutor(workers) if len(self.regions) > 1 and workers > 1 else None
+
+    def _draw_region(self, region: Region, order: np.ndarray, owed: np.ndarray, draw_count: np.ndarray,
+                     releases: np.ndarray, blocked: np.ndarray) -> tuple[list, list, int, list]:
+        logs_dp, logs_origin, parked, steps = [], [], [], 0
+        n_dp = len(owed)
+        while True:
+            cap = len(order) + 4 * n_dp + 64
+            log_dp = np.empty(cap, np.int32)
+            log_origin = np.empty(cap, np.int32)
+            n, st, full, p_entries, p_meta, p_n = self.kernel.draw_shift(
+                self.grid.state, self.grid.origin, self.mass, self.weights, self.fp.openings,
+                order, owed, draw_count, self.seed, self.rule_params, self.queued, log_dp, log_origin,
+                releases, blocked, self.counts.counts, self.threshold, region.mine, region.lo, region.hi,
+                self.mass_mask, self.touched)
+            steps += st
+            logs_dp.append(log_dp[:n])
+            logs_origin.append(log_origin[:n])
+            if p_n:
+                parked.append((p_entries, p_meta, p_n))
+            if not full:
+                return logs_dp, logs_origin, steps, parked
+            order = np.zeros(0, np.int64)  # the interleaved part is done; finish the top-ups
+
+    def draw(self, order: np.ndarray, owed: np.ndarray, draw_count: np.ndarray, releases: np.ndarray,
+             blocked: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """Draw a shift's `order` (drawpoint indices) and top-ups; return (dp log, origin log, steps)."""
+        self.counts.refresh()
+        jobs = [(r, order[r.mine[order] == 1] if len(self.regions) > 1 else order) for r in self.regions]
+        if self.pool is not None:
+            results = list(self.pool.map(lambda job: self._draw_region(job[0], job[1], owed, draw_count,
+                                                                       releases, blocked), jobs))
+        else:
+            results = [self._draw_region(r, o, owed, draw_count, releases, blocked) for r, o in jobs]
+        logs_dp = [a for res in results for a in res[0]]
+        logs_origin = [a for res in results for a in res[1]]
+        steps = sum(res[2] for res in results)
+        steps += self._finish_parked([batch for res in results for batch in res[3]])
+        if self.serial.mine.any():
+            dp, org, st, parked = self._draw_region(self.serial, order[self.serial.mine[order] == 1], owed,
+                                                    draw_count, releases, blocked)
+            assert not parked
+            logs_dp += dp
+            logs_origin += org
+            steps += st
+        self.counts.walked()
+        return np.concatenate(logs_dp), np.concatenate(logs_origin), steps
+
+    def _resume(self, batch: tuple, walks: np.ndarray, lo: int, hi: int) -> tuple[int, tuple | None]:
+        entries, meta, _ = batch
+        st, e, m, n = self.kernel.resume_parked(self.grid.state, self.grid.origin, self.weights, self.rule_params,
+                                                self.queued, entries, meta, walks, self.counts.counts,
+                                                self.threshold, self.touched, lo, hi)
+        return st, ((e, m, n) if n else None)
+
+    def _finish_parked(self, batches: list[tuple]) -> int:
+        """Finish the walks the bands parked: first in the shifted bands, at the same time (each
+        walk to the band holding the column of its parked void), then what parks again, in
+        order, on one thread. Always the same order, whatever the number of threads."""
+        steps = 0
+        if self.shifted and batches:
+            per_band: list[list[tuple]] = [[] for _ in self.shifted]
+            left: list[tuple] = []
+            for entries, meta, n in batches:
+                top = entries[meta[0:3 * n:3] + meta[1:3 * n:3] - 1] >> 1
+                col = top // self.column_cells
+                placed = np.zeros(n, bool)
+                for b, (lo, hi) in enumerate(self.shifted):
+                    here = np.flatnonzero((col >= lo) & (col <= hi))
+                    placed[here] = True
+                    if len(here):
+                        per_band[b].append(((entries, meta, n), here.astype(np.int64)))
+                if not placed.all():
+                    left.append(((entries, meta, n), np.flatnonzero(~placed).astype(np.int64)))
+
+            def band(b: int) -> tuple[int, list[tuple]]:
+                lo, hi = self.shifted[b]
+                st, again = 0, []
+                for batch, walks in per_band[b]:
+                    s_, re = self._resume(batch, walks, lo, hi)
+                    st += s_
+                    if re is not None:
+                        again.append((re, np.arange(re[2], dtype=np.int64)))
+                return st, again
+
+            idx = range(len(self.shifted))
+            done = list(self.pool.map(band, idx)) if self.pool is not None else [band(b) for b in idx]
+            steps += sum(d[0] for d in done)
+            serial = left + [item for d in done for item in d[1]]
+        else:
+            serial = [(batch, np.arange(batch[2], dtype=np.int64)) for batch in batches]
+        for batch, walks in serial:
+            st, re = self._resume(batch, walks, -FAR, FAR)
+            assert re is None
+            steps += st
+        return steps
+
+    def close(self) -> None:
+        """End of the run: bring the counts up to date with the last rules, stop the threads."""
+        self.counts.refresh()
+        if self.pool is not None:
+            self.pool.shutdown()

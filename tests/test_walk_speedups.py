@@ -1,0 +1,99 @@
+"""The walk's fast paths give the seed's rule exactly: counted arching, bands on threads, and
+the block model read in chunks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from caveflow.core import block_model
+from caveflow.core.case import load_case
+from caveflow.core.draw import plan_regions
+from caveflow.core.engine import simulate
+from caveflow.core.errors import CaseError
+from caveflow.core.grid import VOID
+from caveflow.core.kernel_builder import load_kernel
+from caveflow.plugins.arching import void_may_climb
+from conftest import write_case
+
+
+def _no_void_left_that_may_climb(state: np.ndarray, threshold: int) -> list[tuple[int, int, int]]:
+    """Voids that the seed's rule would still let climb: enough voids round them (eq. 5,
+    the reference gate) and rock above to fall in. The walk must leave none."""
+    nx, ny, nz = state.shape
+    origin = np.zeros(1, np.int32)
+    bad = []
+    for i, j, k in zip(*np.nonzero(state == VOID), strict=True):
+        if k == nz - 1 or not void_may_climb(state, origin, i, j, k, np.array([float(threshold)])):
+            continue
+        above = state[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2, k + 1]
+        if (above == 0).any():
+            bad.append((int(i), int(j), int(k)))
+    return bad
+
+
+@pytest.mark.parametrize("threshold", [3, 4, 6])
+def test_counted_arching_keeps_exact_counts_and_leaves_no_climbable_void(tmp_path, threshold):
+    folder = write_case(tmp_path / "c", nx=16, ny=10, nz=30, drawpoints=((4.0, 5.0), (11.0, 5.0)),
+                        shifts=50, tonnes=[3.0, 1.5],
+                        rules=f"[rules.arching]\nthreshold = {threshold}\n[rules.surface_flow]\nenabled = true\n")
+    r = simulate(load_case(folder))
+    state = r.context.grid.state
+    assert (state == VOID).sum() > 20  # arching held voids in the mass
+    assert _no_void_left_that_may_climb(state, threshold) == []
+    kernel = load_kernel([])
+    fresh = np.zeros(state.size, np.uint8)
+    kernel.void_counts(state, fresh)
+    # the counts the walk kept (through surface flow between shifts) equal a recount
+    kept = r.context.void_counts
+    assert np.array_equal(kept, fresh)
+
+
+def test_bands_give_the_same_result_on_one_or_two_threads(tmp_path):
+    dps = tuple((x + 0.5, 4.0) for x in range(6, 140, 11))
+    folder = write_case(tmp_path / "wide", nx=144, ny=8, nz=20, drawpoints=dps, shifts=40, tonnes=2.5)
+    case = load_case(folder)
+    regions, serial = plan_regions(144, np.zeros((1, 1), np.int64), 8, 20)
+    assert len(regions) == 2
+    one = simulate(case, threads=1)
+    two = simulate(case, threads=2)
+    pd.testing.assert_frame_equal(one.draw, two.draw)
+    assert np.array_equal(one.context.grid.state, two.context.grid.state)
+    assert np.array_equal(one.context.grid.origin, two.context.grid.origin)
+    # rock is conserved across the cut and drawpoints on it were drawn too
+    grid = one.context.grid
+    everything = np.sort(np.concatenate([grid.origin[grid.origin >= 0], one.extraction["origin"].to_numpy()]))
+    assert np.array_equal(everything, np.arange(grid.geometry.n_cells))
+    assert (one.draw.groupby("drawpoint")["tonnes"].sum() > 0).all()
+
+
+def test_regions_keep_a_free_column_between_bands():
+    openings = np.array([[(c * 4 + 1) * 5] for c in range(128)], np.int64)  # one cell per column
+    regions, serial = plan_regions(128, openings, 4, 5)
+    (a, b) = regions
+    assert a.hi + 2 + 1 < b.lo - 2  # between the columns each band touches, one is free
+    assert a.mine.sum() + b.mine.sum() + serial.mine.sum() == 128
+    assert serial.mine.sum() >= 5  # openings on the cut are drawn serially
+
+
+def test_block_model_read_in_chunks_is_the_same_and_names_the_right_row(tmp_path, monkeypatch):
+    folder = write_case(tmp_path / "bm")
+    whole = load_case(folder).block_model
+    monkeypatch.setattr(block_model, "CHUNK_ROWS", 97)
+    chunked = load_case(folder).block_model
+    for name in ("material", "grade", "mass"):
+        assert np.array_equal(getattr(whole, name), getattr(chunked, name))
+    assert whole.geometry == chunked.geometry
+    bm = pd.read_csv(folder / "block_model.csv")
+    bm.loc[500, "grade"] = -1.0
+    bm.to_csv(folder / "block_model.csv", index=False)
+    with pytest.raises(CaseError) as err:
+        load_case(folder)
+    assert err.value.row == 501 and err.value.column == "grade"
+    bm.loc[500, "grade"] = 1.0
+    bm.loc[700, ["x", "y", "z"]] = bm.loc[20, ["x", "y", "z"]].to_numpy()
+    bm.to_csv(folder / "block_model.csv", index=False)
+    with pytest.raises(CaseError) as err:
+        load_case(folder)
+    assert err.value.row == 701 and "also given in row 21" in err.value.message

@@ -58,6 +58,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .registry import load_registry
 
     case = load_case(args.case, args.set)
+    if args.shifts is not None:
+        if args.shifts < 1:
+            raise CaseError(case.path, f"--shifts {args.shifts}: expected a whole number >= 1")
+        first = sorted(case.schedule["shift"].unique())[: args.shifts]
+        case.schedule = case.schedule[case.schedule["shift"] <= first[-1]].reset_index(drop=True)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CaseError(out, "--out names a file; expected a folder for the run's outputs")
@@ -120,6 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: the case's)")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    p.add_argument("--shifts", type=int, default=None, metavar="N",
+                   help="replay only the schedule's first N shifts (e.g. to try a case quickly)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("check", help="validate a case without running it")

@@ -5,8 +5,9 @@ the seed's mixing chart and recovery curves: `mixing.parquet`, `recovery.parquet
 Files are written into a fresh folder beside the output folder and moved into it only when
 all are complete, so a failed run leaves earlier outputs untouched. Parquet files are built
 from explicit Arrow schemas without pandas metadata, so the same seed gives the same bytes.
-The MCAP file carries the draw records on channel ``/draw`` and each event kind on
-``/events/<kind>``, all JSON with JSON-schema schemas; log time is the shift's date when the
+The MCAP file carries the draw records on channel ``/draw`` (one message per shift holding
+that shift's records) and each event kind on ``/events/<kind>``, all JSON with JSON-schema
+schemas; log time is the shift's date when the
 schedule has one, else shift x shift length from the Unix epoch.
 """
 
@@ -77,32 +78,52 @@ def _log_times(result: RunResult, shifts: np.ndarray) -> np.ndarray:
     return ns
 
 
-def _clean(v: Any) -> Any:
-    if isinstance(v, float) and not np.isfinite(v):
-        return None
-    return v
+def _json_lines(df: pd.DataFrame) -> list[str]:
+    """One JSON object per row (pandas' C writer; NaN becomes null)."""
+    if len(df) == 0:
+        return []
+    return df.to_json(orient="records", lines=True, double_precision=10).rstrip("\n").split("\n")
 
 
 def write_mcap(result: RunResult, path: Path) -> None:
+    """Draw records batched one message per shift on ``/draw`` (schema `caveflow.DrawShift`:
+    the shift and its `records`, each a `caveflow.DrawRecord`), events one message each on
+    ``/events/<kind>`` (`caveflow.Event`). A multi-year panel cave has millions of draw
+    records; a message per shift keeps the file quick to write and to play back."""
     draw, events = result.draw, result.events
+    draw = draw[DRAW_SCHEMA.names]
+    events = events[EVENT_SCHEMA.names]
+    record_schema = json.loads(_json_schema("DrawRecord", DRAW_SCHEMA))
+    shift_schema = json.dumps({"title": "DrawShift", "type": "object",
+                               "properties": {"shift": {"type": "integer"},
+                                              "records": {"type": "array", "items": record_schema}},
+                               "required": ["shift", "records"]}).encode()
     with open(path, "wb") as fh:
         w = Writer(fh)
         w.start(profile="", library="caveflow")
-        draw_schema = w.register_schema("caveflow.DrawRecord", "jsonschema", _json_schema("DrawRecord", DRAW_SCHEMA))
+        draw_schema = w.register_schema("caveflow.DrawShift", "jsonschema", shift_schema)
+        w.register_schema("caveflow.DrawRecord", "jsonschema", _json_schema("DrawRecord", DRAW_SCHEMA))
         event_schema = w.register_schema("caveflow.Event", "jsonschema", _json_schema("Event", EVENT_SCHEMA))
         draw_ch = w.register_channel("/draw", "json", draw_schema)
         kinds = sorted(events["kind"].unique())
         ev_ch = {k: w.register_channel(f"/events/{k}", "json", event_schema) for k in kinds}
-        messages = []
-        for rec, t in zip(draw[DRAW_SCHEMA.names].to_dict("records"),
-                          _log_times(result, draw["shift"].to_numpy()), strict=True):
-            messages.append((int(t), 0, draw_ch, rec))
-        for rec, t in zip(events[EVENT_SCHEMA.names].to_dict("records"),
-                          _log_times(result, events["shift"].to_numpy()), strict=True):
-            messages.append((int(t), 1, ev_ch[rec["kind"]], rec))
+        messages: list[tuple[int, int, int, bytes]] = []
+        order = np.argsort(draw["shift"].to_numpy(), kind="stable")
+        draw = draw.iloc[order]
+        lines = _json_lines(draw)
+        shifts = draw["shift"].to_numpy()
+        if len(shifts):
+            starts = np.concatenate([[0], np.flatnonzero(np.diff(shifts)) + 1])
+            ends = np.append(starts[1:], len(shifts))
+            times = _log_times(result, shifts[starts])
+            for a, b, t in zip(starts, ends, times, strict=True):
+                body = f'{{"shift":{int(shifts[a])},"records":[{",".join(lines[a:b])}]}}'
+                messages.append((int(t), 0, draw_ch, body.encode()))
+        ev_times = _log_times(result, events["shift"].to_numpy())
+        for kind, line, t in zip(events["kind"], _json_lines(events), ev_times, strict=True):
+            messages.append((int(t), 1, ev_ch[kind], line.encode()))
         messages.sort(key=lambda m: (m[0], m[1]))
-        for seq, (t, _, ch, rec) in enumerate(messages):
-            data = json.dumps({k: _clean(v) for k, v in rec.items()}).encode()
+        for seq, (t, _, ch, data) in enumerate(messages):
             w.add_message(ch, log_time=t, data=data, publish_time=t, sequence=seq)
         w.finish()
 
@@ -132,6 +153,7 @@ def run_record(result: RunResult, argv: list[str] | None = None) -> dict[str, An
         "versions": package_versions(),
         "wall_time_s": round(result.wall_s, 3),
         "void_steps": int(result.void_steps),
+        "timing_s": {k: round(v, 3) for k, v in result.timing.items()},
     }
 
 

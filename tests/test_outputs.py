@@ -67,18 +67,26 @@ def test_mcap_is_readable_by_standard_tools(run_dir):
         topics = {c.topic for c in summary.channels.values()}
         schemas = {s.name: s for s in summary.schemas.values()}
         counts = {}
-        first_draw = None
+        records = []
         for _schema, channel, message in reader.iter_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
-            if channel.topic == "/draw" and first_draw is None:
-                first_draw = json.loads(message.data)
+            if channel.topic == "/draw":
+                batch = json.loads(message.data)
+                assert all(r["shift"] == batch["shift"] for r in batch["records"])
+                records += batch["records"]
     assert "/draw" in topics and {f"/events/{k}" for k in ev["kind"].unique()} <= topics
     assert schemas["caveflow.DrawRecord"].encoding == "jsonschema"
     props = json.loads(schemas["caveflow.DrawRecord"].data)["properties"]
     assert set(DRAW_COLUMNS) <= set(props)
-    assert counts["/draw"] == len(draw)
+    assert counts["/draw"] == draw["shift"].nunique()  # one message per shift
+    assert len(records) == len(draw)
     assert sum(v for k, v in counts.items() if k.startswith("/events/")) == len(ev)
-    assert set(DRAW_COLUMNS) <= set(first_draw)
+    assert set(DRAW_COLUMNS) <= set(records[0])
+    got = pd.DataFrame(records)
+    assert got["tonnes"].sum() == pytest.approx(draw["tonnes"].sum())
+    assert got["grade"].isna().sum() == draw["grade"].isna().sum()  # NaN is written as null
+    shift_props = json.loads(schemas["caveflow.DrawShift"].data)["properties"]
+    assert shift_props["records"]["items"]["title"] == "DrawRecord"
 
 
 def test_run_json_records_config_seed_versions_plugins(run_dir):

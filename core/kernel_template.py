@@ -88,6 +88,9 @@ def next_uniform(s):
     return s, np.float64(r >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
+# the column index "none" for _wake_level's exception (typed, so that numba compiles one
+# version of each function instead of one per literal argument: each costs seconds)
+NONE = np.int64(-2)
 WAKE_MAX = 27  # most voids one move can wake: 18 round the new void, 9 below the filled cell
 
 
@@ -122,7 +125,7 @@ def _arch_count(void_count, nz, f, k):
 @numba.njit(cache=True, nogil=True)
 def _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk, ci, cj, ei, ej, skip, void_count, thr):
     """Queue the voids at level kk within one cell of column (ci, cj), except those within one
-    cell of column (ei, ej) (pass ei = -2 to except none) and the cell at flat index `skip`.
+    cell of column (ei, ej) (pass NONE to except none) and the cell at flat index `skip`.
     A void is queued once: `queued` holds one bit per cell. With the counted arching rule
     (thr > 0) only voids whose count now reaches the threshold are queued: no other can climb."""
     if kk < 0 or kk >= nz:
@@ -153,9 +156,9 @@ def _wake(sflat, queued, stack, sp, nx, ny, nz, i, j, k, ni, nj, void_count, thr
     k - 1 round X. No other stalled void's neighbourhood changed. The caller reserves
     WAKE_MAX free places; returns the new stack pointer."""
     y = (ni * ny + nj) * nz + k + 1
-    sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k + 1, ni, nj, -2, -2, y, void_count, thr)
+    sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k + 1, ni, nj, NONE, NONE, y, void_count, thr)
     sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k, ni, nj, i, j, y, void_count, thr)
-    sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k - 1, i, j, -2, -2, y, void_count, thr)
+    sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k - 1, i, j, NONE, NONE, y, void_count, thr)
     return sp
 
 
@@ -307,9 +310,9 @@ def _climb_some(state, origin, weights, rule_params, queued, stack, sp, s, void_
                             _count_add(void_count, nx, ny, nz, i, j, k, -1)
                             _count_add(void_count, nx, ny, nz, i, j, kk, 1)
                         # wake every void round the two changed cells (a superset of those freed)
-                        sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk - 1, i, j, -2, -2, g, void_count, thr)
-                        sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk, i, j, -2, -2, g, void_count, thr)
-                        sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k - 1, i, j, -2, -2, g, void_count, thr)
+                        sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk - 1, i, j, NONE, NONE, g, void_count, thr)
+                        sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk, i, j, NONE, NONE, g, void_count, thr)
+                        sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k - 1, i, j, NONE, NONE, g, void_count, thr)
                         f = g
                         k = kk
                         released = False
@@ -467,7 +470,7 @@ def _draw_one(d, state, origin, insitu_mass, weights, openings, owed, draw_count
     if f < 0 and n_void > 0:
         # hang-up: the opening is bridged by stalled voids; break the arch and retry
         stack = _reserve(stack, 0, cells.shape[0])
-        sp = 0
+        sp = np.int64(0)
         for c in range(cells.shape[0]):
             g = cells[c]
             if g < 0:
@@ -504,7 +507,7 @@ def _draw_one(d, state, origin, insitu_mass, weights, openings, owed, draw_count
         nx, ny, nz = state.shape
         _count_add(void_count, nx, ny, nz, f // (ny * nz), (f // nz) % ny, f % nz, 1)
     stack[0] = f * 2  # the stack is empty between draws and never shorter than 1024
-    stack, sp, s, st = _climb_all(state, origin, weights, rule_params, queued, stack, 1, s, void_count, thr,
+    stack, sp, s, st = _climb_all(state, origin, weights, rule_params, queued, stack, np.int64(1), s, void_count, thr,
                                   lo, hi, touched)
     if sp > 0:
         park = _park(stack, sp, s, park)
@@ -545,8 +548,8 @@ def draw_shift(state, origin, insitu_mass, weights, openings, order, owed, draw_
     the number of threads. One region spanning the grid is the plain serial draw.
     """
     stack = np.empty(1024, np.int64)
-    park = (np.empty(64, np.int64), np.empty(30, np.int64), 0, 0)
-    n_log = 0
+    park = (np.empty(64, np.int64), np.empty(30, np.int64), np.int64(0), np.int64(0))
+    n_log = np.int64(0)
     steps = 0
     cap = log_dp.shape[0]
     done = np.zeros(owed.shape[0], np.uint8)
@@ -586,7 +589,7 @@ def resume_parked(state, origin, weights, rule_params, queued, entries, meta, wa
     voids acting in columns lo..hi (as in `draw_shift`); return (steps, walks parked again:
     entries, meta, count)."""
     stack = np.empty(1024, np.int64)
-    park = (np.empty(64, np.int64), np.empty(30, np.int64), 0, 0)
+    park = (np.empty(64, np.int64), np.empty(30, np.int64), np.int64(0), np.int64(0))
     steps = 0
     for t in range(walks.shape[0]):
         w = walks[t]

@@ -83,18 +83,34 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
     limit_x / limit_y: largest stable difference, in cells, to neighbours along x / y (>= 1).
     `h` holds the pile heights, kept here between calls: with `full` every column is measured
     again, otherwise only the columns the walk changed (`touched`, one per column; the others'
-    cells did not change). Every column is visited, in random order, either way, so the
-    random numbers and the result do not depend on which columns were measured.
+    cells did not change). The columns are taken in the same random order either way, and a
+    column round which nothing changed is skipped (it is stable, so visiting it would do
+    nothing): the result does not depend on which columns were measured, only the time does.
     Returns the number of cells moved.
     """
     nx, ny, nz = state.shape
     n = nx * ny
+    # active: columns that may be unstable on the first pass (every column when `full`; else
+    # those the walk changed and their neighbours: the others are as the last relaxation left
+    # them, stable, and visiting them would do nothing)
+    active = np.ones(n, np.uint8) if full else np.zeros(n, np.uint8)
     if full:
         h[:, :] = pile_heights(state)
     else:
         for c in range(n):
             if touched[c] == 1:
-                h[c // ny, c % ny] = column_height(state, c // ny, c % ny)
+                i = c // ny
+                j = c % ny
+                h[i, j] = column_height(state, i, j)
+                active[c] = 1
+                if i > 0:
+                    active[c - ny] = 1
+                if i < nx - 1:
+                    active[c + ny] = 1
+                if j > 0:
+                    active[c - 1] = 1
+                if j < ny - 1:
+                    active[c + 1] = 1
     s = stream_state(seed, STREAM_SURFACE, shift)
     queue = np.arange(n)
     for a in range(n - 1, 0, -1):  # Fisher-Yates: visit columns in random order
@@ -108,11 +124,15 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
     di = np.array([1, -1, 0, 0])
     dj = np.array([0, 0, 1, -1])
     cand = np.empty(4, np.int64)
+    popped = 0
     while count > 0:
         c = queue[head]
         head = (head + 1) % n
         count -= 1
         inq[c] = 0
+        popped += 1
+        if popped <= n and active[c] == 0:
+            continue  # first pass over a column nothing has changed round: stable
         i = c // ny
         j = c % ny
         hc = h[i, j]
@@ -150,6 +170,7 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
                 if qi < 0 or qi >= nx or qj < 0 or qj >= ny:
                     continue
                 q = qi * ny + qj
+                active[q] = 1
                 if inq[q] == 0:
                     inq[q] = 1
                     queue[(head + count) % n] = q

@@ -87,8 +87,13 @@ def test_relax_a_spike_conserves_rock_and_settles():
     before = np.sort(origin[origin >= 0])
     touched = np.zeros(nx * ny, np.uint8)
     touched[0] = 1
+    again_state, again_origin = state.copy(), origin.copy()
     assert relax_surface(state, origin, lim, lim, np.uint64(3), 1, heights, touched, False) > 0
     assert np.array_equal(heights, pile_tops(state))
+    # ... and gives exactly what measuring and visiting every column gives
+    relax_surface(again_state, again_origin, lim, lim, np.uint64(3), 1, np.zeros((nx, ny), np.int64),
+                  touched, True)
+    assert np.array_equal(again_state, state) and np.array_equal(again_origin, origin)
     assert np.array_equal(np.sort(origin[origin >= 0]), before)
     assert np.all((state == GRANULAR) == (origin >= 0))
     h = pile_tops(state)

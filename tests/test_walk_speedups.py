@@ -97,3 +97,23 @@ def test_block_model_read_in_chunks_is_the_same_and_names_the_right_row(tmp_path
     with pytest.raises(CaseError) as err:
         load_case(folder)
     assert err.value.row == 701 and "also given in row 21" in err.value.message
+
+
+def test_surface_flow_measuring_only_changed_columns_changes_nothing(tmp_path, monkeypatch):
+    from caveflow.plugins.surface_flow import SurfaceFlow
+
+    folder = write_case(tmp_path / "sf", nx=14, ny=10, nz=30, drawpoints=((4.0, 5.0), (10.0, 5.0)),
+                        shifts=80, tonnes=[4.0, 2.5], contact_k=10)
+    case = load_case(folder)
+    quick = simulate(case)
+    setup = SurfaceFlow.setup
+
+    def always_full(self, run):
+        setup(self, run)
+        self.others_write_state = True  # measure every column every shift
+
+    monkeypatch.setattr(SurfaceFlow, "setup", always_full)
+    full = simulate(case)
+    assert full.context.rule("surface_flow").moved == quick.context.rule("surface_flow").moved > 0
+    pd.testing.assert_frame_equal(quick.draw, full.draw)
+    assert np.array_equal(quick.context.grid.origin, full.context.grid.origin)

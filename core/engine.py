@@ -65,8 +65,9 @@ class RunContext:
     events: list[tuple[int, int, str, float, str]] = field(default_factory=list)
     # the walk's void counts for the arching rule (kernel_template.void_counts), when it is on
     void_counts: np.ndarray | None = None
-    # 1 for every column (flat index i * ny + j) in which the walk changed a cell during the
-    # shift in progress; cleared before each shift's draw. Rules acting on the surface read it
+    # 1 for every column (flat index i * ny + j) whose pile top (highest granular cell) the
+    # walk may have moved during the shift in progress; cleared before each shift's draw.
+    # Rules acting on the surface read it
     touched_columns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint8))
 
     def add_event(self, drawpoint: int, kind: str, value: float, detail: str) -> None:

@@ -222,7 +222,7 @@ def _climb_some(state, origin, weights, rule_params, queued, stack, sp, s, void_
                 n_far[mv] += 1
     cap = stack.shape[0]
     counted = thr > 0      # the seed's arching rule, eq. 5, from maintained counts
-    marks = touched.shape[0] > 1  # mark the columns whose cells change (for surface rules)
+    marks = touched.shape[0] > 1  # mark the columns whose pile top may change (surface rules)
     wakes = HAS_GATE_RULES or counted
     steps = 0
     while sp > 0:
@@ -336,27 +336,46 @@ def _climb_some(state, origin, weights, rule_params, queued, stack, sp, s, void_
             oflat[g] = -1
             steps += 1
             if marks:
-                touched[f // nz] = 1
-                touched[g // nz] = 1
+                # a pile top can change only where the rock moved was a column's top (g) or
+                # landed above a column's top (f); cells above both exist (k + 1 < nz)
+                if k + 2 >= nz or sflat[g + 1] != GRANULAR:
+                    touched[g // nz] = 1
+                if sflat[f + 1] != GRANULAR:
+                    touched[f // nz] = 1
             pi = i + c // 3 - 1
             pj = j + c % 3 - 1
             if wakes:
                 if k >= 1 and k + 2 < nz and i > 1 and i < nx - 2 and j > 1 and j < ny - 2:
                     # no bounds to check: every cell round X and Y is in the grid
+                    scan_up = True
+                    scan_mid = True
+                    scan_low = True
                     if counted:
                         for c in range(9):
                             void_count[f + lat9[c]] -= 1
                             void_count[g + lat9[c]] += 1
+                        # the counts say where there is no void to wake: round Y at level k + 1
+                        # (Y itself counts one), round Y at level k, round X at level k - 1
+                        scan_up = void_count[g] > 1
+                        scan_mid = void_count[g - 1] > 0
+                        scan_low = void_count[f - 1] > 0
                     mv = pick_c[m]
+                    nfar = n_far[mv]
                     # the voids round Y at level k + 1, round Y but not X at level k, round X
                     # at level k - 1 (see _wake)
-                    for w in range(9 + n_far[mv] + 9):
+                    for w in range(18 + nfar):
                         if w < 9:
+                            if not scan_up:
+                                continue
                             q = g + lat9[w]
-                        elif w < 9 + n_far[mv]:
+                        elif w < 9 + nfar:
+                            if not scan_mid:
+                                continue
                             q = g - 1 + far_off[mv, w - 9]
                         else:
-                            q = f - 1 + lat9[w - 9 - n_far[mv]]
+                            if not scan_low:
+                                continue
+                            q = f - 1 + lat9[w - 9 - nfar]
                         if sflat[q] == VOID and q != g:
                             if counted and np.int64(void_count[q]) + np.int64(void_count[q + 1]) < thr:
                                 continue
@@ -501,8 +520,8 @@ def _draw_one(d, state, origin, insitu_mass, weights, openings, owed, draw_count
     n_log += 1
     state.flat[f] = VOID
     origin.flat[f] = -1
-    if touched.shape[0] > 1:
-        touched[f // state.shape[2]] = 1
+    if touched.shape[0] > 1 and (f % state.shape[2] == state.shape[2] - 1 or state.flat[f + 1] != GRANULAR):
+        touched[f // state.shape[2]] = 1  # the drawn cell was its column's top
     if thr > 0:
         nx, ny, nz = state.shape
         _count_add(void_count, nx, ny, nz, f // (ny * nz), (f // nz) % ny, f % nz, 1)
@@ -535,7 +554,8 @@ def draw_shift(state, origin, insitu_mass, weights, openings, order, owed, draw_
     walks: entries, meta (start, count, random state per walk), number of walks).
 
     `touched` (uint8, one per column i * ny + j, or one element for none) gets 1 in every
-    column where a cell changed, for rules that act on the surface between shifts.
+    column whose pile top (highest granular cell) may have changed, for rules that act on
+    the surface between shifts.
 
     `insitu_mass[o & mass_mask]` is the mass of in-situ cell o: mass_mask is -1 (all bits)
     for a mass per cell, 0 for one mass for every cell (then insitu_mass has one element).

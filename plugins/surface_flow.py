@@ -42,38 +42,43 @@ AIR_WORD = np.uint64(0x0202020202020202)  # eight air cells
 
 
 @numba.njit(cache=True, nogil=True)
-def pile_heights(state):
-    """Pile height of every column (1 + index of its highest granular cell, 0 if none).
+def _column_top(flat, words, base, nz):
+    """Pile height of the column whose cells are flat[base:base + nz]: scanning down from
+    the top, single cells to a word boundary, then whole 64-bit words of air (eight cells at
+    a time, which matters once a panel cave has drawn a deep gap), then single cells."""
+    n8 = words.shape[0]
+    f = base + nz - 1
+    while f >= base and (f + 1) % 8 != 0 and flat[f] != GRANULAR:
+        f -= 1
+    if f >= base and flat[f] != GRANULAR:
+        w = (f + 1) // 8 - 1
+        while f - 7 >= base and w < n8 and words[w] == AIR_WORD:
+            f -= 8
+            w -= 1
+        while f >= base and flat[f] != GRANULAR:
+            f -= 1
+    return f - base + 1
 
-    Scans each column down from the top; through the air gap it reads eight cells at a time
-    (one 64-bit word of the flat grid), which matters once a panel cave has drawn a deep gap."""
+
+@numba.njit(cache=True, nogil=True)
+def pile_heights(state):
+    """Pile height of every column (1 + index of its highest granular cell, 0 if none)."""
     nx, ny, nz = state.shape
     flat = state.reshape(-1)
-    n8 = flat.shape[0] // 8
-    words = flat[: n8 * 8].view(np.uint64)
+    words = flat[: flat.shape[0] // 8 * 8].view(np.uint64)
     h = np.zeros((nx, ny), np.int64)
     for i in range(nx):
         for j in range(ny):
-            base = (i * ny + j) * nz
-            f = base + nz - 1          # the cell being looked at
-            # single cells down to a word boundary, then whole words of air, then single cells
-            while f >= base and (f + 1) % 8 != 0 and flat[f] != GRANULAR:
-                f -= 1
-            if f >= base and flat[f] != GRANULAR:
-                w = (f + 1) // 8 - 1
-                while f - 7 >= base and w < n8 and words[w] == AIR_WORD:
-                    f -= 8
-                    w -= 1
-                while f >= base and flat[f] != GRANULAR:
-                    f -= 1
-            h[i, j] = f - base + 1
+            h[i, j] = _column_top(flat, words, (i * ny + j) * nz, nz)
     return h
 
 
 @numba.njit(cache=True)
 def column_height(state, i, j):
-    """Pile height of column (i, j), scanning down from the top (see `pile_heights`)."""
-    return _top(state, i, j, state.shape[2] - 1)
+    """Pile height of column (i, j) (see `_column_top`)."""
+    nx, ny, nz = state.shape
+    flat = state.reshape(-1)
+    return _column_top(flat, flat[: flat.shape[0] // 8 * 8].view(np.uint64), (i * ny + j) * nz, nz)
 
 
 @numba.njit(cache=True)
@@ -82,8 +87,8 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
 
     limit_x / limit_y: largest stable difference, in cells, to neighbours along x / y (>= 1).
     `h` holds the pile heights, kept here between calls: with `full` every column is measured
-    again, otherwise only the columns the walk changed (`touched`, one per column; the others'
-    cells did not change). The columns are taken in the same random order either way, and a
+    again, otherwise only the columns whose top the walk may have changed (`touched`, one per
+    column; the others' tops did not move). The columns are taken in the same random order either way, and a
     column round which nothing changed is skipped (it is stable, so visiting it would do
     nothing): the result does not depend on which columns were measured, only the time does.
     Returns the number of cells moved.
@@ -97,11 +102,13 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
     if full:
         h[:, :] = pile_heights(state)
     else:
+        flat = state.reshape(-1)
+        words = flat[: flat.shape[0] // 8 * 8].view(np.uint64)
         for c in range(n):
             if touched[c] == 1:
                 i = c // ny
                 j = c % ny
-                h[i, j] = column_height(state, i, j)
+                h[i, j] = _column_top(flat, words, c * nz, nz)
                 active[c] = 1
                 if i > 0:
                     active[c - ny] = 1

@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 CASE := schedules/teniente_30x15
 
-.PHONY: demo test lint bench validate clean
+.PHONY: demo test lint bench bench-quick validate clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,8 +21,11 @@ test: $(BIN)/.installed
 lint: $(BIN)/.installed
 	$(BIN)/ruff check core plugins tests benchmarks schedules examples
 
-bench: $(BIN)/.installed
-	$(BIN)/python benchmarks/kernel_speed.py
+bench: $(BIN)/.installed         # speed and memory figures of the README (several minutes)
+	$(BIN)/python benchmarks/run.py
+
+bench-quick: $(BIN)/.installed   # the same, small, under a minute
+	$(BIN)/python benchmarks/run.py --quick
 
 validate: $(BIN)/.installed      # the long validation sweeps and their charts (out/validation)
 	$(BIN)/python benchmarks/validation.py --quick

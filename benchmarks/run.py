@@ -1,0 +1,268 @@
+"""caveflow's speed and memory figures, printed as one JSON object.
+
+Keys (all measured in this invocation, on this machine):
+
+* ``kernel_ratio_to_probe``: void steps per second of caveflow's walk (the bare seed walk,
+  one realisation per core, as ensembles and calibration run it) over those of
+  ``shared/bench/limit_probe.py`` (the simplest walk, on all cores), same grid size. Also
+  the ratio per thread of a single run, and with the seed's arching rule on;
+* ``panel_cave_160mt_wall_s`` and ``panel_cave_160mt_peak_gb``: ``caveflow run`` on a
+  generated 160 Mt panel cave (`scenarios.panel_cave`: 400 drawpoints, 2 m cells, 220 m
+  column, five years of shifts), whole process: start-up, reading, replay, outputs;
+* ``grid_240m_peak_gb``: peak resident memory of ``caveflow run --shifts 3`` on a generated
+  240-million-cell block model (Parquet), read, laid on the grid and stepped;
+* ``startup_s``: ``caveflow run`` on the shipped 16-drawpoint case for its first shift, with
+  the compilation cache warm (imports, reading the case, loading the kernel, outputs);
+* ``scaling``: replay wall time as cells, drawpoints and tonnes drawn grow (three sizes each).
+
+``--quick`` runs a small version of each (1/16 of the panel cave, a 2.4-million-cell grid)
+in under a minute. Cases are generated into a temporary folder and deleted.
+
+Usage: python benchmarks/run.py [--quick] [--keep DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+PROBE = REPO.parent / "shared" / "bench" / "limit_probe.py"
+sys.path.insert(0, str(HERE))
+
+from scenarios import panel_cave  # noqa: E402
+
+CHILD = """
+import json, resource, sys, time
+t = time.perf_counter()
+from caveflow.core.cli import main
+code = main({argv!r})
+print(json.dumps({{"exit": code, "wall_s": time.perf_counter() - t,
+                   "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6}}))
+"""
+
+
+def run_child(argv: list[str]) -> dict:
+    """`caveflow ARGV` in a fresh Python process: its exit status, wall time and peak memory."""
+    t = time.perf_counter()
+    res = subprocess.run([sys.executable, "-c", CHILD.format(argv=argv)], capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if res.returncode != 0:
+        raise RuntimeError(f"caveflow {' '.join(argv)} failed:\n{res.stderr[-2000:]}")
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    out["process_wall_s"] = wall  # interpreter start-up included
+    return out
+
+
+# ---- kernel against the probe --------------------------------------------------------------
+
+def walk_throughput(cells: tuple[int, int, int], voids: int, threshold: int, threads: int) -> dict:
+    """Void steps per second of `draw_shift`, `threads` independent realisations at once."""
+    from caveflow.core.flow_probabilities import climb_probabilities
+    from caveflow.core.kernel_builder import load_kernel, queue_bits
+
+    nx, ny, nz = cells
+    kernel = load_kernel([])
+    ii, jj = np.meshgrid(np.arange(1, nx - 1, 4), np.arange(1, ny - 1, 4), indexing="ij")
+    ii, jj = ii.ravel(), jj.ravel()
+    openings = np.stack([((ii + a) * ny + (jj + b)) * nz for a in (0, 1) for b in (0, 1)], axis=1).astype(np.int64)
+    n_dp = len(openings)
+    weights = climb_probabilities(2.0, 1.0, 1.0, 1.0).table()
+
+    def job(seed: int, n: int, out: list) -> None:
+        rng = np.random.default_rng(seed)
+        state = np.zeros((nx, ny, nz), np.int8)
+        origin = np.arange(nx * ny * nz, dtype=np.int32).reshape(nx, ny, nz)
+        order = rng.integers(0, n_dp, n).astype(np.int64)
+        owed = np.bincount(order, minlength=n_dp).astype(float)
+        counts = np.zeros(nx * ny * nz if threshold else 1, np.uint8)
+        if threshold:
+            kernel.void_counts(state, counts)
+        log = np.empty(n + 4 * n_dp + 64, np.int32)
+        t = time.perf_counter()
+        _, steps, *_ = kernel.draw_shift(state, origin, np.ones(1, np.float32), weights, openings, order, owed,
+                                         np.zeros(n_dp, np.int64), np.uint64(seed), (np.zeros(1),),
+                                         queue_bits(state.size if threshold else 1), log, np.empty_like(log),
+                                         np.zeros(n_dp, np.int64), np.zeros(n_dp, np.uint8), counts, threshold,
+                                         np.ones(n_dp, np.uint8), -(1 << 40), 1 << 40, 0,
+                                         np.zeros(1, np.uint8))
+        out.append((steps, time.perf_counter() - t))
+
+    job(0, 1000, [])  # load from the cache (or compile)
+    results: list = []
+    t = time.perf_counter()
+    workers = [threading.Thread(target=job, args=(1 + w, voids, results)) for w in range(threads)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    wall = time.perf_counter() - t
+    steps = sum(r[0] for r in results)
+    return {"void_steps_per_s": steps / wall, "steps": int(steps), "seconds": wall, "threads": threads}
+
+
+def kernel_figures(quick: bool) -> dict:
+    import numba
+
+    cells = (150, 75, 80)
+    voids = 100_000 if quick else 400_000
+    threads = numba.config.NUMBA_NUM_THREADS
+    out: dict = {"cells": list(cells), "voids": voids}
+    res = subprocess.run([sys.executable, str(PROBE), "--cells", *map(str, cells), "--voids", str(voids)],
+                         capture_output=True, text=True, check=True)
+    probe = json.loads(res.stdout)
+    out["probe"] = probe
+    out["bare_all_threads"] = walk_throughput(cells, voids, 0, threads)
+    out["bare_one_thread"] = walk_throughput(cells, voids, 0, 1)
+    out["arching_all_threads"] = walk_throughput(cells, voids, 4, threads)
+    p = probe["void_steps_per_s"]
+    out["kernel_ratio_to_probe"] = out["bare_all_threads"]["void_steps_per_s"] / p
+    out["kernel_ratio_per_thread"] = out["bare_one_thread"]["void_steps_per_s"] / (p / probe["threads"])
+    out["arching_ratio_to_probe"] = out["arching_all_threads"]["void_steps_per_s"] / p
+    return out
+
+
+# ---- whole runs ----------------------------------------------------------------------------
+
+def panel_figures(tmp: Path, quick: bool) -> dict:
+    kw = dict(n_drifts=5, per_drift=5, draw_mt=10.0) if quick else {}
+    folder = panel_cave(tmp / "panel", **kw)
+    run = run_child(["run", str(folder), "--out", str(tmp / "panel_out"), "--quiet"])
+    rec = json.loads((tmp / "panel_out" / "run.json").read_text())
+    return {"case": "1/16 of the panel cave (25 drawpoints, 10 Mt)" if quick else
+            "400 drawpoints, 2 m cells, 220 m column, 160 Mt, 5 years",
+            "wall_s": run["process_wall_s"], "peak_gb": run["peak_gb"], "replay_s": rec["wall_time_s"],
+            "timing_s": rec.get("timing_s"), "void_steps": rec["void_steps"]}
+
+
+def write_big_block_model(path: Path, shape: tuple[int, int, int], cell_m: float = 2.0) -> None:
+    """A block model of nx x ny x nz cells (ore under waste), written a slab at a time."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    nx, ny, nz = shape
+    ys = cell_m * (0.5 + np.arange(ny))
+    zs = cell_m * (0.5 + np.arange(nz))
+    ore = zs < 0.75 * zs[-1]
+    slab_y = np.repeat(ys, nz)
+    slab_z = np.tile(zs, ny)
+    slab_grade = np.tile(np.where(ore, 1.0, 0.0), ny).astype(np.float32)
+    slab_mat = pa.DictionaryArray.from_arrays(pa.array(np.tile(np.where(ore, 0, 1), ny).astype(np.int8)),
+                                              pa.array(["ore", "waste"]))
+    schema = pa.schema([("x", pa.float64()), ("y", pa.float64()), ("z", pa.float64()),
+                        ("grade", pa.float32()), ("material", pa.dictionary(pa.int8(), pa.string()))])
+    with pq.ParquetWriter(path, schema, compression="zstd") as w:
+        per = max(1, 2_000_000 // (ny * nz))
+        for i0 in range(0, nx, per):
+            i1 = min(nx, i0 + per)
+            k = i1 - i0
+            xs = np.repeat(cell_m * (0.5 + np.arange(i0, i1)), ny * nz)
+            w.write_table(pa.table([xs, np.tile(slab_y, k), np.tile(slab_z, k), np.tile(slab_grade, k),
+                                    pa.concat_arrays([slab_mat] * k)], schema=schema))
+
+
+def big_grid_figures(tmp: Path, quick: bool) -> dict:
+    shape = (100, 60, 40) if quick else (1000, 600, 400)
+    folder = tmp / "big"
+    folder.mkdir()
+    t = time.perf_counter()
+    write_big_block_model(folder / "block_model.parquet", shape)
+    gen_s = time.perf_counter() - t
+    nx, ny, nz = shape
+    ids, xs, ys = [], [], []
+    for a in range(nx // 15):
+        for b in range(ny // 10):
+            ids.append(f"B{a:03d}{b:03d}")
+            xs.append(2.0 * (15 * a + 7.5))
+            ys.append(2.0 * (10 * b + 5))
+    import pandas as pd
+
+    pd.DataFrame({"id": ids, "x": xs, "y": ys, "z": 0.0, "width": 5.0}).to_csv(folder / "drawpoints.csv", index=False)
+    pd.DataFrame([(s, d, 60.0) for s in range(3) for d in ids], columns=["shift", "drawpoint", "tonnes"]) \
+        .to_csv(folder / "schedule.csv", index=False)
+    (folder / "case.toml").write_text('name = "big"\ndilution_materials = ["waste"]\n[tables]\n'
+                                      'block_model = "block_model.parquet"\ndrawpoints = "drawpoints.csv"\n'
+                                      'schedule = "schedule.csv"\n[grid]\ndefault_density = 2.7\n')
+    run = run_child(["run", str(folder), "--out", str(tmp / "big_out"), "--quiet", "--shifts", "3"])
+    rec = json.loads((tmp / "big_out" / "run.json").read_text())
+    return {"cells": int(np.prod(shape)), "shape": list(shape), "drawpoints": len(ids),
+            "parquet_mb": (folder / "block_model.parquet").stat().st_size / 1e6, "generate_s": gen_s,
+            "peak_gb": run["peak_gb"], "wall_s": run["process_wall_s"], "timing_s": rec.get("timing_s")}
+
+
+def startup_figure(tmp: Path) -> dict:
+    case = REPO / "schedules" / "teniente_30x15"
+    argv = ["run", str(case), "--out", str(tmp / "small_out"), "--quiet", "--shifts", "1"]
+    run_child(argv)  # warm the compilation cache
+    runs = [run_child(argv)["process_wall_s"] for _ in range(3)]
+    return {"startup_s": min(runs), "runs_s": runs}
+
+
+def scaling(quick: bool) -> dict:
+    """Replay wall time (simulate only) as each of cells, drawpoints and tonnes grows."""
+    from caveflow.core.case import load_case
+    from caveflow.core.engine import simulate
+
+    base = dict(n_drifts=4, per_drift=4, draw_mt=0.5, years=0.25) if quick else \
+        dict(n_drifts=6, per_drift=6, draw_mt=3.0, years=1.0)
+    sweeps = {
+        "cells": [dict(column_m=c, contact_m=0.75 * c) for c in ((40, 80, 160) if quick else (60, 120, 220))],
+        "drawpoints": [dict(n_drifts=n, per_drift=n, draw_mt=base["draw_mt"] * n * n / base["n_drifts"] ** 2)
+                       for n in ((2, 4, 6) if quick else (4, 8, 12))],
+        "tonnes": [dict(draw_mt=base["draw_mt"] * f) for f in (1, 2, 4)],
+    }
+    out = {}
+    with tempfile.TemporaryDirectory() as d:
+        for name, variants in sweeps.items():
+            rows = []
+            for v in variants:
+                folder = panel_cave(Path(d) / f"{name}{len(rows)}", **{**base, **v})
+                case = load_case(folder)
+                r = simulate(case)
+                rows.append({"cells": case.geometry.n_cells, "drawpoints": len(case.drawpoints),
+                             "mt_drawn": float(r.draw["tonnes"].sum() / 1e6), "void_steps": r.void_steps,
+                             "replay_s": r.wall_s, "void_walk_s": r.timing["void_walk"]})
+            out[name] = rows
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small versions of each figure, under a minute")
+    ap.add_argument("--keep", type=Path, default=None, help="keep the generated cases in this folder")
+    a = ap.parse_args()
+    t0 = time.perf_counter()
+    out: dict = {"quick": a.quick, "cpu_count": os.cpu_count()}
+    tmp_ctx = tempfile.TemporaryDirectory() if a.keep is None else None
+    tmp = Path(tmp_ctx.name) if tmp_ctx else a.keep
+    tmp.mkdir(parents=True, exist_ok=True)
+    try:
+        out["startup"] = startup_figure(tmp)
+        out["startup_s"] = out["startup"]["startup_s"]
+        out["kernel"] = kernel_figures(a.quick)
+        out["kernel_ratio_to_probe"] = out["kernel"]["kernel_ratio_to_probe"]
+        out["panel_cave"] = panel_figures(tmp, a.quick)
+        out["panel_cave_160mt_wall_s"] = out["panel_cave"]["wall_s"]
+        out["panel_cave_160mt_peak_gb"] = out["panel_cave"]["peak_gb"]
+        out["grid_240m"] = big_grid_figures(tmp, a.quick)
+        out["grid_240m_peak_gb"] = out["grid_240m"]["peak_gb"]
+        out["scaling"] = scaling(a.quick)
+    finally:
+        if tmp_ctx:
+            tmp_ctx.cleanup()
+    out["benchmark_s"] = time.perf_counter() - t0
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()

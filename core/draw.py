@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import os
+import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -141,6 +142,8 @@ class ShiftDrawer:
         self.regions, self.serial = plan_regions(nx, fp.openings, ny, nz, allowed=not has_gates)
         self.shifted = shifted_bands(nx, len(self.regions)) if len(self.regions) > 1 else []
         self.column_cells = ny * nz
+        # wall time (s) in the bands, finishing parked walks, and drawing drawpoints on cuts
+        self.seconds = {"bands": 0.0, "parked": 0.0, "serial": 0.0}
         workers = min(len(self.regions), threads or os.cpu_count() or 1)
         self.pool = ThreadPoolExecutor(workers) if len(self.regions) > 1 and workers > 1 else None
 
@@ -170,6 +173,7 @@ class ShiftDrawer:
              blocked: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         """Draw a shift's `order` (drawpoint indices) and top-ups; return (dp log, origin log, steps)."""
         self.counts.refresh()
+        t0 = time.perf_counter()
         jobs = [(r, order[r.mine[order] == 1] if len(self.regions) > 1 else order) for r in self.regions]
         if self.pool is not None:
             results = list(self.pool.map(lambda job: self._draw_region(job[0], job[1], owed, draw_count,
@@ -179,7 +183,11 @@ class ShiftDrawer:
         logs_dp = [a for res in results for a in res[0]]
         logs_origin = [a for res in results for a in res[1]]
         steps = sum(res[2] for res in results)
+        t1 = time.perf_counter()
         steps += self._finish_parked([batch for res in results for batch in res[3]])
+        t2 = time.perf_counter()
+        self.seconds["bands"] += t1 - t0
+        self.seconds["parked"] += t2 - t1
         if self.serial.mine.any():
             dp, org, st, parked = self._draw_region(self.serial, order[self.serial.mine[order] == 1], owed,
                                                     draw_count, releases, blocked)
@@ -187,6 +195,7 @@ class ShiftDrawer:
             logs_dp += dp
             logs_origin += org
             steps += st
+            self.seconds["serial"] += time.perf_counter() - t2
         self.counts.walked()
         return np.concatenate(logs_dp), np.concatenate(logs_origin), steps
 

@@ -311,6 +311,8 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     if bar is not None:
         bar.close()
     drawer.close()
+    if len(drawer.regions) > 1:
+        timing.update({f"void_walk_{k}": v for k, v in drawer.seconds.items()})
 
     last_shift = int(shifts[-1])
     for d in np.flatnonzero(not_drawn_after_shut > 0):
@@ -326,7 +328,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     info = [{"name": r.name, "origin": registry.origins.get(r.name, ""), "parameters": r.values, "options": r.option_values,
              "kernel_gate": r.kernel_gate} for r in rules]
     wall = time.perf_counter() - t0
-    timing["tally"] = wall - sum(timing.values())
+    timing["tally"] = wall - sum(v for k, v in timing.items() if not k.startswith("void_walk_"))
     result = RunResult(draw, ev, extraction, ctx, wall, steps_total, info, timing)
     registry.manager.hook.caveflow_run_finished(run=ctx, result=result)
     return result

@@ -254,7 +254,9 @@ def _climb_some(state, origin, weights, rule_params, queued, stack, sp, s, void_
                     touched[f // nz] = 1
                 break
             if counted and not released:
-                if _arch_count(void_count, nz, f, k) < thr:
+                # C_v = count at (i, j, k) + count at (i, j, k + 1), k + 1 < nz here (written
+                # out: a call with array arguments would touch their shared reference counts)
+                if np.int64(void_count[f]) + np.int64(void_count[f + 1]) < thr:
                     break
             if HAS_GATE_RULES:
                 if released:

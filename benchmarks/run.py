@@ -40,6 +40,7 @@ REPO = HERE.parent
 PROBE = REPO.parent / "shared" / "bench" / "limit_probe.py"
 sys.path.insert(0, str(HERE))
 
+from kernel_ab import CELLS, walk  # noqa: E402
 from scenarios import panel_cave  # noqa: E402
 
 CHILD = """
@@ -68,40 +69,15 @@ def run_child(argv: list[str]) -> dict:
 
 def walk_throughput(cells: tuple[int, int, int], voids: int, threshold: int, threads: int) -> dict:
     """Void steps per second of `draw_shift`, `threads` independent realisations at once."""
-    from caveflow.core.flow_probabilities import climb_probabilities
-    from caveflow.core.kernel_builder import load_kernel, queue_bits
+    from caveflow.core.kernel_builder import load_kernel
 
-    nx, ny, nz = cells
+    assert tuple(cells) == CELLS
     kernel = load_kernel([])
-    ii, jj = np.meshgrid(np.arange(1, nx - 1, 4), np.arange(1, ny - 1, 4), indexing="ij")
-    ii, jj = ii.ravel(), jj.ravel()
-    openings = np.stack([((ii + a) * ny + (jj + b)) * nz for a in (0, 1) for b in (0, 1)], axis=1).astype(np.int64)
-    n_dp = len(openings)
-    weights = climb_probabilities(2.0, 1.0, 1.0, 1.0).table()
-
-    def job(seed: int, n: int, out: list) -> None:
-        rng = np.random.default_rng(seed)
-        state = np.zeros((nx, ny, nz), np.int8)
-        origin = np.arange(nx * ny * nz, dtype=np.int32).reshape(nx, ny, nz)
-        order = rng.integers(0, n_dp, n).astype(np.int64)
-        owed = np.bincount(order, minlength=n_dp).astype(float)
-        counts = np.zeros(nx * ny * nz if threshold else 1, np.uint8)
-        if threshold:
-            kernel.void_counts(state, counts)
-        log = np.empty(n + 4 * n_dp + 64, np.int32)
-        t = time.perf_counter()
-        _, steps, *_ = kernel.draw_shift(state, origin, np.ones(1, np.float32), weights, openings, order, owed,
-                                         np.zeros(n_dp, np.int64), np.uint64(seed), (np.zeros(1),),
-                                         queue_bits(state.size if threshold else 1), log, np.empty_like(log),
-                                         np.zeros(n_dp, np.int64), np.zeros(n_dp, np.uint8), counts, threshold,
-                                         np.ones(n_dp, np.uint8), -(1 << 40), 1 << 40, 0,
-                                         np.zeros(1, np.uint8))
-        out.append((steps, time.perf_counter() - t))
-
-    job(0, 1000, [])  # load from the cache (or compile)
+    walk(kernel, 1000, threshold)  # load from the cache (or compile)
     results: list = []
     t = time.perf_counter()
-    workers = [threading.Thread(target=job, args=(1 + w, voids, results)) for w in range(threads)]
+    workers = [threading.Thread(target=lambda s: results.append(walk(kernel, voids, threshold, s)), args=(1 + w,))
+               for w in range(threads)]
     for w in workers:
         w.start()
     for w in workers:
@@ -114,7 +90,7 @@ def walk_throughput(cells: tuple[int, int, int], voids: int, threshold: int, thr
 def kernel_figures(quick: bool) -> dict:
     import numba
 
-    cells = (150, 75, 80)
+    cells = CELLS
     voids = 100_000 if quick else 400_000
     threads = numba.config.NUMBA_NUM_THREADS
     out: dict = {"cells": list(cells), "voids": voids}

@@ -267,6 +267,9 @@ def _climb_some(state, origin, weights, rule_params, queued, stack, sp, s, void_
             total = 0.0
             n = 0
             waiting = False
+            # two copies of the scan on purpose: the one away from the sides has no branch on
+            # the bounds. One loop testing for a side per cell ran at 0.84-0.91 of this speed
+            # on the bare walk and 0.93-1.0 with arching (benchmarks/kernel_ab.py, 3 runs)
             if i > 0 and i < nx - 1 and j > 0 and j < ny - 1:
                 for c in range(9):
                     v = sflat[f + off9[c]]

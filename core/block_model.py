@@ -200,13 +200,10 @@ def read_block_model(path: Path, mapping: Mapping[str, str] | None,
             mass[flat] = m
         del chunk, local, flat, earlier
     if n_rows != n or not present.all():
-        miss = int(np.flatnonzero(~present)[0])
+        x, y, z = geom.centre(int(np.flatnonzero(~present)[0]))
         nx, ny, nz = geom.shape
-        i, rem = divmod(miss, ny * nz)
-        j, k = divmod(rem, nz)
-        xyz_m = [geom.origin[a] + geom.cell_size[a] * v for a, v in enumerate((i, j, k))]
         raise CaseError(path, f"the grid is incomplete: no row for the cell centred at "
-                        f"x={xyz_m[0]:g}, y={xyz_m[1]:g}, z={xyz_m[2]:g}; a {nx} x {ny} x {nz} grid over the "
+                        f"x={x:g}, y={y:g}, z={z:g}; a {nx} x {ny} x {nz} grid over the "
                         f"bounding box needs {n} rows, found {n_rows}")
     del present
     # codes in sorted order of the names, so a case's codes do not depend on row order
@@ -252,9 +249,6 @@ def _duplicate(path: Path, source: Mapping[str, str], geom: GridGeometry, cell: 
         if len(rows) >= 2:
             break
     a, b = rows[:2]
-    nx, ny, nz = geom.shape
-    i, rem = divmod(cell, ny * nz)
-    j, k = divmod(rem, nz)
-    xyz = [geom.origin[ax] + geom.cell_size[ax] * v for ax, v in enumerate((i, j, k))]
-    raise CaseError(path, f"duplicate cell: the centroid ({xyz[0]:g}, {xyz[1]:g}, {xyz[2]:g}) is also "
+    x, y, z = geom.centre(cell)
+    raise CaseError(path, f"duplicate cell: the centroid ({x:g}, {y:g}, {z:g}) is also "
                     f"given in row {a}", row=b)

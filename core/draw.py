@@ -134,7 +134,7 @@ class ShiftDrawer:
         self.mass = np.ascontiguousarray(grid.insitu_mass[:1]) if uniform else grid.insitu_mass
         self.mass_mask = 0 if uniform else -1
         self.queued = queue_bits(grid.geometry.n_cells if has_gates or self.threshold else 1)
-        # columns whose cells the walk changed (RunContext.touched_columns), or none kept
+        # columns whose pile top the walk may move (RunContext.touched_columns), or none kept
         self.touched = touched if touched is not None else np.zeros(1, np.uint8)
         self.counts = VoidCounts(kernel, grid.state, self.threshold, rules_write_state)
         nx, ny, nz = grid.geometry.shape

@@ -93,6 +93,23 @@ def opening_cells(geom, x: float, y: float, width: float, level: int) -> np.ndar
     return geom.flat_index(gi.ravel(), gj.ravel(), np.full(gi.size, level))
 
 
+def _tonnes_at_or_above_level(grid: GridState, influence: np.ndarray, level: np.ndarray,
+                              slice_tonnes) -> np.ndarray:
+    """Per drawpoint: the sum over its area of influence of a cell tonnage at or above its
+    level (t). `slice_tonnes(i)` gives the (ny, nz) tonnages of x-slice i; one slice at a
+    time, so no whole-grid temporary is made."""
+    nx, _, nz = grid.geometry.shape
+    k = np.arange(nz)
+    total = np.zeros(len(level))
+    for i in range(nx):
+        owner = influence[i]
+        valid = owner >= 0
+        above = k[None, :] >= level[np.where(valid, owner, 0)][:, None]
+        col_t = np.where(above, slice_tonnes(i), 0.0).sum(axis=1, dtype=np.float64)
+        np.add.at(total, owner[valid], col_t[valid])
+    return total
+
+
 def ore_columns(grid: GridState, dilution_codes: np.ndarray, influence: np.ndarray,
                 level: np.ndarray) -> np.ndarray:
     """In-situ ore tonnes at or above each drawpoint's level in its area of influence (t).
@@ -101,23 +118,14 @@ def ore_columns(grid: GridState, dilution_codes: np.ndarray, influence: np.ndarr
     has not caved yet). Rules that change the in-situ rock at set-up (e.g. an exhausted
     sector of broken waste) are followed by a recount."""
     geom = grid.geometry
-    nx, ny, nz = geom.shape
     not_ore = np.zeros(len(grid.materials), bool)
     not_ore[dilution_codes] = True
     if AIR_MATERIAL in grid.materials:
         not_ore[grid.material_code(AIR_MATERIAL)] = True
     material = grid.insitu_material.reshape(geom.shape)
     mass = grid.insitu_mass.reshape(geom.shape)
-    ore_column = np.zeros(len(level))
-    k = np.arange(nz)
-    for i in range(nx):  # one x-slice at a time: no whole-grid temporary
-        owner = influence[i]
-        valid = owner >= 0
-        above = k[None, :] >= level[np.where(valid, owner, 0)][:, None]
-        ore_mass = np.where(not_ore[material[i]], 0.0, mass[i].astype(np.float64))
-        col_t = np.where(above, ore_mass, 0.0).sum(axis=1)
-        np.add.at(ore_column, owner[valid], col_t[valid])
-    return ore_column
+    return _tonnes_at_or_above_level(grid, influence, level,
+                                     lambda i: np.where(not_ore[material[i]], 0.0, mass[i].astype(np.float64)))
 
 
 def tonnes_per_metre(grid: GridState, influence: np.ndarray, level: np.ndarray) -> np.ndarray:
@@ -127,16 +135,9 @@ def tonnes_per_metre(grid: GridState, influence: np.ndarray, level: np.ndarray) 
     height of that column: area x mean broken density. Extracted height (m) is cumulative
     tonnes over this (seed, "FlowSim: a tool for determining drawpoint spacing")."""
     geom = grid.geometry
-    nx, _, nz = geom.shape
+    nz = geom.shape[2]
     cells = grid.insitu_mass.reshape(geom.shape)
-    k = np.arange(nz)
-    mass = np.zeros(len(level))
-    for i in range(nx):  # one x-slice at a time: no whole-grid temporary
-        owner = influence[i]
-        valid = owner >= 0
-        above = k[None, :] >= level[np.where(valid, owner, 0)][:, None]
-        col_t = np.where(above, cells[i], 0.0).sum(axis=1, dtype=np.float64)
-        np.add.at(mass, owner[valid], col_t[valid])
+    mass = _tonnes_at_or_above_level(grid, influence, level, lambda i: cells[i])
     owner = influence[influence >= 0]
     height = (nz - level) * geom.cell_size[2]
     return np.where(np.bincount(owner, minlength=len(level)) > 0, mass / height, 0.0)

@@ -86,6 +86,13 @@ class GridGeometry:
         _, ny, nz = self.shape
         return (np.asarray(i, np.int64) * ny + j) * nz + k
 
+    def centre(self, flat: int) -> tuple[float, float, float]:
+        """Centroid (x, y, z) in m of the cell at flat index `flat`."""
+        _, ny, nz = self.shape
+        i, rem = divmod(int(flat), ny * nz)
+        j, k = divmod(rem, nz)
+        return tuple(self.origin[a] + self.cell_size[a] * v for a, v in enumerate((i, j, k)))
+
 
 class GridState:
     """The automaton's state: the fields declared in `FIELDS`, plus the material names.

@@ -21,6 +21,14 @@ DENSITY = 2.0
 SURFACE = "[rules.surface_flow]\nrepose_angle = 45.0"
 
 
+def _case_head(name: str, seed: int | None = None) -> str:
+    """The start of a generated case.toml: name, seed, waste as dilution, the CSV tables, density."""
+    seed_line = "" if seed is None else f"seed = {seed}\n"
+    return (f'name = "{name}"\n{seed_line}dilution_materials = ["waste"]\n[tables]\n'
+            'block_model = "block_model.csv"\ndrawpoints = "drawpoints.csv"\nschedule = "schedule.csv"\n'
+            f"[grid]\ndefault_density = {DENSITY}\n")
+
+
 def layout_case(folder: Path, *, nx_dp: int = 4, ny_dp: int = 3, spacing_x: int = 6, spacing_y: int = 6,
                 contact_m: int = 20, column_m: int = 30, width: float = 2.0, tonnes_per_shift: float = 12.0,
                 draw_pct: float = 150.0, rules: str = "", seed: int = 11) -> Path:
@@ -42,16 +50,7 @@ def layout_case(folder: Path, *, nx_dp: int = 4, ny_dp: int = 3, spacing_x: int 
     sched = pd.DataFrame([(s, d, tonnes_per_shift) for s in range(shifts) for d in dps["id"]],
                          columns=["shift", "drawpoint", "tonnes"])
     sched.to_csv(folder / "schedule.csv", index=False)
-    (folder / "case.toml").write_text(f"""name = "{folder.name}"
-seed = {seed}
-dilution_materials = ["waste"]
-[tables]
-block_model = "block_model.csv"
-drawpoints = "drawpoints.csv"
-schedule = "schedule.csv"
-[grid]
-default_density = {DENSITY}
-[dilution_entry]
+    (folder / "case.toml").write_text(_case_head(folder.name, seed) + f"""[dilution_entry]
 threshold_pct = 10.0
 window_shifts = 3
 {"" if "rules.surface_flow" in rules else SURFACE}
@@ -73,15 +72,7 @@ def isolated_case(folder: Path, *, size: int = 41, nz: int = 40, width: float = 
         .to_csv(folder / "drawpoints.csv", index=False)
     pd.DataFrame({"shift": range(shifts), "drawpoint": "DP1", "tonnes": tonnes_per_shift}) \
         .to_csv(folder / "schedule.csv", index=False)
-    (folder / "case.toml").write_text(f"""name = "{folder.name}"
-dilution_materials = ["waste"]
-[tables]
-block_model = "block_model.csv"
-drawpoints = "drawpoints.csv"
-schedule = "schedule.csv"
-[grid]
-default_density = {DENSITY}
-[flow]
+    (folder / "case.toml").write_text(_case_head(folder.name) + f"""[flow]
 n = {n}
 {rules}
 """)

@@ -74,14 +74,6 @@ def pile_heights(state):
 
 
 @numba.njit(cache=True)
-def column_height(state, i, j):
-    """Pile height of column (i, j) (see `_column_top`)."""
-    nx, ny, nz = state.shape
-    flat = state.reshape(-1)
-    return _column_top(flat, flat[: flat.shape[0] // 8 * 8].view(np.uint64), (i * ny + j) * nz, nz)
-
-
-@numba.njit(cache=True)
 def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full):
     """Slide top cells until every adjacent height difference is within the limits (in cells).
 

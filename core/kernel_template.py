@@ -162,8 +162,55 @@ def _wake(sflat, queued, stack, sp, nx, ny, nz, i, j, k, ni, nj, void_count, thr
     return sp
 
 
+# layout of the walk's tables (`walk_tables`): int64 `tab` and float64 `ftab`
+T_OFF9 = 0      # flat offsets of the nine cells above a cell, by move c (di = c // 3 - 1, dj = c % 3 - 1)
+T_LAT9 = 9      # flat offsets of the 3 x 3 cells round a cell at its own level
+T_NFAR = 18     # per move: how many cells round the new void at the old level are not round the old cell
+T_FAR = 27      # per move (9 x 9): their offsets from the old cell's position
+T_PICK = 108    # scratch: the granular moves of the current step
+T_PERM = 117    # the moves by decreasing weight (the order the first try searches)
+T_SIZE = 126
+F_W9 = 0        # weights of the nine moves (seed eqs. 2-4)
+F_CUM = 9       # scratch: cumulative weights of the granular moves of the current step
+F_CDF = 18      # cumulative probabilities of all nine moves, in T_PERM order
+F_SIZE = 27
+
+
 @numba.njit(cache=True, nogil=True)
-def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s, void_count, thr, lo, hi, touched):
+def walk_tables(weights, ny, nz):
+    """The walk's constant tables for a grid of ny x nz cells per x-slice, built once per
+    shift: (tab int64, ftab float64), laid out as T_* and F_* say."""
+    tab = np.zeros(T_SIZE, np.int64)
+    ftab = np.zeros(F_SIZE)
+    sx = ny * nz
+    total = 0.0
+    for c in range(9):
+        ftab[F_W9 + c] = weights[c // 3, c % 3]
+        total += weights[c // 3, c % 3]
+        tab[T_OFF9 + c] = (c // 3 - 1) * sx + (c % 3 - 1) * nz + 1
+        tab[T_LAT9 + c] = (c // 3 - 1) * sx + (c % 3 - 1) * nz
+    for mv in range(9):
+        for c in range(9):
+            a = mv // 3 - 1 + c // 3 - 1
+            b = mv % 3 - 1 + c % 3 - 1
+            if a < -1 or a > 1 or b < -1 or b > 1:
+                tab[T_FAR + 9 * mv + tab[T_NFAR + mv]] = tab[T_LAT9 + c]
+                tab[T_NFAR + mv] += 1
+    order = np.argsort(-ftab[F_W9:F_W9 + 9], kind="mergesort")
+    acc = 0.0
+    for r in range(9):
+        tab[T_PERM + r] = order[r]
+        acc += ftab[F_W9 + order[r]]
+        ftab[F_CDF + r] = acc / total if total > 0.0 else 1.0
+    r = 8
+    while r > 0 and ftab[F_W9 + order[r]] <= 0.0:
+        r -= 1
+    ftab[F_CDF + r:F_CDF + 9] = 1.0  # rounding never lets the first try pick a move of weight 0
+    return tab, ftab
+
+
+@numba.njit(cache=True, nogil=True)
+def _climb_all(state, origin, tab, ftab, rule_params, queued, stack, sp, s, void_count, thr, lo, hi, touched):
     """Climb every queued void until each stalls or reaches air; return (stack, sp, s, steps).
 
     sp > 0 on return means the walk was parked: a void had to step where columns outside
@@ -173,7 +220,7 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s, void_c
     reference counting on every step)."""
     steps = 0
     while True:
-        sp, s, st, status = _climb_some(state, origin, weights, rule_params, queued, stack, sp, s,
+        sp, s, st, status = _climb_some(state, origin, tab, ftab, rule_params, queued, stack, sp, s,
                                         void_count, thr, lo, hi, touched)
         steps += st
         if status == 0:
@@ -184,7 +231,7 @@ def _climb_all(state, origin, weights, rule_params, queued, stack, sp, s, void_c
 
 
 @numba.njit(cache=True, nogil=True)
-def _climb_some(state, origin, weights, rule_params, queued, stack, sp, s, void_count, thr, lo, hi, touched):
+def _climb_some(state, origin, tab, ftab, rule_params, queued, stack, sp, s, void_count, thr, lo, hi, touched):
     """Climb queued voids until the stack is empty, or until it has too little room for the
     voids the next step may wake: then the climbing void goes back on top of the stack and
     the call returns (sp, s, steps, 1) to have the stack grown; the walk resumes exactly
@@ -192,34 +239,17 @@ def _climb_some(state, origin, weights, rule_params, queued, stack, sp, s, void_
     void on top of the stack, its queue bit set), see `_climb_all`; 0: all done.
 
     The walk works on flat views of the grid: the nine cells above flat index f are
-    f + 1 + di * ny * nz + dj * nz. Away from the grid's sides no bounds are checked; one
-    pass over the nine cells builds the cumulative weights of the granular ones, and the
-    random number picks among them (seed eqs. 2-4, renormalised)."""
+    f + tab[T_OFF9 + c]. The move is picked with the seed's weights renormalised over the
+    granular cells among the nine (eqs. 2-4). Away from the grid's sides it is picked by
+    rejection: one move is drawn from all nine weights and taken if its cell is granular,
+    which it is at most steps; only otherwise are the nine cells scanned and the weights of
+    the granular ones renormalised, with a fresh random number. Both ways pick move c with
+    probability w_c / (sum of w over granular cells), so the first try changes only how
+    many random numbers a step uses, not the walk's law."""
     nx, ny, nz = state.shape
     sflat = state.reshape(-1)
     oflat = origin.reshape(-1)
     sx = ny * nz
-    w9 = np.empty(9)
-    off9 = np.empty(9, np.int64)
-    for c in range(9):
-        w9[c] = weights[c // 3, c % 3]
-        off9[c] = (c // 3 - 1) * sx + (c % 3 - 1) * nz + 1
-    cum = np.empty(9)
-    pick_c = np.empty(9, np.int64)
-    # lateral offsets of the 3 x 3 columns round a cell, and for each move direction which
-    # of the cells round the new void at the old level are not also round the filled cell
-    lat9 = np.empty(9, np.int64)
-    for c in range(9):
-        lat9[c] = (c // 3 - 1) * sx + (c % 3 - 1) * nz
-    far_off = np.zeros((9, 9), np.int64)
-    n_far = np.zeros(9, np.int64)
-    for mv in range(9):
-        for c in range(9):
-            a = mv // 3 - 1 + c // 3 - 1
-            b = mv % 3 - 1 + c % 3 - 1
-            if a < -1 or a > 1 or b < -1 or b > 1:
-                far_off[mv, n_far[mv]] = lat9[c]
-                n_far[mv] += 1
     cap = stack.shape[0]
     counted = thr > 0      # the seed's arching rule, eq. 5, from maintained counts
     marks = touched.shape[0] > 1  # mark the columns whose pile top may change (surface rules)
@@ -264,76 +294,80 @@ def _climb_some(state, origin, weights, rule_params, queued, stack, sp, s, void_
                         break
                 elif not climb_gate(state, origin, i, j, k, rule_params):
                     break
-            total = 0.0
-            n = 0
-            waiting = False
-            # two copies of the scan on purpose: the one away from the sides has no branch on
-            # the bounds. One loop testing for a side per cell ran at 0.84-0.91 of this speed
-            # on the bare walk and 0.93-1.0 with arching (benchmarks/kernel_ab.py, 3 runs)
-            if i > 0 and i < nx - 1 and j > 0 and j < ny - 1:
-                for c in range(9):
-                    v = sflat[f + off9[c]]
+            c = -1
+            interior = i > 0 and i < nx - 1 and j > 0 and j < ny - 1
+            if interior:
+                # first try: one move from all nine weights, kept if its cell can fall
+                s, u = next_uniform(s)
+                r = 0
+                while r < 8 and u >= ftab[F_CDF + r]:
+                    r += 1
+                c = tab[T_PERM + r]
+                if sflat[f + tab[T_OFF9 + c]] != GRANULAR:
+                    c = -1
+            if c < 0:
+                total = 0.0
+                n = 0
+                waiting = False
+                for cc in range(9):
+                    if not interior:
+                        ni = i + cc // 3 - 1
+                        nj = j + cc % 3 - 1
+                        if ni < 0 or ni >= nx or nj < 0 or nj >= ny:
+                            continue
+                    v = sflat[f + tab[T_OFF9 + cc]]
                     if v == GRANULAR:
-                        total += w9[c]
-                        cum[n] = total
-                        pick_c[n] = c
+                        total += ftab[F_W9 + cc]
+                        ftab[F_CUM + n] = total
+                        tab[T_PICK + n] = cc
                         n += 1
                     elif v == VOID:
                         waiting = True
-            else:
-                for c in range(9):
-                    ni = i + c // 3 - 1
-                    nj = j + c % 3 - 1
-                    if ni < 0 or ni >= nx or nj < 0 or nj >= ny:
-                        continue
-                    v = sflat[f + off9[c]]
-                    if v == GRANULAR:
-                        total += w9[c]
-                        cum[n] = total
-                        pick_c[n] = c
-                        n += 1
-                    elif v == VOID:
-                        waiting = True
-            if n == 0:
-                if wakes and waiting and released:
-                    # a released void under stalled voids: the arch above collapses and the
-                    # first rock straight above falls through the loosened voids into this
-                    # cell (barrier gates are checked at every level it passes)
-                    kk = k + 1
-                    while kk < nz and state[i, j, kk] == VOID and hard_gate(state, origin, i, j, kk - 1, rule_params):
-                        kk += 1
-                    if kk < nz and state[i, j, kk] == GRANULAR and hard_gate(state, origin, i, j, kk - 1, rule_params):
-                        g = f + kk - k
-                        sflat[f] = GRANULAR
-                        oflat[f] = oflat[g]
-                        sflat[g] = VOID
-                        oflat[g] = -1
-                        steps += 1
+                if n == 0:
+                    if wakes and waiting and released:
+                        # a released void under stalled voids: the arch above collapses and the
+                        # first rock straight above falls through the loosened voids into this
+                        # cell (barrier gates are checked at every level it passes)
+                        kk = k + 1
+                        while kk < nz and state[i, j, kk] == VOID and hard_gate(state, origin, i, j, kk - 1,
+                                                                                 rule_params):
+                            kk += 1
+                        if kk < nz and state[i, j, kk] == GRANULAR and hard_gate(state, origin, i, j, kk - 1,
+                                                                                  rule_params):
+                            g = f + kk - k
+                            sflat[f] = GRANULAR
+                            oflat[f] = oflat[g]
+                            sflat[g] = VOID
+                            oflat[g] = -1
+                            steps += 1
+                            if marks:
+                                touched[f // nz] = 1
+                            if counted:
+                                _count_add(void_count, nx, ny, nz, i, j, k, -1)
+                                _count_add(void_count, nx, ny, nz, i, j, kk, 1)
+                            # wake every void round the two changed cells (a superset of those freed)
+                            sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk - 1, i, j, NONE, NONE, g,
+                                             void_count, thr)
+                            sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk, i, j, NONE, NONE, g,
+                                             void_count, thr)
+                            sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k - 1, i, j, NONE, NONE, g,
+                                             void_count, thr)
+                            f = g
+                            k = kk
+                            released = False
+                            continue
+                    elif not waiting:
+                        sflat[f] = AIR
                         if marks:
                             touched[f // nz] = 1
-                        if counted:
-                            _count_add(void_count, nx, ny, nz, i, j, k, -1)
-                            _count_add(void_count, nx, ny, nz, i, j, kk, 1)
-                        # wake every void round the two changed cells (a superset of those freed)
-                        sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk - 1, i, j, NONE, NONE, g, void_count, thr)
-                        sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk, i, j, NONE, NONE, g, void_count, thr)
-                        sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k - 1, i, j, NONE, NONE, g, void_count, thr)
-                        f = g
-                        k = kk
-                        released = False
-                        continue
-                elif not waiting:
-                    sflat[f] = AIR
-                    if marks:
-                        touched[f // nz] = 1
-                break
-            s, u = next_uniform(s)
-            target = u * total
-            m = 0
-            while m < n - 1 and cum[m] <= target:
-                m += 1
-            c = pick_c[m]
-            g = f + off9[c]
+                    break
+                s, u = next_uniform(s)
+                target = u * total
+                m = 0
+                while m < n - 1 and ftab[F_CUM + m] <= target:
+                    m += 1
+                c = tab[T_PICK + m]
+            g = f + tab[T_OFF9 + c]
             # rock falls into (i, j, k); the void moves up to g = (pi, pj, k + 1)
             sflat[f] = GRANULAR
             oflat[f] = oflat[g]
@@ -351,36 +385,37 @@ def _climb_some(state, origin, weights, rule_params, queued, stack, sp, s, void_
             pj = j + c % 3 - 1
             if wakes:
                 if k >= 1 and k + 2 < nz and i > 1 and i < nx - 2 and j > 1 and j < ny - 2:
-                    # no bounds to check: every cell round X and Y is in the grid
+                    # no bounds to check: every cell round X and Y is in the grid. The voids
+                    # to wake (see _wake): round Y at level k + 1, round Y but not X at level
+                    # k, round X at level k - 1; the counts say where there are none
                     scan_up = True
                     scan_mid = True
                     scan_low = True
                     if counted:
-                        for c in range(9):
-                            void_count[f + lat9[c]] -= 1
-                            void_count[g + lat9[c]] += 1
-                        # the counts say where there is no void to wake: round Y at level k + 1
-                        # (Y itself counts one), round Y at level k, round X at level k - 1
-                        scan_up = void_count[g] > 1
+                        for w in range(9):
+                            void_count[f + tab[T_LAT9 + w]] -= 1
+                            void_count[g + tab[T_LAT9 + w]] += 1
+                        scan_up = void_count[g] > 1  # Y itself counts one
                         scan_mid = void_count[g - 1] > 0
                         scan_low = void_count[f - 1] > 0
-                    mv = pick_c[m]
-                    nfar = n_far[mv]
-                    # the voids round Y at level k + 1, round Y but not X at level k, round X
-                    # at level k - 1 (see _wake)
-                    for w in range(18 + nfar):
+                    # the wake is written out, not called: a call with array arguments
+                    # would touch their shared reference counts (atomics) on every step
+                    # (tried: a step with arching took 2.5-3x as long)
+                    n_mid = tab[T_NFAR + c]
+                    far = T_FAR + 9 * c
+                    for w in range(18 + n_mid):
                         if w < 9:
                             if not scan_up:
                                 continue
-                            q = g + lat9[w]
-                        elif w < 9 + nfar:
+                            q = g + tab[T_LAT9 + w]
+                        elif w < 9 + n_mid:
                             if not scan_mid:
                                 continue
-                            q = g - 1 + far_off[mv, w - 9]
+                            q = g - 1 + tab[far + w - 9]
                         else:
                             if not scan_low:
                                 continue
-                            q = f - 1 + lat9[w - 9 - nfar]
+                            q = f - 1 + tab[T_LAT9 + w - 9 - n_mid]
                         if sflat[q] == VOID and q != g:
                             if counted and np.int64(void_count[q]) + np.int64(void_count[q + 1]) < thr:
                                 continue
@@ -481,7 +516,7 @@ def _park(stack, sp, s, park):
 
 
 @numba.njit(cache=True, nogil=True)
-def _draw_one(d, state, origin, insitu_mass, weights, openings, owed, draw_count, seed,
+def _draw_one(d, state, origin, insitu_mass, tab, ftab, openings, owed, draw_count, seed,
               rule_params, queued, stack, log_dp, log_origin, n_log, releases, blocked, void_count, thr,
               lo, hi, park, mass_mask, touched):
     """One draw at drawpoint d. Returns (status, stack, n_log, steps, park): status 1 drew,
@@ -502,7 +537,7 @@ def _draw_one(d, state, origin, insitu_mass, weights, openings, owed, draw_count
             if state.flat[g] == VOID:
                 stack[sp] = g * 2 + 1
                 sp += 1
-        stack, sp, s, st = _climb_all(state, origin, weights, rule_params, queued, stack, sp, s, void_count, thr,
+        stack, sp, s, st = _climb_all(state, origin, tab, ftab, rule_params, queued, stack, sp, s, void_count, thr,
                                       lo, hi, touched)
         if sp > 0:
             park = _park(stack, sp, s, park)
@@ -531,7 +566,7 @@ def _draw_one(d, state, origin, insitu_mass, weights, openings, owed, draw_count
         nx, ny, nz = state.shape
         _count_add(void_count, nx, ny, nz, f // (ny * nz), (f // nz) % ny, f % nz, 1)
     stack[0] = f * 2  # the stack is empty between draws and never shorter than 1024
-    stack, sp, s, st = _climb_all(state, origin, weights, rule_params, queued, stack, np.int64(1), s, void_count, thr,
+    stack, sp, s, st = _climb_all(state, origin, tab, ftab, rule_params, queued, stack, np.int64(1), s, void_count, thr,
                                   lo, hi, touched)
     if sp > 0:
         park = _park(stack, sp, s, park)
@@ -572,6 +607,7 @@ def draw_shift(state, origin, insitu_mass, weights, openings, order, owed, draw_
     are finished after, in a fixed order (`resume_parked`): the result does not depend on
     the number of threads. One region spanning the grid is the plain serial draw.
     """
+    tab, ftab = walk_tables(weights, state.shape[1], state.shape[2])
     stack = np.empty(1024, np.int64)
     park = (np.empty(64, np.int64), np.empty(30, np.int64), np.int64(0), np.int64(0))
     n_log = np.int64(0)
@@ -584,7 +620,7 @@ def draw_shift(state, origin, insitu_mass, weights, openings, order, owed, draw_
             continue
         if n_log >= cap:
             return n_log, steps, 1, park[0], park[1], park[2]
-        status, stack, n_log, st, park = _draw_one(d, state, origin, insitu_mass, weights, openings,
+        status, stack, n_log, st, park = _draw_one(d, state, origin, insitu_mass, tab, ftab, openings,
                                                    owed, draw_count, seed, rule_params, queued, stack,
                                                    log_dp, log_origin, n_log, releases, blocked,
                                                    void_count, arch_threshold, lo, hi, park, mass_mask,
@@ -596,7 +632,7 @@ def draw_shift(state, origin, insitu_mass, weights, openings, order, owed, draw_
         while mine[d] == 1 and blocked[d] == 0 and owed[d] > 0.0:
             if n_log >= cap:
                 return n_log, steps, 1, park[0], park[1], park[2]
-            status, stack, n_log, st, park = _draw_one(d, state, origin, insitu_mass, weights, openings,
+            status, stack, n_log, st, park = _draw_one(d, state, origin, insitu_mass, tab, ftab, openings,
                                                        owed, draw_count, seed, rule_params, queued,
                                                        stack, log_dp, log_origin, n_log, releases, blocked,
                                                        void_count, arch_threshold, lo, hi, park, mass_mask,
@@ -613,6 +649,7 @@ def resume_parked(state, origin, weights, rule_params, queued, entries, meta, wa
     """Finish the parked walks `walks` (indices into meta, see `draw_shift`) in that order,
     voids acting in columns lo..hi (as in `draw_shift`); return (steps, walks parked again:
     entries, meta, count)."""
+    tab, ftab = walk_tables(weights, state.shape[1], state.shape[2])
     stack = np.empty(1024, np.int64)
     park = (np.empty(64, np.int64), np.empty(30, np.int64), np.int64(0), np.int64(0))
     steps = 0
@@ -623,7 +660,7 @@ def resume_parked(state, origin, weights, rule_params, queued, entries, meta, wa
         s = np.uint64(meta[3 * w + 2])
         stack = _reserve(stack, 0, count + 4 * WAKE_MAX)
         stack[:count] = entries[start:start + count]
-        stack, sp, s, st = _climb_all(state, origin, weights, rule_params, queued, stack, count, s,
+        stack, sp, s, st = _climb_all(state, origin, tab, ftab, rule_params, queued, stack, count, s,
                                       void_count, arch_threshold, lo, hi, touched)
         steps += st
         if sp > 0:

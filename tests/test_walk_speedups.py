@@ -103,7 +103,7 @@ def test_surface_flow_measuring_only_changed_columns_changes_nothing(tmp_path, m
     from caveflow.plugins.surface_flow import SurfaceFlow
 
     folder = write_case(tmp_path / "sf", nx=14, ny=10, nz=30, drawpoints=((4.0, 5.0), (10.0, 5.0)),
-                        shifts=80, tonnes=[4.0, 2.5], contact_k=10)
+                        shifts=160, tonnes=[4.0, 2.5], contact_k=10)
     case = load_case(folder)
     quick = simulate(case)
     setup = SurfaceFlow.setup

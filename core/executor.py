@@ -1,0 +1,175 @@
+"""Many runs at once: one interface for ensembles, calibration, sweeps and diagnosis.
+
+A *task* is a `RunTask`: a case (its path and `--set` overrides), a seed and optionally the
+first N shifts. `run_task` replays it and returns the compact per-shift table that
+comparisons need (`TASK_COLUMNS`) and the dilution-entry events. A task carries everything
+that decides its result, and the walk's random streams depend only on the seed (see
+`kernel_template`), so a task gives the same numbers on any executor, process or machine.
+
+Executors map `run_task` over a list of tasks and return the results in the tasks' order:
+
+* `SerialExecutor`: in this process (tests, one-off runs);
+* `LocalExecutor`: a pool of worker processes on this machine, one per core by default
+  (`concurrent.futures`, started with *spawn*: the parent holds threads, which `fork` would
+  copy half-way);
+* `DaskExecutor`: a Dask distributed cluster (`--scheduler tcp://host:8786`) for users who
+  outgrow one machine; every worker needs caveflow installed and the case folder at the same
+  path (a shared file system), as for any Dask job that reads files.
+
+`make_executor(scheduler, workers)` picks one the way the command line does.
+"""
+
+from __future__ import annotations
+
+import functools
+import multiprocessing
+import os
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import pandas as pd
+
+# the per-shift columns a task returns (the contract's draw table, trimmed)
+TASK_COLUMNS = ["shift", "drawpoint", "tonnes", "grade", "dilution_pct", "pct_column"]
+
+# seeds of realisation r: the case's seed for r = 0 (so one realisation is `caveflow run`),
+# then steps of a large odd constant (SplitMix64's increment: consecutive seeds are far apart
+# after the kernel's hashing anyway; this keeps them distinct modulo 2^63)
+SEED_STEP = 0x9E3779B97F4A7C15
+
+
+def realisation_seed(case_seed: int, r: int) -> int:
+    """The seed of realisation r of a case whose seed is `case_seed`."""
+    return int((int(case_seed) + r * SEED_STEP) % (1 << 63))
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """One replay: the case at `case_path` with `overrides` (`section.key=value`), `seed`, and
+    only the schedule's first `shifts` shifts if given."""
+
+    case_path: str
+    seed: int
+    overrides: tuple[str, ...] = ()
+    shifts: int | None = None
+    tag: Any = None  # the caller's label (realisation index, candidate number); not used here
+
+
+@dataclass
+class TaskResult:
+    """What a task gives back: per drawpoint per shift drawn (`TASK_COLUMNS`), and the
+    dilution-entry events (`shift`, `drawpoint`, `value` = % of column)."""
+
+    task: RunTask
+    draw: pd.DataFrame
+    entries: pd.DataFrame
+    wall_s: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@functools.lru_cache(maxsize=4)
+def _load(case_path: str, overrides: tuple[str, ...]):
+    from .case import load_case
+
+    return load_case(case_path, list(overrides))
+
+
+def run_task(task: RunTask) -> TaskResult:
+    """Replay `task` (in whatever process this runs in) and return its compact result."""
+    import copy
+
+    from .engine import simulate
+
+    case = _load(task.case_path, task.overrides)
+    if task.shifts is not None:
+        case = copy.copy(case)
+        first = np.sort(case.schedule["shift"].unique())[: task.shifts]
+        case.schedule = case.schedule[case.schedule["shift"] <= first[-1]].reset_index(drop=True)
+    result = simulate(case, seed=task.seed, threads=1)
+    draw = result.draw[TASK_COLUMNS].copy()
+    ev = result.events
+    entries = ev.loc[ev["kind"] == "dilution_entry", ["shift", "drawpoint", "value"]].reset_index(drop=True)
+    return TaskResult(task, draw.reset_index(drop=True), entries, result.wall_s)
+
+
+class Executor(Protocol):
+    """Runs `fn` over `items`, results in the items' order."""
+
+    name: str
+
+    def map(self, fn: Callable[[Any], Any], items: list[Any]) -> list[Any]: ...
+
+    def close(self) -> None: ...
+
+
+class SerialExecutor:
+    """In this process, one task after another."""
+
+    name = "serial"
+
+    def map(self, fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
+        return [fn(x) for x in items]
+
+    def close(self) -> None:
+        pass
+
+
+def _worker_init() -> None:
+    # each worker runs one replay at a time: its walk uses one thread, the pool the cores
+    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+
+class LocalExecutor:
+    """Worker processes on this machine (default: one per core)."""
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None) -> None:
+        self.workers = max(1, workers or os.cpu_count() or 1)
+        self._pool: ProcessPoolExecutor | None = None
+
+    def map(self, fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
+        if len(items) <= 1 or self.workers == 1:
+            return [fn(x) for x in items]
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_worker_init)
+        return list(self._pool.map(fn, items))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+
+class DaskExecutor:
+    """A Dask distributed cluster: `address` of its scheduler (tcp://host:8786), or a `Client`."""
+
+    name = "dask"
+
+    def __init__(self, address: Any) -> None:
+        try:
+            from distributed import Client
+        except ImportError as exc:  # pragma: no cover - depends on the install
+            raise RuntimeError("--scheduler needs Dask distributed: pip install 'caveflow[dask]'") from exc
+        self._own = not isinstance(address, Client)
+        self.client = Client(address) if self._own else address
+
+    def map(self, fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
+        # pure=False: two equal tasks are still two runs (Dask would otherwise run one)
+        futures = self.client.map(fn, items, pure=False)
+        return self.client.gather(futures)
+
+    def close(self) -> None:
+        if self._own:
+            self.client.close()
+
+
+def make_executor(scheduler: str | None = None, workers: int | None = None) -> Executor:
+    """Dask if a scheduler address is given, else local processes (`workers`, default all cores)."""
+    if scheduler:
+        return DaskExecutor(scheduler)
+    return LocalExecutor(workers)

@@ -14,6 +14,7 @@ $(BIN)/.installed: pyproject.toml
 
 demo: $(BIN)/.installed
 	$(BIN)/caveflow run $(CASE) --out out/teniente_30x15
+	$(BIN)/caveflow compare schedules/salvador_55 --out out/salvador_55 --realisations 4
 
 test: $(BIN)/.installed
 	$(BIN)/python -m pytest -q

@@ -1,4 +1,4 @@
-"""The `caveflow` command line: `run`, `check`, `plugins`.
+"""The `caveflow` command line: `run`, `compare`, `calibrate`, `check`, `plugins`.
 
 Bad input prints one paragraph naming the file, row and column at fault and exits with
 status 2, leaving earlier outputs untouched; a rule that fails mid-run exits with status 3.
@@ -77,6 +77,108 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _recorded(case, path: str | None):
+    """The recordings named by --recorded, else the case's own `tables.recorded`."""
+    from .tables import check_references, read_recorded
+
+    if path is None:
+        if case.recorded is None:
+            raise CaseError(case.path, "no recordings: give --recorded FILE or set tables.recorded in case.toml",
+                            column="tables.recorded")
+        return case.recorded, str(case.folder / case.config["tables"]["recorded"])
+    p = Path(path)
+    if not p.is_file():
+        raise CaseError(p, "--recorded: no such file")
+    rec = read_recorded(p, case.config["columns"]["recorded"])
+    check_references(p, rec, "drawpoint", set(case.drawpoints["id"]), "drawpoint")
+    if not ({"grade", "dilution_pct"} & set(rec.columns)):
+        raise CaseError(p, "recordings need a grade or a dilution_pct column to compare with")
+    return rec, str(p)
+
+
+def _executor(args: argparse.Namespace):
+    from .executor import make_executor
+
+    return make_executor(getattr(args, "scheduler", None), getattr(args, "workers", None))
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from .case import load_case
+    from .compare import compare
+    from .compare_report import print_summary, write_comparison
+    from .ensemble import run_ensemble
+
+    case = load_case(args.case, args.set)
+    recorded, rec_name = _recorded(case, args.recorded)
+    if args.realisations < 1:
+        raise CaseError(case.path, f"--realisations {args.realisations}: expected a whole number >= 1")
+    seed = case.config["seed"] if args.seed is None else args.seed
+    t = time.perf_counter()
+    executor = _executor(args)
+    try:
+        ens = run_ensemble(str(case.path), seed, args.realisations, executor, tuple(args.set))
+    finally:
+        executor.close()
+    entry = case.config["dilution_entry"]
+    c = compare(ens, recorded, case.drawpoints, float(entry["threshold_pct"]), window=int(entry["window_shifts"]))
+    files = write_comparison(c, ens, case.drawpoints, case.name, rec_name, Path(args.out))
+    print_summary(c, case.name, sys.stdout)
+    print(f"{args.realisations} realisations on {executor.name} in {time.perf_counter() - t:.1f} s; "
+          f"outputs in {args.out}/: {', '.join(files)}")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import json
+
+    from .calibrate import calibrate, fittable_parameters
+    from .case import load_case
+    from .registry import load_registry
+
+    case = load_case(args.case, args.set)
+    recorded, rec_name = _recorded(case, args.recorded)
+    try:
+        params = fittable_parameters(case, load_registry(), args.params.split(",") if args.params else None)
+    except ValueError as exc:
+        raise CaseError(case.path, f"--params: {exc}", column="params") from exc
+    if not 0.2 <= args.fit_fraction <= 0.95:
+        raise CaseError(case.path, f"--fit-fraction {args.fit_fraction}: expected 0.2 to 0.95")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"calibrating {', '.join(p.key for p in params)} of {case.name} on {rec_name}: "
+          f"{args.realisations} realisations a candidate (common random numbers)")
+    t = time.perf_counter()
+    executor = _executor(args)
+    try:
+        cal = calibrate(case, recorded, params, realisations=args.realisations, seed=args.seed, executor=executor,
+                        fit_fraction=args.fit_fraction, max_evaluations=args.max_evaluations,
+                        base_overrides=tuple(args.set), log=None if args.quiet else print)
+    except ValueError as exc:
+        raise CaseError(Path(rec_name), str(exc)) from exc
+    finally:
+        executor.close()
+    record = {"case": str(case.path), "recorded": rec_name, "realisations": args.realisations,
+              "fit_shifts_to": cal.split_shift, "evaluations": cal.evaluations,
+              "parameters": [{"key": p.key, "before": p.value, "after": v, "lower": p.lower, "upper": p.upper}
+                             for p, v in zip(cal.parameters, cal.fitted, strict=True)],
+              "calibration": cal.calibration, "holdout": cal.holdout, "history": cal.history,
+              "wall_s": time.perf_counter() - t}
+    for name, text in (("calibration.json", json.dumps(record, indent=2)), ("calibrated.toml", cal.fragment())):
+        tmp = out / f".{name}.tmp"
+        tmp.write_text(text)
+        tmp.replace(out / name)
+    for p, v in zip(cal.parameters, cal.fitted, strict=True):
+        print(f"{p.key}: {p.value:g} -> {v:g}")
+    for period, d in (("calibration", cal.calibration), ("held out", cal.holdout)):
+        b, a = d["before"], d["after"]
+        print(f"{period} shifts: misfit {b['misfit']:.3f} -> {a['misfit']:.3f}; grade RMSE "
+              f"{b.get('grade_rmse') or float('nan'):.3f} -> {a.get('grade_rmse') or float('nan'):.3f}; dilution RMSE "
+              f"{b.get('dilution_rmse') or float('nan'):.1f} -> {a.get('dilution_rmse') or float('nan'):.1f}")
+    print(f"{cal.evaluations} candidates in {time.perf_counter() - t:.0f} s; wrote {out}/calibration.json, "
+          f"calibrated.toml")
+    return 0
+
+
 def cmd_check(args: argparse.Namespace) -> int:
     from .case import load_case
     from .engine import instantiate_rules
@@ -128,6 +230,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shifts", type=int, default=None, metavar="N",
                    help="replay only the schedule's first N shifts (e.g. to try a case quickly)")
     p.set_defaults(func=cmd_run)
+
+    def many_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--realisations", type=int, default=8, metavar="K",
+                       help="independent random streams to run (ensemble mean and band; default 8)")
+        p.add_argument("--seed", type=int, default=None, help="seed of the first realisation (default: the case's)")
+        p.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
+        p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="run on a Dask distributed cluster, e.g. tcp://host:8786 (needs caveflow[dask])")
+
+    p = sub.add_parser("compare", help="replay an ensemble and compare it with the mine's recordings")
+    case_args(p)
+    p.add_argument("--recorded", default=None, metavar="FILE", help="recordings CSV/Parquet (default: the case's)")
+    p.add_argument("--out", required=True, help="output folder")
+    many_args(p)
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("calibrate", help="fit the base model's parameters to the recordings, judged on later shifts")
+    case_args(p)
+    p.add_argument("--recorded", default=None, metavar="FILE", help="recordings CSV/Parquet (default: the case's)")
+    p.add_argument("--out", required=True, help="output folder (calibration.json, calibrated.toml)")
+    p.add_argument("--params", default=None, help="comma-separated keys to fit (default: flow.n and the "
+                   "fittable parameters of the rules in use), e.g. flow.n,rules.arching.threshold")
+    p.add_argument("--fit-fraction", type=float, default=0.7,
+                   help="fraction of the recorded shifts, earliest first, to fit on; the rest are held out")
+    p.add_argument("--max-evaluations", type=int, default=40, help="candidates to replay, at most about this many (a search round is finished; default 40)")
+    p.add_argument("--quiet", action="store_true", help="do not list the candidates")
+    many_args(p)
+    p.set_defaults(func=cmd_calibrate, realisations=4)
 
     p = sub.add_parser("check", help="validate a case without running it")
     case_args(p)

@@ -1,0 +1,180 @@
+"""`caveflow compare`: Table II / III statistics, sparse recordings, ensembles, executors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from caveflow.core.cli import main
+from caveflow.core.compare import compare
+from caveflow.core.ensemble import Ensemble, run_ensemble
+from caveflow.core.executor import (
+    DaskExecutor,
+    LocalExecutor,
+    RunTask,
+    TaskResult,
+    realisation_seed,
+)
+from conftest import write_case
+
+
+def fake_ensemble(draws: list[pd.DataFrame], entries: list[pd.DataFrame] | None = None) -> Ensemble:
+    entries = entries or [pd.DataFrame(columns=["shift", "drawpoint", "value"]) for _ in draws]
+    return Ensemble("x", (), [TaskResult(RunTask("x", i), d, e) for i, (d, e) in enumerate(zip(draws, entries, strict=True))])
+
+
+def draw_table(grades: dict[str, list[float]], dilution: dict[str, list[float]] | None = None) -> pd.DataFrame:
+    rows = []
+    for dp, gs in grades.items():
+        for s, g in enumerate(gs):
+            d = dilution[dp][s] if dilution else 0.0
+            rows.append((s, dp, 10.0, g, d, 10.0 * (s + 1)))
+    return pd.DataFrame(rows, columns=["shift", "drawpoint", "tonnes", "grade", "dilution_pct", "pct_column"])
+
+
+DPS = pd.DataFrame({"id": ["A", "B", "C"], "x": [0.0, 10.0, 20.0], "y": 0.0, "cluster": ["1", "1", "2"]})
+
+
+def test_relative_error_is_simulated_minus_measured_over_measured_per_drawpoint_and_cluster():
+    sim = draw_table({"A": [1.0, 1.0, 1.0, 1.0], "B": [0.5, 0.5, 0.5, 0.5], "C": [2.0, 2.0, 2.0, 2.0]})
+    # measured: A 20 % under the model every shift, B exact, C alternately 2.5 and 2.0 (sparse: 2 shifts)
+    rec = pd.DataFrame({"shift": [0, 1, 2, 3, 0, 2, 1, 3], "drawpoint": ["A"] * 4 + ["B"] * 2 + ["C"] * 2,
+                        "grade": [0.8] * 4 + [0.5, 0.5] + [2.5, 2.0]})
+    c = compare(fake_ensemble([sim]), rec, DPS, 10.0)
+    per = c.per_drawpoint.set_index("drawpoint")
+    assert per.loc["A", "mean_rel_error_pct"] == pytest.approx(25.0)
+    assert per.loc["A", "std_rel_error_pct"] == pytest.approx(0.0)
+    assert per.loc["B", "mean_rel_error_pct"] == pytest.approx(0.0)
+    assert per.loc["C", "mean_rel_error_pct"] == pytest.approx((-20.0 + 0.0) / 2)
+    assert per.loc["C", "n_shifts"] == 2
+    cl = c.per_cluster.set_index("cluster")
+    assert cl.loc["1", "mean_rel_error_pct"] == pytest.approx((4 * 25.0 + 2 * 0.0) / 6)
+    assert c.stats["grade_rmse"] == pytest.approx(np.sqrt((4 * 0.2 ** 2 + 0.5 ** 2) / 8))
+
+
+def test_recorded_shifts_the_simulation_did_not_draw_are_counted_not_compared():
+    sim = draw_table({"A": [1.0, 1.0], "B": [1.0, 1.0], "C": [1.0, 1.0]})
+    rec = pd.DataFrame({"shift": [0, 1, 5, 9], "drawpoint": ["A", "A", "A", "B"], "grade": [1.0, 1.0, 0.3, 0.3]})
+    c = compare(fake_ensemble([sim]), rec, DPS, 10.0)
+    assert c.stats["compared_rows"] == 2
+    assert c.stats["recorded_rows_not_drawn_in_simulation"] == 2
+    assert c.stats["grade_rmse"] == 0.0
+
+
+def test_ensemble_mean_and_band_are_over_the_realisations():
+    a = draw_table({"A": [1.0, 0.0]})
+    b = draw_table({"A": [0.0, 0.0]})
+    s = fake_ensemble([a, b]).summary().set_index(["shift", "drawpoint"])
+    assert s.loc[(0, "A"), "grade"] == 0.5
+    assert s.loc[(0, "A"), "n_real"] == 2
+    assert s.loc[(0, "A"), "grade_p10"] == pytest.approx(0.1)
+    assert s.loc[(0, "A"), "grade_p90"] == pytest.approx(0.9)
+
+
+def test_ped_table_ii_sees_both_sides_through_the_same_sampling():
+    grades = {"A": [1.0] * 4, "B": [1.0] * 4, "C": [1.0] * 4}
+    sim1 = draw_table(grades, {"A": [0, 0, 20, 40], "B": [0, 5, 30, 50], "C": [0, 0, 0, 12]})
+    sim2 = draw_table(grades, {"A": [0, 20, 20, 40], "B": [0, 5, 30, 50], "C": [0, 0, 0, 5]})
+    entries = [pd.DataFrame({"shift": [2, 1, 3], "drawpoint": ["A", "B", "C"], "value": [30.0, 20.0, 40.0]}),
+               pd.DataFrame({"shift": [1, 2], "drawpoint": ["A", "B"], "value": [20.0, 30.0]})]
+    # sampled: A at shifts 1 and 3 (enters at 3: 40 % of column), B at 0 and 2 (at 2: 30 %), C at 3 (never)
+    rec = pd.DataFrame({"shift": [1, 3, 0, 2, 3], "drawpoint": ["A", "A", "B", "B", "C"],
+                        "dilution_pct": [0, 15, 0, 35, 5]})
+    c = compare(fake_ensemble([sim1, sim2], entries), rec, DPS, 10.0, window=1)
+    ped = c.ped.set_index("drawpoint")
+    # realisation 1 enters A at shift 3 (40 %), realisation 2 already at the sample of shift 1 (20 %)
+    assert ped.loc["A", "ped_observed"] == 40.0 and ped.loc["A", "ped_simulated"] == 30.0
+    assert ped.loc["B", "ped_observed"] == 30.0 and ped.loc["B", "ped_simulated"] == 30.0
+    assert np.isnan(ped.loc["C", "ped_observed"]) and ped.loc["C", "n_diluted"] == 1
+    assert ped.loc["B", "ped_simulated_run"] == 25.0  # the runs' own events, every shift
+    p = c.stats["ped"]
+    assert p["n"] == 2 and p["observed_mean"] == 35.0 and p["simulated_mean"] == 30.0
+    assert p["simulated_only"] == 1
+    assert p["t_statistic"] < 0  # simulated earlier than observed
+
+
+def recordings_from(draw: pd.DataFrame, rng: np.random.Generator, every: int = 3) -> pd.DataFrame:
+    """Sparse noisy recordings of a run: every `every`-th shift, grade x lognormal(5 %)."""
+    rec = draw[draw["shift"] % every == 0]
+    return pd.DataFrame({"shift": rec["shift"], "drawpoint": rec["drawpoint"],
+                         "grade": rec["grade"] * rng.lognormal(0, 0.05, len(rec)),
+                         "dilution_pct": np.clip(rec["dilution_pct"] + rng.normal(0, 2, len(rec)), 0, 100)})
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    folder = write_case(tmp_path_factory.mktemp("cmp") / "c", nx=12, ny=8, nz=24, shifts=50, tonnes=[3.0, 2.0],
+                        contact_k=10)
+    return folder
+
+
+def test_compare_command_writes_the_contract_json_tables_and_a_self_contained_report(tiny, tmp_path):
+    from caveflow.core.case import load_case
+    from caveflow.core.engine import simulate
+
+    draw = simulate(load_case(tiny), seed=99).draw
+    rec = recordings_from(draw, np.random.default_rng(1))
+    rec.to_csv(tmp_path / "recorded.csv", index=False)
+    out = tmp_path / "out"
+    code = main(["compare", str(tiny), "--recorded", str(tmp_path / "recorded.csv"), "--out", str(out),
+                 "--realisations", "2", "--workers", "1"])
+    assert code == 0
+    j = json.loads((out / "compare.json").read_text())
+    for key in ("grade_rmse", "dilution_rmse", "ped", "drawpoints", "clusters"):
+        assert key in j
+    for key in ("n", "observed_mean", "simulated_mean", "observed_std", "simulated_std", "pearson_r",
+                "t_statistic", "p_value"):
+        assert key in j["ped"]
+    assert {d["drawpoint"] for d in j["drawpoints"]} == {"DP1", "DP2"}
+    assert j["realisations"] == 2 and j["compared_rows"] > 0
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 4 and "<script" not in html and "http" not in html
+    assert pd.read_parquet(out / "compare_drawpoints.parquet")["mean_rel_error_pct"].notna().all()
+
+
+def test_compare_with_a_bad_recording_names_file_row_and_column_and_exits_2(tiny, tmp_path, capsys):
+    pd.DataFrame({"shift": [0, 1], "drawpoint": ["DP1", "DPX"], "grade": [1.0, 1.0]}).to_csv(
+        tmp_path / "rec.csv", index=False)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "compare.json").write_text("{}")
+    assert main(["compare", str(tiny), "--recorded", str(tmp_path / "rec.csv"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "rec.csv" in err and "row 2 (line 3)" in err and "drawpoint" in err and "DPX" in err
+    assert (out / "compare.json").read_text() == "{}"  # nothing already written is lost
+
+
+def test_realisations_are_independent_streams_and_realisation_0_is_the_case_seed(tiny):
+    ens = run_ensemble(str(tiny), 7, 2)
+    a, b = (r.draw for r in ens.results)
+    assert ens.results[0].task.seed == 7 == realisation_seed(7, 0)
+    assert not a["grade"].equals(b["grade"])
+
+
+def test_local_processes_and_dask_give_identical_results(tiny):
+    distributed = pytest.importorskip("distributed")
+    local = LocalExecutor(2)
+    try:
+        by_local = run_ensemble(str(tiny), 7, 2, local)
+    finally:
+        local.close()
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        by_dask = run_ensemble(str(tiny), 7, 2, DaskExecutor(client))
+    serial = run_ensemble(str(tiny), 7, 2)
+    for x, y, z in zip(by_local.results, by_dask.results, serial.results, strict=True):
+        pd.testing.assert_frame_equal(x.draw, y.draw)
+        pd.testing.assert_frame_equal(x.draw, z.draw)
+        pd.testing.assert_frame_equal(x.entries, y.entries)
+
+
+def test_one_noisy_sample_over_the_threshold_does_not_mark_an_observed_entry():
+    from caveflow.core.compare import observed_entries
+
+    aligned = pd.DataFrame({"drawpoint": "A", "shift": range(8), "pct_column": [10.0 * (s + 1) for s in range(8)],
+                            "dilution_measured": [0, 15, 0, 0, 10, 15, 20, 25]})
+    first = observed_entries(aligned, 10.0, window=3)
+    assert first["shift"].tolist() == [6] and first["ped_observed"].tolist() == [70.0]

@@ -1,0 +1,198 @@
+"""Calibration: fit the base model's parameters to a mine's recordings, judged on shifts it
+did not see.
+
+* What is fitted (`fittable_parameters`): the flow exponent n (`flow.n`, seed eqs. 2-4), the
+  broken density (`grid.default_density`, the swell of the caved rock: it sets the tonnes a
+  cell holds), and every parameter a rule set in use declares `fittable` (the seed's
+  arching threshold, the repose angle of surface flow, and plugins' own), within their
+  declared bounds. `--params` picks some of them.
+* Split in time: the recorded shifts up to the `fit_fraction` quantile are the calibration
+  period; the later ones are held out. Candidates are replayed only up to the end of the
+  calibration period.
+* The objective (`compare.misfit`): grade RMSE and dilution RMSE over the calibration
+  shifts, each divided by the measured values' standard deviation, of the ensemble mean of
+  K realisations. Every candidate uses the same K seeds (common random numbers), so two
+  candidates differ by their parameters, not by their luck, and the noise of the objective
+  is a smooth function of the parameters rather than a fresh draw per evaluation.
+* The search: CMA-ES (`cma`, Hansen's maintained implementation), on parameters scaled to
+  [0, 1] within their bounds, a population at a time through the executor (local processes
+  or Dask); integer parameters are rounded, and equal candidates are replayed once. One
+  parameter alone is searched on nested grids of 8 points (each round within a grid step of
+  the best), also a round at a time.
+* Reported: the parameters before and after, and the error before and after on the
+  calibration shifts and on the held-out shifts (full replays of the base and the fitted
+  model). The fitted values are written as a `case.toml` fragment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .case import Case
+from .compare import align, measured_scales, misfit
+from .ensemble import Ensemble, run_ensembles
+from .executor import Executor, SerialExecutor
+
+
+@dataclass(frozen=True)
+class FitParameter:
+    key: str           # the case.toml key, e.g. rules.arching.threshold
+    lower: float
+    upper: float
+    value: float       # the case's value
+    integer: bool = False
+
+    def from_unit(self, u: float) -> float:
+        v = self.lower + float(np.clip(u, 0.0, 1.0)) * (self.upper - self.lower)
+        return float(round(v)) if self.integer else round(v, 4)
+
+    def to_unit(self, v: float) -> float:
+        return (v - self.lower) / (self.upper - self.lower)
+
+
+def fittable_parameters(case: Case, registry, wanted: list[str] | None = None) -> list[FitParameter]:
+    """The parameters calibration may vary for `case` (see the module docstring)."""
+    from .engine import instantiate_rules
+
+    n = float(case.config["flow"]["n"])
+    rho = float(case.config["grid"]["default_density"])
+    out = [FitParameter("flow.n", 1.0, 4.0, n), FitParameter("grid.default_density", round(0.8 * rho, 3),
+                                                             round(1.2 * rho, 3), rho)]
+    for rule in instantiate_rules(case, registry):
+        for p in type(rule).parameters:
+            if p.fittable:
+                lo, hi = p.lower, p.upper
+                if rule.name == "arching" and p.name == "threshold":
+                    lo, hi = max(lo, 2), min(hi, 8)  # outside 2-8 the walk either never or always arches
+                out.append(FitParameter(f"rules.{rule.name}.{p.name}", lo, hi, float(rule.values[p.name]),
+                                        p.integer))
+    if wanted:
+        known = {p.key: p for p in out}
+        short = {p.key.split(".")[-1]: p for p in out}
+        chosen = []
+        for w in wanted:
+            p = known.get(w) or short.get(w)
+            if p is None:
+                raise ValueError(f"cannot fit '{w}': fittable here are {', '.join(known)}")
+            chosen.append(p)
+        return chosen
+    return [p for p in out if p.key != "grid.default_density"]  # density only when asked: it is usually measured
+
+
+def overrides_for(params: list[FitParameter], values: list[float]) -> tuple[str, ...]:
+    return tuple(f"{p.key}={int(v) if p.integer else v}" for p, v in zip(params, values, strict=True))
+
+
+def split_shifts(recorded: pd.DataFrame, fit_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """(calibration shifts, held-out shifts) of the recordings, split in time."""
+    shifts = np.sort(recorded["shift"].unique())
+    if len(shifts) < 4:
+        raise ValueError(f"{len(shifts)} recorded shifts: too few to hold some out")
+    cut = shifts[min(len(shifts) - 2, max(1, int(round(fit_fraction * len(shifts))) - 1))]
+    return shifts[shifts <= cut], shifts[shifts > cut]
+
+
+@dataclass
+class Calibration:
+    parameters: list[FitParameter]
+    fitted: list[float]
+    calibration: dict[str, dict[str, float]]   # before/after: misfit, grade_rmse, dilution_rmse
+    holdout: dict[str, dict[str, float]]
+    evaluations: int
+    history: list[dict[str, Any]] = field(default_factory=list)
+    split_shift: int = 0
+
+    def fragment(self) -> str:
+        """The case.toml lines that set the fitted values."""
+        sections: dict[str, list[str]] = {}
+        for p, v in zip(self.parameters, self.fitted, strict=True):
+            section, key = p.key.rsplit(".", 1)
+            sections.setdefault(section, []).append(f"{key} = {int(v) if p.integer else v}")
+        lines = ["# fitted by caveflow calibrate (held-out error in calibration.json)"]
+        for s, kv in sections.items():
+            lines += ["", f"[{s}]"] + kv
+        return "\n".join(lines) + "\n"
+
+
+def errors_of(ensemble: Ensemble, recorded: pd.DataFrame, shifts: np.ndarray, scales: dict[str, float]) -> dict[str, float]:
+    aligned, _ = align(ensemble.summary(), recorded[recorded["shift"].isin(shifts)])
+    out = {"misfit": misfit(aligned, scales)}
+    for name, sim, meas in (("grade_rmse", "grade_simulated", "grade_measured"),
+                            ("dilution_rmse", "dilution_simulated", "dilution_measured")):
+        if meas in aligned:
+            ok = aligned[meas].notna() & aligned[sim].notna()
+            out[name] = float(np.sqrt(np.mean((aligned.loc[ok, sim] - aligned.loc[ok, meas]) ** 2))) if ok.any() else None
+    out["rows"] = int(len(aligned))
+    return out
+
+
+def calibrate(case: Case, recorded: pd.DataFrame, params: list[FitParameter], *, realisations: int = 4,
+              seed: int | None = None, executor: Executor | None = None, fit_fraction: float = 0.7,
+              max_evaluations: int = 60, popsize: int | None = None, base_overrides: tuple[str, ...] = (),
+              log=None) -> Calibration:
+    """Fit `params` to `recorded` (see the module docstring)."""
+    import cma
+
+    executor = executor or SerialExecutor()
+    seed = int(case.config["seed"] if seed is None else seed)
+    fit_shifts, held_shifts = split_shifts(recorded, fit_fraction)
+    sched_shifts = np.sort(case.schedule["shift"].unique())
+    n_fit_shifts = int(np.searchsorted(sched_shifts, fit_shifts[-1], side="right"))
+    scales = measured_scales(recorded[recorded["shift"].isin(fit_shifts)])
+    path = str(case.path)
+    cache: dict[tuple[str, ...], float] = {}
+    history: list[dict[str, Any]] = []
+
+    def evaluate(candidates: list[list[float]]) -> list[float]:
+        confs = [tuple(base_overrides) + overrides_for(params, c) for c in candidates]
+        todo = list(dict.fromkeys(c for c in confs if c not in cache))
+        if todo:
+            for conf, ens in zip(todo, run_ensembles(path, seed, realisations, list(todo), executor, n_fit_shifts), strict=True):
+                cache[conf] = errors_of(ens, recorded, fit_shifts, scales)["misfit"]
+                history.append({"overrides": list(conf[len(base_overrides):]), "misfit": cache[conf]})
+                if log:
+                    log(f"  {' '.join(conf[len(base_overrides):])}: misfit {cache[conf]:.4f}")
+        return [cache[c] for c in confs]
+
+    evaluate([[p.value for p in params]])  # the case as given, for the record
+    if len(params) == 1:
+        # one parameter: nested grids (cma 4.6 fails on one bounded dimension, and a grid
+        # is as good here): 8 points over the range, then 8 within a step of the best, ...
+        (p,) = params
+        lo, hi = 0.0, 1.0
+        while len(cache) < max_evaluations:
+            us = np.linspace(lo, hi, 8)
+            values = [[p.from_unit(u)] for u in us]
+            fs = evaluate(values)
+            best = int(np.argmin(fs))
+            step = (hi - lo) / 7
+            lo, hi = max(0.0, us[best] - step), min(1.0, us[best] + step)
+            if step * (p.upper - p.lower) < (1.0 if p.integer else 1e-3 * (p.upper - p.lower)):
+                break
+    else:
+        x0 = [p.to_unit(p.value) for p in params]
+        opts = {"bounds": [0.0, 1.0], "seed": 12345, "verbose": -9, "maxfevals": max_evaluations,
+                "tolfun": 1e-4, "tolx": 1e-3}
+        if popsize:
+            opts["popsize"] = popsize
+        es = cma.CMAEvolutionStrategy(x0, 0.3, opts)
+        while not es.stop() and len(cache) < max_evaluations:
+            xs = es.ask()
+            values = [[p.from_unit(u) for p, u in zip(params, x, strict=True)] for x in xs]
+            es.tell(xs, evaluate(values))
+    best_conf = min(cache, key=cache.get)
+    fitted = [float(kv.split("=", 1)[1]) for kv in best_conf[len(base_overrides):]]
+
+    base_conf = tuple(base_overrides) + overrides_for(params, [p.value for p in params])
+    base_full, fit_full = run_ensembles(path, seed, realisations, [base_conf, best_conf], executor)
+    return Calibration(
+        params, fitted,
+        calibration={"before": errors_of(base_full, recorded, fit_shifts, scales),
+                     "after": errors_of(fit_full, recorded, fit_shifts, scales)},
+        holdout={"before": errors_of(base_full, recorded, held_shifts, scales),
+                 "after": errors_of(fit_full, recorded, held_shifts, scales)},
+        evaluations=len(cache), history=history, split_shift=int(fit_shifts[-1]))

@@ -1,0 +1,85 @@
+"""`caveflow calibrate`: recovers a known parameter from recordings and improves held-out error."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+
+import numpy as np
+import pytest
+from test_compare import recordings_from
+
+from caveflow.core.calibrate import fittable_parameters, split_shifts
+from caveflow.core.case import load_case
+from caveflow.core.cli import main
+from caveflow.core.engine import simulate
+from caveflow.core.registry import load_registry
+from conftest import write_case
+
+TRUE_N = 3.5
+
+
+@pytest.fixture(scope="module")
+def known(tmp_path_factory):
+    """A 4-drawpoint case whose recordings were made with flow.n = 3.5 (the case says 2)."""
+    root = tmp_path_factory.mktemp("cal")
+    folder = write_case(root / "c", nx=16, ny=12, nz=30, drawpoints=((4.0, 3.0), (12.0, 3.0), (4.0, 9.0), (12.0, 9.0)),
+                        shifts=150, tonnes=[3.0, 2.0, 2.5, 3.5], contact_k=12)
+    truth = simulate(load_case(folder, [f"flow.n={TRUE_N}"]), seed=99).draw  # a seed no ensemble uses
+    recordings_from(truth, np.random.default_rng(1), every=1).to_csv(root / "recorded.csv", index=False)
+    return folder, root / "recorded.csv"
+
+
+def test_calibration_recovers_a_known_flow_exponent_and_improves_held_out_error(known, tmp_path):
+    folder, rec = known
+    out = tmp_path / "cal"
+    code = main(["calibrate", str(folder), "--recorded", str(rec), "--out", str(out), "--params", "flow.n",
+                 "--realisations", "4", "--max-evaluations", "16", "--workers", "1", "--quiet"])
+    assert code == 0
+    record = json.loads((out / "calibration.json").read_text())
+    (p,) = record["parameters"]
+    assert p["key"] == "flow.n" and p["before"] == 2.0
+    # stated tolerance: within 0.75 of the truth over a [1, 4] range (the objective is flat
+    # within about that much: one realisation of truth against a 4-realisation mean)
+    assert abs(p["after"] - TRUE_N) <= 0.75, p
+    assert record["holdout"]["after"]["misfit"] < record["holdout"]["before"]["misfit"]
+    assert record["calibration"]["after"]["misfit"] <= record["calibration"]["before"]["misfit"]
+    fragment = tomllib.loads((out / "calibrated.toml").read_text())
+    assert fragment["flow"]["n"] == p["after"]
+    # the fragment is a valid override of the case
+    load_case(folder, [f"flow.n={fragment['flow']['n']}"])
+
+
+def test_fittable_parameters_come_from_the_rules_in_use_within_their_bounds(known):
+    folder, _ = known
+    params = {p.key: p for p in fittable_parameters(load_case(folder), load_registry())}
+    assert "flow.n" in params and "rules.arching.threshold" in params
+    assert params["rules.arching.threshold"].integer
+    assert params["rules.arching.threshold"].from_unit(0.51) == round(params["rules.arching.threshold"].from_unit(0.51))
+    with pytest.raises(ValueError, match="cannot fit"):
+        fittable_parameters(load_case(folder), load_registry(), ["no_such"])
+
+
+def test_held_out_shifts_come_after_the_calibration_shifts(known):
+    import pandas as pd
+
+    _, rec = known
+    fit, held = split_shifts(pd.read_csv(rec), 0.7)
+    assert fit.max() < held.min() and len(held) > 0 and len(fit) > len(held)
+
+
+def test_two_parameters_go_through_cma_es_within_bounds_and_never_worsen_the_calibration_fit(known):
+    import pandas as pd
+
+    from caveflow.core.calibrate import calibrate
+
+    folder, rec = known
+    case = load_case(folder)
+    params = fittable_parameters(case, load_registry(), ["flow.n", "rules.arching.threshold"])
+    cal = calibrate(case, pd.read_csv(rec), params, realisations=2, max_evaluations=10, popsize=5)
+    n, threshold = cal.fitted
+    assert 1.0 <= n <= 4.0 and 2 <= threshold <= 8 and threshold == int(threshold)
+    assert cal.evaluations <= 1 + 10 + 5  # the case as given, the budget, at most one round over
+    # the case as given is a candidate, and runs are causal: the fit never gets worse on its own shifts
+    assert cal.calibration["after"]["misfit"] <= cal.calibration["before"]["misfit"] + 1e-12
+    assert "[flow]" in cal.fragment() and "[rules.arching]" in cal.fragment()

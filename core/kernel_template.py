@@ -209,36 +209,35 @@ def walk_tables(weights, ny, nz):
     return tab, ftab
 
 
-@numba.njit(cache=True, nogil=True)
-def _climb_all(state, origin, tab, ftab, rule_params, queued, stack, sp, s, void_count, thr, lo, hi, touched):
-    """Climb every queued void until each stalls or reaches air; return (stack, sp, s, steps).
-
-    sp > 0 on return means the walk was parked: a void had to step where columns outside
-    [lo - 2, hi + 2] would be touched (another region's, see `draw_shift`); stack[:sp] then
-    holds the voids still to climb, the parked one on top. The stack grows here, between
-    calls of `_climb_some`, so the walk itself never reassigns an array (which would cost
-    reference counting on every step)."""
-    steps = 0
-    while True:
-        sp, s, st, status = _climb_some(state, origin, tab, ftab, rule_params, queued, stack, sp, s,
-                                        void_count, thr, lo, hi, touched)
-        steps += st
-        if status == 0:
-            return stack, 0, s, steps
-        if status == 2:
-            return stack, sp, s, steps
-        stack = _reserve(stack, sp, 4 * WAKE_MAX)
+# the cursor of a shift's draws (`_walk`'s `cur`, int64): which part of the shift is being
+# drawn, where it is, the number of draws logged, a drawpoint whose hung-up opening was just
+# released (its draw is retried when the released voids have climbed), or -1
+C_PHASE, C_T, C_D, C_LOG, C_RELEASED = 0, 1, 2, 3, 4
+PHASE_ORDER, PHASE_TOP_UP, PHASE_NONE = 0, 1, 2
 
 
 @numba.njit(cache=True, nogil=True)
-def _climb_some(state, origin, tab, ftab, rule_params, queued, stack, sp, s, void_count, thr, lo, hi, touched):
-    """Climb queued voids until the stack is empty, or until it has too little room for the
-    voids the next step may wake: then the climbing void goes back on top of the stack and
-    the call returns (sp, s, steps, 1) to have the stack grown; the walk resumes exactly
-    where it stopped, with the same random stream. Status 2: parked at a region's edge (the
-    void on top of the stack, its queue bit set), see `_climb_all`; 0: all done.
+def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_count, seed, rule_params,
+          queued, stack, sp, s, log_dp, log_origin, releases, blocked, void_count, thr, mine, lo, hi,
+          mass_mask, touched, cur, done):
+    """Draw the shift's draws and climb the voids they leave, in one loop: when no void is
+    left to climb, the next draw is made (see `draw_shift`), so a shift costs one call and no
+    call per draw or per step (a call with array arguments touches their shared reference
+    counts: atomics, which two threads on one grid fight over). Returns (sp, s, steps,
+    status): 0 the shift is drawn and every void has climbed; 1 the stack has too little room
+    for the voids the next step may wake (the climbing void is back on top; grow the stack
+    and call again: the walk resumes exactly where it stopped, with the same random stream);
+    2 a walk is parked at the region's edge (stack[:sp] and s: park it, call again with sp =
+    0); 3 the log is full (call again with a longer one). `cur` keeps the draws' cursor
+    (C_*) across calls; PHASE_NONE only climbs what is on the stack (`resume_parked`).
 
-    The walk works on flat views of the grid: the nine cells above flat index f are
+    A draw at drawpoint d (`draw_shift` has the rules): its random stream from (seed, d,
+    draw_count[d]); a granular cell of the opening at random is drawn (logged with its
+    origin) and leaves a void, which climbs. If the opening holds no granular cell but
+    stalled voids, they are released and climb first; then the draw is retried with the next
+    stream. Nothing drawable: the drawpoint is blocked for the rest of the shift.
+
+    The climb works on flat views of the grid: the nine cells above flat index f are
     f + tab[T_OFF9 + c]. The move is picked with the seed's weights renormalised over the
     granular cells among the nine (eqs. 2-4). Away from the grid's sides it is picked by
     rejection: one move is drawn from all nine weights and taken if its cell is granular,
@@ -254,8 +253,118 @@ def _climb_some(state, origin, tab, ftab, rule_params, queued, stack, sp, s, voi
     counted = thr > 0      # the seed's arching rule, eq. 5, from maintained counts
     marks = touched.shape[0] > 1  # mark the columns whose pile top may change (surface rules)
     wakes = HAS_GATE_RULES or counted
+    n_dp = owed.shape[0]
+    n_open = openings.shape[1]
+    log_cap = log_dp.shape[0]
     steps = 0
-    while sp > 0:
+    while True:
+        if sp == 0:
+            # ---- the next draw -----------------------------------------------------------
+            d = cur[C_RELEASED]
+            retry = d >= 0
+            if retry:
+                cur[C_RELEASED] = -1
+                releases[d] += 1
+                draw_count[d] += 1
+            else:
+                phase = cur[C_PHASE]
+                if phase == PHASE_ORDER:
+                    t = cur[C_T]
+                    while t < order.shape[0] and (done[order[t]] == 1 or blocked[order[t]] == 1):
+                        t += 1
+                    cur[C_T] = t
+                    if t == order.shape[0]:
+                        cur[C_PHASE] = PHASE_TOP_UP
+                        cur[C_D] = 0
+                        continue
+                    d = order[t]
+                elif phase == PHASE_TOP_UP:
+                    d = cur[C_D]
+                    while d < n_dp and not (mine[d] == 1 and blocked[d] == 0 and owed[d] > 0.0):
+                        d += 1
+                    cur[C_D] = d
+                    if d == n_dp:
+                        cur[C_PHASE] = PHASE_NONE
+                        continue
+                else:
+                    return 0, s, steps, 0
+                if cur[C_LOG] >= log_cap:
+                    return 0, s, steps, 3
+            s = stream_state(seed, d, draw_count[d])
+            # a granular cell of the opening at random
+            n_granular = 0
+            n_void = 0
+            for c in range(n_open):
+                g = openings[d, c]
+                if g < 0:
+                    break
+                v = sflat[g]
+                if v == GRANULAR:
+                    n_granular += 1
+                elif v == VOID:
+                    n_void += 1
+            f = -1
+            if n_granular > 0:
+                s, u = next_uniform(s)
+                pick = min(int(u * n_granular), n_granular - 1)
+                for c in range(n_open):
+                    g = openings[d, c]
+                    if g < 0:
+                        break
+                    if sflat[g] == GRANULAR:
+                        if pick == 0:
+                            f = g
+                            break
+                        pick -= 1
+            elif n_void > 0 and not retry:
+                # hang-up: the opening is bridged by stalled voids; break the arch, then retry
+                for c in range(n_open):
+                    g = openings[d, c]
+                    if g < 0:
+                        break
+                    if sflat[g] == VOID:
+                        stack[sp] = g * 2 + 1
+                        sp += 1
+                cur[C_RELEASED] = d
+                continue
+            # the draw's outcome: 1 drew, 0 owed less than half the cell, -1 nothing drawable
+            outcome = 1
+            if f < 0:
+                blocked[d] = 1
+                outcome = -1
+            else:
+                o = oflat[f]
+                mass = insitu_mass[o & mass_mask]
+                if owed[d] < 0.5 * mass:
+                    outcome = 0
+                else:
+                    owed[d] -= mass
+                    draw_count[d] += 1
+                    n_log = cur[C_LOG]
+                    log_dp[n_log] = d
+                    log_origin[n_log] = o
+                    cur[C_LOG] = n_log + 1
+                    sflat[f] = VOID
+                    oflat[f] = -1
+                    if marks and (f % nz == nz - 1 or sflat[f + 1] != GRANULAR):
+                        touched[f // nz] = 1  # the drawn cell was its column's top
+                    if counted:
+                        fi = f // sx
+                        fj = (f // nz) % ny
+                        for ii in range(max(fi - 1, 0), min(fi + 2, nx)):
+                            for jj in range(max(fj - 1, 0), min(fj + 2, ny)):
+                                q = (ii * ny + jj) * nz + f % nz
+                                void_count[q] = void_count[q] + 1
+                    stack[0] = f * 2
+                    sp = 1
+            if cur[C_PHASE] == PHASE_ORDER:
+                cur[C_T] += 1
+                if outcome == 0:
+                    done[d] = 1
+            elif outcome != 1:
+                cur[C_D] = d + 1
+            continue
+        # ---- climb the void on top of the stack ---------------------------------------------
         sp -= 1
         entry = stack[sp]
         # a released void (hang-up at the opening) ignores releasable gates on its first
@@ -435,7 +544,6 @@ def _climb_some(state, origin, tab, ftab, rule_params, queued, stack, sp, s, voi
             j = pj
             k = k + 1
             released = False
-    return sp, s, steps, 0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -468,35 +576,6 @@ def refresh_void_counts(state, before, void_count, words):
 
 
 @numba.njit(cache=True, nogil=True)
-def _pick_opening_cell(state, cells, s):
-    """A granular cell of the opening at random, or -1; also return the count of stalled voids."""
-    n_granular = 0
-    n_void = 0
-    for c in range(cells.shape[0]):
-        f = cells[c]
-        if f < 0:
-            break
-        v = state.flat[f]
-        if v == GRANULAR:
-            n_granular += 1
-        elif v == VOID:
-            n_void += 1
-    if n_granular == 0:
-        return -1, n_void, s
-    s, u = next_uniform(s)
-    pick = min(int(u * n_granular), n_granular - 1)
-    for c in range(cells.shape[0]):
-        f = cells[c]
-        if f < 0:
-            break
-        if state.flat[f] == GRANULAR:
-            if pick == 0:
-                return f, n_void, s
-            pick -= 1
-    return -1, n_void, s
-
-
-@numba.njit(cache=True, nogil=True)
 def _park(stack, sp, s, park):
     """Keep a parked walk (stack[:sp] and its random state s) in `park`, growing it."""
     entries, meta, n_seg, n_ent = park
@@ -513,64 +592,6 @@ def _park(stack, sp, s, park):
     meta[3 * n_seg + 1] = sp
     meta[3 * n_seg + 2] = np.int64(s)  # the bits of the uint64 random state
     return entries, meta, n_seg + 1, n_ent + sp
-
-
-@numba.njit(cache=True, nogil=True)
-def _draw_one(d, state, origin, insitu_mass, tab, ftab, openings, owed, draw_count, seed,
-              rule_params, queued, stack, log_dp, log_origin, n_log, releases, blocked, void_count, thr,
-              lo, hi, park, mass_mask, touched):
-    """One draw at drawpoint d. Returns (status, stack, n_log, steps, park): status 1 drew,
-    0 owed less than half the cell, -1 nothing drawable; walks parked at the region's edge
-    are added to `park`."""
-    s = stream_state(seed, d, draw_count[d])
-    steps = 0
-    cells = openings[d]
-    f, n_void, s = _pick_opening_cell(state, cells, s)
-    if f < 0 and n_void > 0:
-        # hang-up: the opening is bridged by stalled voids; break the arch and retry
-        stack = _reserve(stack, 0, cells.shape[0])
-        sp = np.int64(0)
-        for c in range(cells.shape[0]):
-            g = cells[c]
-            if g < 0:
-                break
-            if state.flat[g] == VOID:
-                stack[sp] = g * 2 + 1
-                sp += 1
-        stack, sp, s, st = _climb_all(state, origin, tab, ftab, rule_params, queued, stack, sp, s, void_count, thr,
-                                      lo, hi, touched)
-        if sp > 0:
-            park = _park(stack, sp, s, park)
-        steps += st
-        releases[d] += 1
-        draw_count[d] += 1
-        s = stream_state(seed, d, draw_count[d])
-        f, n_void, s = _pick_opening_cell(state, cells, s)
-    if f < 0:
-        blocked[d] = 1
-        return -1, stack, n_log, steps, park
-    o = origin.flat[f]
-    m = insitu_mass[o & mass_mask]
-    if owed[d] < 0.5 * m:
-        return 0, stack, n_log, steps, park
-    owed[d] -= m
-    draw_count[d] += 1
-    log_dp[n_log] = d
-    log_origin[n_log] = o
-    n_log += 1
-    state.flat[f] = VOID
-    origin.flat[f] = -1
-    if touched.shape[0] > 1 and (f % state.shape[2] == state.shape[2] - 1 or state.flat[f + 1] != GRANULAR):
-        touched[f // state.shape[2]] = 1  # the drawn cell was its column's top
-    if thr > 0:
-        nx, ny, nz = state.shape
-        _count_add(void_count, nx, ny, nz, f // (ny * nz), (f // nz) % ny, f % nz, 1)
-    stack[0] = f * 2  # the stack is empty between draws and never shorter than 1024
-    stack, sp, s, st = _climb_all(state, origin, tab, ftab, rule_params, queued, stack, np.int64(1), s, void_count, thr,
-                                  lo, hi, touched)
-    if sp > 0:
-        park = _park(stack, sp, s, park)
-    return 1, stack, n_log, steps + st, park
 
 
 @numba.njit(cache=True, nogil=True)
@@ -608,39 +629,29 @@ def draw_shift(state, origin, insitu_mass, weights, openings, order, owed, draw_
     the number of threads. One region spanning the grid is the plain serial draw.
     """
     tab, ftab = walk_tables(weights, state.shape[1], state.shape[2])
-    stack = np.empty(1024, np.int64)
+    # room for a whole opening's released voids and the wakes of a step, and more
+    stack = np.empty(max(1024, 2 * openings.shape[1] + 4 * WAKE_MAX), np.int64)
     park = (np.empty(64, np.int64), np.empty(30, np.int64), np.int64(0), np.int64(0))
-    n_log = np.int64(0)
-    steps = 0
-    cap = log_dp.shape[0]
+    cur = np.zeros(5, np.int64)
+    cur[C_RELEASED] = -1
     done = np.zeros(owed.shape[0], np.uint8)
-    for t in range(order.shape[0]):
-        d = order[t]
-        if done[d] == 1 or blocked[d] == 1:
-            continue
-        if n_log >= cap:
-            return n_log, steps, 1, park[0], park[1], park[2]
-        status, stack, n_log, st, park = _draw_one(d, state, origin, insitu_mass, tab, ftab, openings,
-                                                   owed, draw_count, seed, rule_params, queued, stack,
-                                                   log_dp, log_origin, n_log, releases, blocked,
-                                                   void_count, arch_threshold, lo, hi, park, mass_mask,
-                                                   touched)
+    steps = 0
+    sp = np.int64(0)
+    s = np.uint64(1)
+    while True:
+        sp, s, st, status = _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_count, seed,
+                                  rule_params, queued, stack, sp, s, log_dp, log_origin, releases, blocked,
+                                  void_count, arch_threshold, mine, lo, hi, mass_mask, touched, cur, done)
         steps += st
         if status == 0:
-            done[d] = 1
-    for d in range(owed.shape[0]):
-        while mine[d] == 1 and blocked[d] == 0 and owed[d] > 0.0:
-            if n_log >= cap:
-                return n_log, steps, 1, park[0], park[1], park[2]
-            status, stack, n_log, st, park = _draw_one(d, state, origin, insitu_mass, tab, ftab, openings,
-                                                       owed, draw_count, seed, rule_params, queued,
-                                                       stack, log_dp, log_origin, n_log, releases, blocked,
-                                                       void_count, arch_threshold, lo, hi, park, mass_mask,
-                                                   touched)
-            steps += st
-            if status != 1:
-                break
-    return n_log, steps, 0, park[0], park[1], park[2]
+            return cur[C_LOG], steps, 0, park[0], park[1], park[2]
+        if status == 1:
+            stack = _reserve(stack, sp, 4 * WAKE_MAX)
+        elif status == 2:
+            park = _park(stack, sp, s, park)
+            sp = np.int64(0)
+        else:
+            return cur[C_LOG], steps, 1, park[0], park[1], park[2]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -652,6 +663,16 @@ def resume_parked(state, origin, weights, rule_params, queued, entries, meta, wa
     tab, ftab = walk_tables(weights, state.shape[1], state.shape[2])
     stack = np.empty(1024, np.int64)
     park = (np.empty(64, np.int64), np.empty(30, np.int64), np.int64(0), np.int64(0))
+    # nothing to draw here: the walk only climbs what is put on the stack
+    cur = np.zeros(5, np.int64)
+    cur[C_PHASE] = PHASE_NONE
+    cur[C_RELEASED] = -1
+    no_dp = np.zeros(0, np.int64)
+    none_f = np.zeros(0)
+    none_f32 = np.zeros(1, np.float32)  # the types draw_shift passes: one compiled _walk serves both
+    none_u8 = np.zeros(0, np.uint8)
+    no_open = np.zeros((0, 1), np.int64)
+    no_log = np.zeros(0, np.int32)
     steps = 0
     for t in range(walks.shape[0]):
         w = walks[t]
@@ -660,9 +681,18 @@ def resume_parked(state, origin, weights, rule_params, queued, entries, meta, wa
         s = np.uint64(meta[3 * w + 2])
         stack = _reserve(stack, 0, count + 4 * WAKE_MAX)
         stack[:count] = entries[start:start + count]
-        stack, sp, s, st = _climb_all(state, origin, tab, ftab, rule_params, queued, stack, count, s,
-                                      void_count, arch_threshold, lo, hi, touched)
-        steps += st
-        if sp > 0:
-            park = _park(stack, sp, s, park)
+        sp = count
+        while True:
+            sp, s, st, status = _walk(state, origin, none_f32, tab, ftab, no_open, no_dp, none_f, no_dp,
+                                      np.uint64(0), rule_params, queued, stack, sp, s, no_log, no_log, no_dp,
+                                      none_u8, void_count, arch_threshold, none_u8, lo, hi, np.int64(0), touched,
+                                      cur, none_u8)
+            steps += st
+            if status == 1:
+                stack = _reserve(stack, sp, 4 * WAKE_MAX)
+            elif status == 2:
+                park = _park(stack, sp, s, park)
+                break
+            else:
+                break
     return steps, park[0], park[1], park[2]

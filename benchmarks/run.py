@@ -15,6 +15,10 @@ Keys (all measured in this invocation, on this machine):
   the compilation cache warm (imports, reading the case, loading the kernel, outputs);
 * ``scaling``: replay wall time as cells, drawpoints and tonnes drawn grow (three sizes each).
 
+Every group of figures carries ``cpu_steal_pct``: the share of the machine's CPU time the
+hypervisor gave to other guests while it was measured (/proc/stat). On a shared VM it can
+reach a quarter; compare figures taken at similar steal.
+
 ``--quick`` runs a small version of each (1/16 of the panel cave, a 2.4-million-cell grid)
 in under a minute. Cases are generated into a temporary folder and deleted.
 
@@ -51,6 +55,32 @@ code = main({argv!r})
 print(json.dumps({{"exit": code, "wall_s": time.perf_counter() - t,
                    "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6}}))
 """
+
+
+def cpu_times() -> list[int] | None:
+    """The machine's CPU time counters (/proc/stat, jiffies), or None where there are none."""
+    try:
+        return [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+
+
+def steal_pct(before: list[int] | None, after: list[int] | None) -> float | None:
+    """% of the machine's CPU time the hypervisor gave to other guests between two readings:
+    a figure measured while this is high is slow for reasons outside caveflow."""
+    if not before or not after or len(before) < 8:
+        return None
+    d = [b - a for a, b in zip(before, after, strict=True)]
+    total = sum(d[:8])
+    return round(100.0 * d[7] / total, 1) if total else None
+
+
+def measured(fn, *args) -> dict:
+    """`fn(*args)` (a dict of figures) with the CPU steal during it added."""
+    before = cpu_times()
+    out = fn(*args)
+    out["cpu_steal_pct"] = steal_pct(before, cpu_times())
+    return out
 
 
 def run_child(argv: list[str]) -> dict:
@@ -223,16 +253,16 @@ def main() -> None:
     tmp = Path(tmp_ctx.name) if tmp_ctx else a.keep
     tmp.mkdir(parents=True, exist_ok=True)
     try:
-        out["startup"] = startup_figure(tmp)
+        out["startup"] = measured(startup_figure, tmp)
         out["startup_s"] = out["startup"]["startup_s"]
-        out["kernel"] = kernel_figures(a.quick)
+        out["kernel"] = measured(kernel_figures, a.quick)
         out["kernel_ratio_to_probe"] = out["kernel"]["kernel_ratio_to_probe"]
-        out["panel_cave"] = panel_figures(tmp, a.quick)
+        out["panel_cave"] = measured(panel_figures, tmp, a.quick)
         out["panel_cave_160mt_wall_s"] = out["panel_cave"]["wall_s"]
         out["panel_cave_160mt_peak_gb"] = out["panel_cave"]["peak_gb"]
-        out["grid_240m"] = big_grid_figures(tmp, a.quick)
+        out["grid_240m"] = measured(big_grid_figures, tmp, a.quick)
         out["grid_240m_peak_gb"] = out["grid_240m"]["peak_gb"]
-        out["scaling"] = scaling(a.quick)
+        out["scaling"] = measured(scaling, a.quick)
     finally:
         if tmp_ctx:
             tmp_ctx.cleanup()

@@ -65,6 +65,9 @@ class RunContext:
     events: list[tuple[int, int, str, float, str]] = field(default_factory=list)
     # the walk's void counts for the arching rule (kernel_template.void_counts), when it is on
     void_counts: np.ndarray | None = None
+    # True when every rule that writes `state` keeps `void_counts` right itself
+    # (RuleSet.keeps_void_counts); False: the engine finds the changed cells each shift
+    rules_keep_void_counts: bool = False
     # 1 for every column (flat index i * ny + j) whose pile top (highest granular cell) the
     # walk may have moved during the shift in progress; cleared before each shift's draw.
     # Rules acting on the surface read it
@@ -197,8 +200,10 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     if rewrites_insitu:
         fp.ore_column_t = ore_columns(grid, dilution_codes, fp.influence, fp.level)
     registry.manager.hook.caveflow_run_started(run=ctx)
+    writers = [r for r in rules if "state" in r.writes]
+    ctx.rules_keep_void_counts = bool(arch_threshold) and all(r.keeps_void_counts for r in writers)
     drawer = ShiftDrawer(kernel, grid, fp, weights, rule_params, arch_threshold, np.uint64(seed),
-                         rules_write_state=any("state" in r.writes for r in rules),
+                         rules_write_state=bool(writers) and not ctx.rules_keep_void_counts,
                          has_gates=bool(gates), threads=threads, touched=ctx.touched_columns)
     ctx.void_counts = drawer.counts.counts if arch_threshold else None
     timing: dict[str, float] = {"setup": time.perf_counter() - t0, "void_walk": 0.0}

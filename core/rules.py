@@ -101,6 +101,11 @@ class RuleSet:
     # may a forced release at a hung-up opening (secondary blasting) ignore this gate?
     # True for an arch, False for a physical barrier such as an unbroken cave back
     gate_releasable: ClassVar[bool] = True
+    # a rule that writes `state` between shifts and can itself keep the walk's void counts
+    # right for the cells it changes: when `RunContext.rules_keep_void_counts` is True it must
+    # update `RunContext.void_counts` (kernel_template.void_counts' layout) as it writes; then
+    # the grid is not compared with a copy every shift to find what changed
+    keeps_void_counts: ClassVar[bool] = False
     enabled_by_default: ClassVar[bool] = False
 
     def __init__(self, values: Mapping[str, Any] | None = None) -> None:

@@ -23,7 +23,14 @@ import numba
 import numpy as np
 
 from caveflow.core.hookspecs import hookimpl
-from caveflow.core.kernel_template import AIR, GRANULAR, VOID, next_uniform, stream_state
+from caveflow.core.kernel_template import (
+    AIR,
+    GRANULAR,
+    VOID,
+    _count_add,
+    next_uniform,
+    stream_state,
+)
 from caveflow.core.rules import Parameter, RuleSet
 
 STREAM_SURFACE = 0x5F
@@ -74,7 +81,7 @@ def pile_heights(state):
 
 
 @numba.njit(cache=True)
-def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full):
+def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full, void_count):
     """Slide top cells until every adjacent height difference is within the limits (in cells).
 
     limit_x / limit_y: largest stable difference, in cells, to neighbours along x / y (>= 1).
@@ -83,10 +90,14 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
     column; the others' tops did not move). The columns are taken in the same random order either way, and a
     column round which nothing changed is skipped (it is stable, so visiting it would do
     nothing): the result does not depend on which columns were measured, only the time does.
+    `void_count` (one per cell, or one element for none) is kept right for every cell moved
+    (the walk's arching counts, kernel_template.void_counts): a cell that slides leaves air,
+    one void more round it at its level; where it lands, one less.
     Returns the number of cells moved.
     """
     nx, ny, nz = state.shape
     n = nx * ny
+    counts = void_count.shape[0] > 1
     # active: columns that may be unstable on the first pass (every column when `full`; else
     # those the walk changed and their neighbours: the others are as the last relaxation left
     # them, stable, and visiting them would do nothing)
@@ -159,6 +170,9 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
         origin[ni, nj, hn] = origin[i, j, hc - 1]
         state[i, j, hc - 1] = AIR
         origin[i, j, hc - 1] = -1
+        if counts:
+            _count_add(void_count, nx, ny, nz, ni, nj, hn, -1)  # was air or a void
+            _count_add(void_count, nx, ny, nz, i, j, hc - 1, 1)
         h[i, j] = _top(state, i, j, hc - 2) if hc >= 2 else 0
         h[ni, nj] = hn + 1
         moves += 1
@@ -195,6 +209,7 @@ class SurfaceFlow(RuleSet):
     )
     reads = ("state", "origin")
     writes = ("state", "origin")
+    keeps_void_counts = True  # relax_surface updates the arching counts of the cells it moves
     enabled_by_default = True
 
     def setup(self, run) -> None:
@@ -215,11 +230,13 @@ class SurfaceFlow(RuleSet):
         # whole surface is measured every shift; else only the columns the walk changed (the
         # result is the same either way, only the time differs)
         self.others_write_state = any("state" in r.writes for r in run.rules if r is not self)
+        self.no_counts = np.zeros(1, np.uint8)
 
     def after_shift(self, run, shift: int) -> None:
         full = self.full_next or self.others_write_state or run.touched_columns.size == 0
+        counts = run.void_counts if run.rules_keep_void_counts else self.no_counts
         self.moved += relax_surface(run.grid.state, run.grid.origin, self.limit_x, self.limit_y,
-                                    np.uint64(run.seed), shift, self.heights, run.touched_columns, full)
+                                    np.uint64(run.seed), shift, self.heights, run.touched_columns, full, counts)
         self.full_next = False
 
 

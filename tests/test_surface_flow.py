@@ -19,6 +19,8 @@ from caveflow.core.registry import load_registry
 from caveflow.plugins.surface_flow import relax_surface, stable_step_cells
 from conftest import write_case
 
+NO_COUNTS = np.zeros(1, np.uint8)  # no arching counts to keep
+
 REPOSE = 37.0
 
 
@@ -76,7 +78,8 @@ def test_relax_a_spike_conserves_rock_and_settles():
     lim = stable_step_cells(REPOSE, 1.0, 0.5)  # floor(tan 37 / 0.5) = 1 cell
     assert lim == 1
     heights = np.zeros((nx, ny), np.int64)
-    moved = relax_surface(state, origin, lim, lim, np.uint64(3), 0, heights, np.zeros(nx * ny, np.uint8), True)
+    moved = relax_surface(state, origin, lim, lim, np.uint64(3), 0, heights, np.zeros(nx * ny, np.uint8), True,
+                          NO_COUNTS)
     assert moved > 0
     assert np.array_equal(heights, pile_tops(state))  # the heights it keeps are right
     # a later relaxation that is told which column changed measures only that one: a pile
@@ -88,11 +91,11 @@ def test_relax_a_spike_conserves_rock_and_settles():
     touched = np.zeros(nx * ny, np.uint8)
     touched[0] = 1
     again_state, again_origin = state.copy(), origin.copy()
-    assert relax_surface(state, origin, lim, lim, np.uint64(3), 1, heights, touched, False) > 0
+    assert relax_surface(state, origin, lim, lim, np.uint64(3), 1, heights, touched, False, NO_COUNTS) > 0
     assert np.array_equal(heights, pile_tops(state))
     # ... and gives exactly what measuring and visiting every column gives
     relax_surface(again_state, again_origin, lim, lim, np.uint64(3), 1, np.zeros((nx, ny), np.int64),
-                  touched, True)
+                  touched, True, NO_COUNTS)
     assert np.array_equal(again_state, state) and np.array_equal(again_origin, origin)
     assert np.array_equal(np.sort(origin[origin >= 0]), before)
     assert np.all((state == GRANULAR) == (origin >= 0))

@@ -35,8 +35,9 @@ def _no_void_left_that_may_climb(state: np.ndarray, threshold: int) -> list[tupl
 
 @pytest.mark.parametrize("threshold", [3, 4, 6])
 def test_counted_arching_keeps_exact_counts_and_leaves_no_climbable_void(tmp_path, threshold):
+    # 120 shifts: enough draw for surface flow to slide cells (50 shifts gave none)
     folder = write_case(tmp_path / "c", nx=16, ny=10, nz=30, drawpoints=((4.0, 5.0), (11.0, 5.0)),
-                        shifts=50, tonnes=[3.0, 1.5],
+                        shifts=120, tonnes=[5.0, 3.0],
                         rules=f"[rules.arching]\nthreshold = {threshold}\n[rules.surface_flow]\nenabled = true\n")
     r = simulate(load_case(folder))
     state = r.context.grid.state
@@ -45,7 +46,9 @@ def test_counted_arching_keeps_exact_counts_and_leaves_no_climbable_void(tmp_pat
     kernel = load_kernel([])
     fresh = np.zeros(state.size, np.uint8)
     kernel.void_counts(state, fresh)
-    # the counts the walk kept (through surface flow between shifts) equal a recount
+    # the counts the walk kept, and surface flow between shifts (it keeps them itself: the grid
+    # is not compared with a copy), equal a recount
+    assert r.context.rules_keep_void_counts and r.context.rule("surface_flow").moved > 0
     kept = r.context.void_counts
     assert np.array_equal(kept, fresh)
 

@@ -14,6 +14,7 @@ import warnings
 from pathlib import Path
 
 from .errors import EXIT_BAD_INPUT, CaseError, PluginError
+from .executor import SchedulerError
 
 EXIT_PLUGIN = 3
 
@@ -280,6 +281,9 @@ def main(argv: list[str] | None = None) -> int:
     except PluginError as exc:
         print(f"caveflow: error: {exc}", file=sys.stderr)
         return EXIT_PLUGIN
+    except SchedulerError as exc:
+        print(f"caveflow: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("caveflow: interrupted; earlier outputs are untouched", file=sys.stderr)
         return 130

@@ -95,6 +95,13 @@ def run_task(task: RunTask) -> TaskResult:
     return TaskResult(task, draw.reset_index(drop=True), entries, result.wall_s)
 
 
+CONNECT_TIMEOUT_S = 10
+
+
+class SchedulerError(Exception):
+    """The Dask scheduler named on the command line cannot be reached (exit status 2)."""
+
+
 class Executor(Protocol):
     """Runs `fn` over `items`, results in the items' order."""
 
@@ -156,7 +163,14 @@ class DaskExecutor:
         except ImportError as exc:  # pragma: no cover - depends on the install
             raise RuntimeError("--scheduler needs Dask distributed: pip install 'caveflow[dask]'") from exc
         self._own = not isinstance(address, Client)
-        self.client = Client(address) if self._own else address
+        if self._own:
+            try:
+                self.client = Client(address, timeout=CONNECT_TIMEOUT_S)
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise SchedulerError(f"--scheduler {address}: cannot reach a Dask scheduler there "
+                                     f"within {CONNECT_TIMEOUT_S} s ({exc})") from exc
+        else:
+            self.client = address
 
     def map(self, fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
         # pure=False: two equal tasks are still two runs (Dask would otherwise run one)

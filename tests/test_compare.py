@@ -178,3 +178,17 @@ def test_one_noisy_sample_over_the_threshold_does_not_mark_an_observed_entry():
                             "dilution_measured": [0, 15, 0, 0, 10, 15, 20, 25]})
     first = observed_entries(aligned, 10.0, window=3)
     assert first["shift"].tolist() == [6] and first["ped_observed"].tolist() == [70.0]
+
+
+def test_an_unreachable_scheduler_is_bad_input_with_a_clear_message(tiny, tmp_path, capsys, monkeypatch):
+    pytest.importorskip("distributed")
+    import caveflow.core.executor as executor
+
+    monkeypatch.setattr(executor, "CONNECT_TIMEOUT_S", 1)
+    rec = tmp_path / "rec.csv"
+    pd.DataFrame({"shift": [0], "drawpoint": ["DP1"], "grade": [1.0]}).to_csv(rec, index=False)
+    code = main(["compare", str(tiny), "--recorded", str(rec), "--out", str(tmp_path / "o"),
+                 "--scheduler", "tcp://127.0.0.1:9"])
+    assert code == 2
+    assert "cannot reach a Dask scheduler" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

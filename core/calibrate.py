@@ -33,7 +33,7 @@ import numpy as np
 import pandas as pd
 
 from .case import Case
-from .compare import align, measured_scales, misfit
+from .compare import _rmse, align, measured_scales, misfit
 from .ensemble import Ensemble, run_ensembles
 from .executor import Executor, SerialExecutor
 
@@ -124,8 +124,8 @@ def errors_of(ensemble: Ensemble, recorded: pd.DataFrame, shifts: np.ndarray, sc
     for name, sim, meas in (("grade_rmse", "grade_simulated", "grade_measured"),
                             ("dilution_rmse", "dilution_simulated", "dilution_measured")):
         if meas in aligned:
-            ok = aligned[meas].notna() & aligned[sim].notna()
-            out[name] = float(np.sqrt(np.mean((aligned.loc[ok, sim] - aligned.loc[ok, meas]) ** 2))) if ok.any() else None
+            v = _rmse(aligned[sim], aligned[meas])
+            out[name] = v if np.isfinite(v) else None  # JSON has no NaN
     out["rows"] = int(len(aligned))
     return out
 

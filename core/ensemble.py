@@ -58,28 +58,24 @@ class Ensemble:
 
 
 def realisation_tasks(case_path: str, case_seed: int, k: int, overrides: tuple[str, ...] = (),
-                      shifts: int | None = None, tag: object = None) -> list[RunTask]:
-    return [RunTask(str(case_path), realisation_seed(case_seed, r), tuple(overrides), shifts, (tag, r))
-            for r in range(k)]
+                      shifts: int | None = None) -> list[RunTask]:
+    return [RunTask(str(case_path), realisation_seed(case_seed, r), tuple(overrides), shifts) for r in range(k)]
 
 
 def run_ensemble(case_path: str, case_seed: int, k: int, executor: Executor | None = None,
                  overrides: tuple[str, ...] = (), shifts: int | None = None) -> Ensemble:
     """K realisations of the case (with `overrides`) through `executor` (default: serial)."""
-    if k < 1:
-        raise ValueError(f"realisations: {k}; expected 1 or more")
-    executor = executor or SerialExecutor()
-    tasks = realisation_tasks(case_path, case_seed, k, overrides, shifts)
-    return Ensemble(str(case_path), tuple(overrides), executor.map(run_task, tasks))
+    return run_ensembles(case_path, case_seed, k, [tuple(overrides)], executor, shifts)[0]
 
 
 def run_ensembles(case_path: str, case_seed: int, k: int, configurations: list[tuple[str, ...]],
                   executor: Executor | None = None, shifts: int | None = None) -> list[Ensemble]:
     """One ensemble per configuration, all tasks sent to the executor at once (so a pool or a
     cluster stays busy), each configuration with the same K seeds (common random numbers)."""
+    if k < 1:
+        raise ValueError(f"realisations: {k}; expected 1 or more")
     executor = executor or SerialExecutor()
-    tasks = [t for c, conf in enumerate(configurations)
-             for t in realisation_tasks(case_path, case_seed, k, conf, shifts, tag=c)]
+    tasks = [t for conf in configurations for t in realisation_tasks(case_path, case_seed, k, conf, shifts)]
     results = executor.map(run_task, tasks)
     return [Ensemble(str(case_path), tuple(conf), results[c * k:(c + 1) * k]) for c, conf in enumerate(configurations)]
 

@@ -26,7 +26,7 @@ import multiprocessing
 import os
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -55,7 +55,6 @@ class RunTask:
     seed: int
     overrides: tuple[str, ...] = ()
     shifts: int | None = None
-    tag: Any = None  # the caller's label (realisation index, candidate number); not used here
 
 
 @dataclass
@@ -67,7 +66,6 @@ class TaskResult:
     draw: pd.DataFrame
     entries: pd.DataFrame
     wall_s: float = 0.0
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 @functools.lru_cache(maxsize=4)
@@ -124,11 +122,6 @@ class SerialExecutor:
         pass
 
 
-def _worker_init() -> None:
-    # each worker runs one replay at a time: its walk uses one thread, the pool the cores
-    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
-
-
 class LocalExecutor:
     """Worker processes on this machine (default: one per core)."""
 
@@ -142,8 +135,8 @@ class LocalExecutor:
         if len(items) <= 1 or self.workers == 1:
             return [fn(x) for x in items]
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=_worker_init)
+            self._pool = ProcessPoolExecutor(self.workers,
+                                             mp_context=multiprocessing.get_context("spawn"))
         return list(self._pool.map(fn, items))
 
     def close(self) -> None:

@@ -348,13 +348,8 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
                     oflat[f] = -1
                     if marks and (f % nz == nz - 1 or sflat[f + 1] != GRANULAR):
                         touched[f // nz] = 1  # the drawn cell was its column's top
-                    if counted:
-                        fi = f // sx
-                        fj = (f // nz) % ny
-                        for ii in range(max(fi - 1, 0), min(fi + 2, nx)):
-                            for jj in range(max(fj - 1, 0), min(fj + 2, ny)):
-                                q = (ii * ny + jj) * nz + f % nz
-                                void_count[q] = void_count[q] + 1
+                    if counted:  # one call a draw, not a step: its reference counts cost nothing here
+                        _count_add(void_count, nx, ny, nz, f // sx, (f // nz) % ny, f % nz, 1)
                     stack[0] = f * 2
                     sp = 1
             if cur[C_PHASE] == PHASE_ORDER:

@@ -29,6 +29,7 @@ from .grid import GridState
 from .kernel_builder import queue_bits
 
 FAR = 1 << 40
+STREAM_RULE_WAKE = 0x5E  # random-stream purpose: voids woken by rules between shifts
 # a band is at least this many cells wide along x; grids narrower than two bands draw serially
 MIN_BAND_CELLS = 64
 
@@ -143,7 +144,7 @@ class ShiftDrawer:
         self.shifted = shifted_bands(nx, len(self.regions)) if len(self.regions) > 1 else []
         self.column_cells = ny * nz
         # wall time (s) in the bands, finishing parked walks, and drawing drawpoints on cuts
-        self.seconds = {"bands": 0.0, "parked": 0.0, "serial": 0.0}
+        self.seconds = {"bands": 0.0, "parked": 0.0, "serial": 0.0, "rule_wakes": 0.0}
         workers = min(len(self.regions), threads or os.cpu_count() or 1)
         self.pool = ThreadPoolExecutor(workers) if len(self.regions) > 1 and workers > 1 else None
 
@@ -198,6 +199,27 @@ class ShiftDrawer:
             self.seconds["serial"] += time.perf_counter() - t2
         self.counts.walked()
         return np.concatenate(logs_dp), np.concatenate(logs_origin), steps
+
+    @property
+    def stalls(self) -> bool:
+        """Can voids stall in the mass (arching, or gate rules in the walk)?"""
+        return self.threshold > 0 or self.queued.size > 1
+
+    def wake(self, changed: np.ndarray, n_changed: int, key: int) -> int:
+        """Climb the stalled voids that a rule between shifts freed by changing the cells
+        `changed[:n_changed]` (kernel_template.wake_changed), with the random stream of
+        (seed, STREAM_RULE_WAKE, key); return the void steps."""
+        if not self.stalls or n_changed == 0:
+            return 0
+        self.counts.refresh()
+        t0 = time.perf_counter()
+        s = np.uint64(self.kernel.stream_state(self.seed, STREAM_RULE_WAKE, key))
+        steps = self.kernel.wake_changed(self.grid.state, self.grid.origin, self.weights, self.rule_params,
+                                         self.queued, changed, n_changed, self.counts.counts, self.threshold,
+                                         self.touched, s)
+        self.counts.walked()
+        self.seconds["rule_wakes"] += time.perf_counter() - t0
+        return int(steps)
 
     def _resume(self, batch: tuple, walks: np.ndarray, lo: int, hi: int) -> tuple[int, tuple | None]:
         entries, meta, _ = batch

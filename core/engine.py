@@ -69,9 +69,23 @@ class RunContext:
     # (RuleSet.keeps_void_counts); False: the engine finds the changed cells each shift
     rules_keep_void_counts: bool = False
     # 1 for every column (flat index i * ny + j) whose pile top (highest granular cell) the
-    # walk may have moved during the shift in progress; cleared before each shift's draw.
+    # walk may have moved since the rules last acted: the shift's draw, and the voids woken
+    # at the end of the shift before (`request_wakes`); cleared after the shift's rules.
     # Rules acting on the surface read it
     touched_columns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint8))
+    # True when voids can stall in the mass (arching, or gate rules in the walk): a rule that
+    # changes cells between shifts must then `request_wakes` for them
+    voids_stall: bool = False
+    # cells rules changed this shift, flat index * 2 (+ 1 for a cell that became rock, + 0
+    # for one that became air or void), for the walk to wake the stalled voids they freed
+    pending_wakes: list[np.ndarray] = field(default_factory=list)
+
+    def request_wakes(self, changed: np.ndarray) -> None:
+        """A rule changed these cells (flat index * 2 + 1 if now rock, + 0 if now air/void):
+        after the shift's rules, the walk climbs the stalled voids round them that may now
+        move (kernel_template.wake_changed), as it does after its own moves."""
+        if self.voids_stall and len(changed):
+            self.pending_wakes.append(np.array(changed, np.int64))
 
     def add_event(self, drawpoint: int, kind: str, value: float, detail: str) -> None:
         self.events.append((self.shift, int(drawpoint), kind, float(value), detail))
@@ -206,6 +220,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
                          rules_write_state=bool(writers) and not ctx.rules_keep_void_counts,
                          has_gates=bool(gates), threads=threads, touched=ctx.touched_columns)
     ctx.void_counts = drawer.counts.counts if arch_threshold else None
+    ctx.voids_stall = drawer.stalls
     timing: dict[str, float] = {"setup": time.perf_counter() - t0, "void_walk": 0.0}
 
     n_dp = fp.n
@@ -254,7 +269,6 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         releases = np.zeros(n_dp, np.int64)
         blocked = np.zeros(n_dp, np.uint8)
         t_walk = time.perf_counter()
-        ctx.touched_columns[:] = 0
         d_log, o_log, steps = drawer.draw(order, owed, draw_count, releases, blocked)
         timing["void_walk"] += time.perf_counter() - t_walk
         steps_total += steps
@@ -308,6 +322,13 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
                      "status": row_status[idx]})
         for r in rules:
             _call(r, "after_shift", ctx, shift, timing=timing)
+        ctx.touched_columns[:] = 0
+        if ctx.pending_wakes:
+            t_walk = time.perf_counter()
+            cells = np.concatenate(ctx.pending_wakes)
+            ctx.pending_wakes.clear()
+            steps_total += drawer.wake(cells, len(cells), shift)
+            timing["void_walk"] += time.perf_counter() - t_walk
         registry.manager.hook.caveflow_shift_finished(
             run=ctx, tally=ShiftTally(shift, scheduled, tonnes, shift_grade, shift_dil, cum.copy(),
                                       pct, row_status))

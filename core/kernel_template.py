@@ -691,3 +691,41 @@ def resume_parked(state, origin, weights, rule_params, queued, entries, meta, wa
             else:
                 break
     return steps, park[0], park[1], park[2]
+
+
+@numba.njit(cache=True, nogil=True)
+def wake_changed(state, origin, weights, rule_params, queued, changed, n_changed, void_count,
+                 arch_threshold, touched, s):
+    """Climb the stalled voids that a rule acting between shifts may have freed.
+
+    `changed[:n_changed]` lists the cells the rule changed, as flat index * 2, + 1 for a cell
+    that became rock (a slide landed on it) and + 0 for one that became air (a slide left it).
+    A cell that became air adds a void to the 3 x 3 x 2 blocks of the voids round it at its
+    level and at the level below; one that became rock lets the voids just below it fall (as
+    `_wake` says for a move of the walk). Those voids are queued and climb as after a draw,
+    with random state `s`, over the whole grid. Returns the void steps taken."""
+    nx, ny, nz = state.shape
+    sflat = state.reshape(-1)
+    thr = np.int64(arch_threshold)
+    stack = np.empty(64, np.int64)
+    sp = np.int64(0)
+    no_skip = np.int64(-1)
+    for t in range(n_changed):
+        f = changed[t] >> 1
+        k = f % nz
+        i = (f // nz) // ny
+        j = (f // nz) % ny
+        stack = _reserve(stack, sp, 18)
+        if changed[t] & 1 == 0:
+            sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k, i, j, NONE, NONE, no_skip, void_count, thr)
+        sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k - 1, i, j, NONE, NONE, no_skip, void_count, thr)
+    if sp == 0:
+        return 0
+    meta = np.empty(3, np.int64)
+    meta[0] = 0
+    meta[1] = sp
+    meta[2] = np.int64(s)
+    far = np.int64(1 << 40)
+    steps, _, _, parked = resume_parked(state, origin, weights, rule_params, queued, stack[:sp].copy(), meta,
+                                        np.zeros(1, np.int64), void_count, arch_threshold, touched, -far, far)
+    return steps

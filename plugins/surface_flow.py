@@ -81,7 +81,7 @@ def pile_heights(state):
 
 
 @numba.njit(cache=True)
-def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full, void_count):
+def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full, void_count, changed):
     """Slide top cells until every adjacent height difference is within the limits (in cells).
 
     limit_x / limit_y: largest stable difference, in cells, to neighbours along x / y (>= 1).
@@ -93,11 +93,16 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
     `void_count` (one per cell, or one element for none) is kept right for every cell moved
     (the walk's arching counts, kernel_template.void_counts): a cell that slides leaves air,
     one void more round it at its level; where it lands, one less.
-    Returns the number of cells moved.
+    `changed` (int64, length >= 1; length 1: record nothing) gets the cells moved, for the
+    walk to wake the stalled voids they free (kernel_template.wake_changed): flat index * 2
+    of a cell a slide left, flat index * 2 + 1 of one it landed on; it grows when full.
+    Returns (cells moved, `changed`, entries in `changed`).
     """
     nx, ny, nz = state.shape
     n = nx * ny
     counts = void_count.shape[0] > 1
+    record = changed.shape[0] > 1
+    n_changed = 0
     # active: columns that may be unstable on the first pass (every column when `full`; else
     # those the walk changed and their neighbours: the others are as the last relaxation left
     # them, stable, and visiting them would do nothing)
@@ -173,6 +178,14 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
         if counts:
             _count_add(void_count, nx, ny, nz, ni, nj, hn, -1)  # was air or a void
             _count_add(void_count, nx, ny, nz, i, j, hc - 1, 1)
+        if record:
+            if n_changed + 2 > changed.shape[0]:
+                grown = np.empty(2 * changed.shape[0], np.int64)
+                grown[:n_changed] = changed[:n_changed]
+                changed = grown
+            changed[n_changed] = ((i * ny + j) * nz + hc - 1) * 2
+            changed[n_changed + 1] = ((ni * ny + nj) * nz + hn) * 2 + 1
+            n_changed += 2
         h[i, j] = _top(state, i, j, hc - 2) if hc >= 2 else 0
         h[ni, nj] = hn + 1
         moves += 1
@@ -188,7 +201,7 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
                     inq[q] = 1
                     queue[(head + count) % n] = q
                     count += 1
-    return moves
+    return moves, changed, n_changed
 
 
 def stable_step_cells(repose_angle_deg: float, d: float, dz: float) -> int:
@@ -231,13 +244,23 @@ class SurfaceFlow(RuleSet):
         # result is the same either way, only the time differs)
         self.others_write_state = any("state" in r.writes for r in run.rules if r is not self)
         self.no_counts = np.zeros(1, np.uint8)
+        self.changed = np.zeros(1024, np.int64)  # cut to one element when no void can stall
 
     def after_shift(self, run, shift: int) -> None:
+        """Relax the surface. Where slides may have freed stalled voids (arching), the cells
+        they moved go to the walk (`run.request_wakes`), which climbs those voids at the end of
+        the shift; the columns they move are relaxed with the next shift's."""
         full = self.full_next or self.others_write_state or run.touched_columns.size == 0
         counts = run.void_counts if run.rules_keep_void_counts else self.no_counts
-        self.moved += relax_surface(run.grid.state, run.grid.origin, self.limit_x, self.limit_y,
-                                    np.uint64(run.seed), shift, self.heights, run.touched_columns, full, counts)
+        if not run.voids_stall:
+            self.changed = self.changed[:1]
+        moves, self.changed, n_changed = relax_surface(
+            run.grid.state, run.grid.origin, self.limit_x, self.limit_y, np.uint64(run.seed), shift,
+            self.heights, run.touched_columns, full, counts, self.changed)
+        self.moved += moves
         self.full_next = False
+        if n_changed:
+            run.request_wakes(self.changed[:n_changed])
 
 
 @hookimpl

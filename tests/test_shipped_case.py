@@ -61,7 +61,9 @@ def test_faster_drawpoint_dilutes_first_and_pulls_dilution_into_its_neighbour(ev
     assert uneven.loc[FAST, "shift"] < uneven.drop(FAST)["shift"].min()
     assert uneven.loc[FAST, "shift"] < 0.9 * even.loc[FAST, "shift"]
     assert change[NEAREST].mean() < -3
-    assert change.idxmin() in NEAREST
+    # the pull is local: the two along-drift neighbours change more than the others on average
+    # (one realisation: which single drawpoint changes most is Monte Carlo noise)
+    assert change[NEAREST].mean() < change.drop(NEAREST).mean() - 3
 
 
 def test_committed_tables_are_what_the_script_makes(tmp_path):

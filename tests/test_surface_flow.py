@@ -20,6 +20,7 @@ from caveflow.plugins.surface_flow import relax_surface, stable_step_cells
 from conftest import write_case
 
 NO_COUNTS = np.zeros(1, np.uint8)  # no arching counts to keep
+NO_CHANGES = np.zeros(1, np.int64)  # no moved cells to record
 
 REPOSE = 37.0
 
@@ -79,7 +80,7 @@ def test_relax_a_spike_conserves_rock_and_settles():
     assert lim == 1
     heights = np.zeros((nx, ny), np.int64)
     moved = relax_surface(state, origin, lim, lim, np.uint64(3), 0, heights, np.zeros(nx * ny, np.uint8), True,
-                          NO_COUNTS)
+                          NO_COUNTS, NO_CHANGES)[0]
     assert moved > 0
     assert np.array_equal(heights, pile_tops(state))  # the heights it keeps are right
     # a later relaxation that is told which column changed measures only that one: a pile
@@ -91,11 +92,11 @@ def test_relax_a_spike_conserves_rock_and_settles():
     touched = np.zeros(nx * ny, np.uint8)
     touched[0] = 1
     again_state, again_origin = state.copy(), origin.copy()
-    assert relax_surface(state, origin, lim, lim, np.uint64(3), 1, heights, touched, False, NO_COUNTS) > 0
+    assert relax_surface(state, origin, lim, lim, np.uint64(3), 1, heights, touched, False, NO_COUNTS, NO_CHANGES)[0] > 0
     assert np.array_equal(heights, pile_tops(state))
     # ... and gives exactly what measuring and visiting every column gives
     relax_surface(again_state, again_origin, lim, lim, np.uint64(3), 1, np.zeros((nx, ny), np.int64),
-                  touched, True, NO_COUNTS)
+                  touched, True, NO_COUNTS, NO_CHANGES)
     assert np.array_equal(again_state, state) and np.array_equal(again_origin, origin)
     assert np.array_equal(np.sort(origin[origin >= 0]), before)
     assert np.all((state == GRANULAR) == (origin >= 0))

@@ -246,23 +246,31 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small versions of each figure, under a minute")
     ap.add_argument("--keep", type=Path, default=None, help="keep the generated cases in this folder")
+    ap.add_argument("--only", choices=("startup", "kernel", "panel", "grid", "scaling"), action="append",
+                    help="measure only these groups (repeatable); default all")
     a = ap.parse_args()
+    want = set(a.only or ("startup", "kernel", "panel", "grid", "scaling"))
     t0 = time.perf_counter()
     out: dict = {"quick": a.quick, "cpu_count": os.cpu_count()}
     tmp_ctx = tempfile.TemporaryDirectory() if a.keep is None else None
     tmp = Path(tmp_ctx.name) if tmp_ctx else a.keep
     tmp.mkdir(parents=True, exist_ok=True)
     try:
-        out["startup"] = measured(startup_figure, tmp)
-        out["startup_s"] = out["startup"]["startup_s"]
-        out["kernel"] = measured(kernel_figures, a.quick)
-        out["kernel_ratio_to_probe"] = out["kernel"]["kernel_ratio_to_probe"]
-        out["panel_cave"] = measured(panel_figures, tmp, a.quick)
-        out["panel_cave_160mt_wall_s"] = out["panel_cave"]["wall_s"]
-        out["panel_cave_160mt_peak_gb"] = out["panel_cave"]["peak_gb"]
-        out["grid_240m"] = measured(big_grid_figures, tmp, a.quick)
-        out["grid_240m_peak_gb"] = out["grid_240m"]["peak_gb"]
-        out["scaling"] = measured(scaling, a.quick)
+        if "startup" in want:
+            out["startup"] = measured(startup_figure, tmp)
+            out["startup_s"] = out["startup"]["startup_s"]
+        if "kernel" in want:
+            out["kernel"] = measured(kernel_figures, a.quick)
+            out["kernel_ratio_to_probe"] = out["kernel"]["kernel_ratio_to_probe"]
+        if "panel" in want:
+            out["panel_cave"] = measured(panel_figures, tmp, a.quick)
+            out["panel_cave_160mt_wall_s"] = out["panel_cave"]["wall_s"]
+            out["panel_cave_160mt_peak_gb"] = out["panel_cave"]["peak_gb"]
+        if "grid" in want:
+            out["grid_240m"] = measured(big_grid_figures, tmp, a.quick)
+            out["grid_240m_peak_gb"] = out["grid_240m"]["peak_gb"]
+        if "scaling" in want:
+            out["scaling"] = measured(scaling, a.quick)
     finally:
         if tmp_ctx:
             tmp_ctx.cleanup()

@@ -44,6 +44,9 @@ class BrowWear(RuleSet):
                   fittable=True),
     )
     options = (scope_option(),)
+    # the diagnosis fits the rate and the cap (which sets the later, held-out shifts); its
+    # scope is tried on the drawpoints found out of bounds and their neighbourhoods
+    diagnosis_parameters = {"rate_m_per_kt": (0.2, 8.0), "max_width_m": (3.0, 12.0)}
     reads = ("state",)
     writes = ("state",)
 
@@ -59,16 +62,29 @@ class BrowWear(RuleSet):
             grown = np.full((fp.n, need), -1, np.int64)
             grown[:, : fp.openings.shape[1]] = fp.openings
             fp.openings = grown
+        dps = run.case.drawpoints
+        self.x = dps["x"].to_numpy(float)
+        self.y = dps["y"].to_numpy(float)
+        # the width at which each opening next gains cells: only then is it recomputed
+        self.next_change = np.array([self._next_change(geom, d, w) for d, w in enumerate(fp.width)])
+
+    def _next_change(self, geom, d: int, width: float) -> float:
+        """The smallest width above `width` at which drawpoint d's opening gains cells: where
+        the square's half-side reaches the next cell centre along x or y."""
+        steps = np.concatenate([2 * np.abs(geom.centres(0) - self.x[d]), 2 * np.abs(geom.centres(1) - self.y[d])])
+        above = steps[steps > width + 1e-9]
+        return float(above.min()) if len(above) else np.inf
 
     def before_shift(self, run, shift: int) -> None:
         fp = run.footprint
-        dps = run.case.drawpoints
         grown = np.minimum(self.initial + self["rate_m_per_kt"] * run.cum_tonnes / 1000.0,
                            np.maximum(self["max_width_m"], self.initial))
-        for d in np.flatnonzero(self.in_scope & (grown > fp.width + 1e-9)):
-            fp.width[d] = grown[d]
-            cells = opening_cells(run.grid.geometry, float(dps["x"].iloc[d]), float(dps["y"].iloc[d]),
-                                  grown[d], int(fp.level[d]))
+        wider = self.in_scope & (grown > fp.width + 1e-9)
+        fp.width[wider] = grown[wider]
+        geom = run.grid.geometry
+        for d in np.flatnonzero(wider & (grown >= self.next_change - 1e-9)):
+            self.next_change[d] = self._next_change(geom, d, grown[d])
+            cells = opening_cells(geom, float(self.x[d]), float(self.y[d]), grown[d], int(fp.level[d]))
             if len(cells) == (fp.openings[d] >= 0).sum():
                 continue
             flat_state = run.grid.state.reshape(-1)

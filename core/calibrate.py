@@ -68,6 +68,11 @@ def fittable_parameters(case: Case, registry, wanted: list[str] | None = None) -
                 lo, hi = p.lower, p.upper
                 if rule.name == "arching" and p.name == "threshold":
                     lo, hi = max(lo, 2), min(hi, 8)  # outside 2-8 the walk either never or always arches
+                if rule.name == "surface_flow" and p.name == "repose_angle":
+                    span = _resolved_repose(case, lo, hi)
+                    if span is None:
+                        continue  # the grid shows one slope over the whole range: nothing to fit
+                    lo, hi = span
                 out.append(FitParameter(f"rules.{rule.name}.{p.name}", lo, hi, float(rule.values[p.name]),
                                         p.integer))
     if wanted:
@@ -81,6 +86,20 @@ def fittable_parameters(case: Case, registry, wanted: list[str] | None = None) -
             chosen.append(p)
         return chosen
     return [p for p in out if p.key != "grid.default_density"]  # density only when asked: it is usually measured
+
+
+def _resolved_repose(case: Case, lo: float, hi: float) -> tuple[float, float] | None:
+    """The part of [lo, hi] degrees over which the grid's stable steps (surface_flow) differ:
+    below atan(dz / d) every angle settles to one-cell steps. None if one step covers it all."""
+    from caveflow.plugins.surface_flow import stable_step_cells
+
+    dx, dy, dz = case.geometry.cell_size
+    angles = np.linspace(lo, hi, 401)
+    steps = {(stable_step_cells(a, dx, dz), stable_step_cells(a, dy, dz)) for a in angles}
+    if len(steps) < 2:
+        return None
+    finest = float(np.degrees(np.arctan(dz / min(dx, dy))))
+    return (round(max(lo, finest), 3), hi)
 
 
 def overrides_for(params: list[FitParameter], values: list[float]) -> tuple[str, ...]:
@@ -130,35 +149,33 @@ def errors_of(ensemble: Ensemble, recorded: pd.DataFrame, shifts: np.ndarray, sc
     return out
 
 
-def calibrate(case: Case, recorded: pd.DataFrame, params: list[FitParameter], *, realisations: int = 4,
-              seed: int | None = None, executor: Executor | None = None, fit_fraction: float = 0.7,
-              max_evaluations: int = 60, popsize: int | None = None, base_overrides: tuple[str, ...] = (),
-              log=None) -> Calibration:
-    """Fit `params` to `recorded` (see the module docstring)."""
+def search(case_path: str, seed: int, realisations: int, executor: Executor, params: list[FitParameter],
+           objective, *, n_shifts: int | None = None, base_overrides: tuple[str, ...] = (),
+           max_evaluations: int = 60, popsize: int | None = None, start: list[float] | None = None,
+           log=None) -> tuple[list[float], float, list[dict[str, Any]]]:
+    """Minimise `objective(ensemble)` over `params` (see the module docstring for the
+    search), each candidate an ensemble of `realisations` replays of the first `n_shifts`
+    shifts with the same seeds; returns (best values, best objective, history). The start
+    (default: the parameters' values) is evaluated first."""
     import cma
 
-    executor = executor or SerialExecutor()
-    seed = int(case.config["seed"] if seed is None else seed)
-    fit_shifts, held_shifts = split_shifts(recorded, fit_fraction)
-    sched_shifts = np.sort(case.schedule["shift"].unique())
-    n_fit_shifts = int(np.searchsorted(sched_shifts, fit_shifts[-1], side="right"))
-    scales = measured_scales(recorded[recorded["shift"].isin(fit_shifts)])
-    path = str(case.path)
     cache: dict[tuple[str, ...], float] = {}
     history: list[dict[str, Any]] = []
+    start = [p.value for p in params] if start is None else start
 
     def evaluate(candidates: list[list[float]]) -> list[float]:
         confs = [tuple(base_overrides) + overrides_for(params, c) for c in candidates]
         todo = list(dict.fromkeys(c for c in confs if c not in cache))
         if todo:
-            for conf, ens in zip(todo, run_ensembles(path, seed, realisations, list(todo), executor, n_fit_shifts), strict=True):
-                cache[conf] = errors_of(ens, recorded, fit_shifts, scales)["misfit"]
-                history.append({"overrides": list(conf[len(base_overrides):]), "misfit": cache[conf]})
+            for conf, ens in zip(todo, run_ensembles(case_path, seed, realisations, list(todo), executor, n_shifts),
+                                 strict=True):
+                cache[conf] = float(objective(ens))
+                history.append({"overrides": list(conf[len(base_overrides):]), "objective": cache[conf]})
                 if log:
-                    log(f"  {' '.join(conf[len(base_overrides):])}: misfit {cache[conf]:.4f}")
+                    log(f"  {' '.join(conf[len(base_overrides):])}: {cache[conf]:.4f}")
         return [cache[c] for c in confs]
 
-    evaluate([[p.value for p in params]])  # the case as given, for the record
+    evaluate([start])
     if len(params) == 1:
         # one parameter: nested grids (cma 4.6 fails on one bounded dimension, and a grid
         # is as good here): 8 points over the range, then 8 within a step of the best, ...
@@ -166,15 +183,14 @@ def calibrate(case: Case, recorded: pd.DataFrame, params: list[FitParameter], *,
         lo, hi = 0.0, 1.0
         while len(cache) < max_evaluations:
             us = np.linspace(lo, hi, 8)
-            values = [[p.from_unit(u)] for u in us]
-            fs = evaluate(values)
+            fs = evaluate([[p.from_unit(u)] for u in us])
             best = int(np.argmin(fs))
             step = (hi - lo) / 7
             lo, hi = max(0.0, us[best] - step), min(1.0, us[best] + step)
             if step * (p.upper - p.lower) < (1.0 if p.integer else 1e-3 * (p.upper - p.lower)):
                 break
-    else:
-        x0 = [p.to_unit(p.value) for p in params]
+    elif params:
+        x0 = [p.to_unit(v) for p, v in zip(params, start, strict=True)]
         opts = {"bounds": [0.0, 1.0], "seed": 12345, "verbose": -9, "maxfevals": max_evaluations,
                 "tolfun": 1e-4, "tolx": 1e-3}
         if popsize:
@@ -186,7 +202,31 @@ def calibrate(case: Case, recorded: pd.DataFrame, params: list[FitParameter], *,
             es.tell(xs, evaluate(values))
     best_conf = min(cache, key=cache.get)
     fitted = [float(kv.split("=", 1)[1]) for kv in best_conf[len(base_overrides):]]
+    return fitted, cache[best_conf], history
 
+
+def calibrate(case: Case, recorded: pd.DataFrame, params: list[FitParameter], *, realisations: int = 4,
+              seed: int | None = None, executor: Executor | None = None, fit_fraction: float = 0.7,
+              max_evaluations: int = 60, popsize: int | None = None, base_overrides: tuple[str, ...] = (),
+              log=None) -> Calibration:
+    """Fit `params` to `recorded` (see the module docstring)."""
+    executor = executor or SerialExecutor()
+    seed = int(case.config["seed"] if seed is None else seed)
+    fit_shifts, held_shifts = split_shifts(recorded, fit_fraction)
+    sched_shifts = np.sort(case.schedule["shift"].unique())
+    n_fit_shifts = int(np.searchsorted(sched_shifts, fit_shifts[-1], side="right"))
+    scales = measured_scales(recorded[recorded["shift"].isin(fit_shifts)])
+    path = str(case.path)
+
+    def objective(ens: Ensemble) -> float:
+        return errors_of(ens, recorded, fit_shifts, scales)["misfit"]
+
+    fitted, _, history = search(path, seed, realisations, executor, params, objective, n_shifts=n_fit_shifts,
+                                base_overrides=base_overrides, max_evaluations=max_evaluations, popsize=popsize,
+                                log=log)
+    for h in history:
+        h["misfit"] = h.pop("objective")
+    best_conf = tuple(base_overrides) + overrides_for(params, fitted)
     base_conf = tuple(base_overrides) + overrides_for(params, [p.value for p in params])
     base_full, fit_full = run_ensembles(path, seed, realisations, [base_conf, best_conf], executor)
     return Calibration(
@@ -195,4 +235,4 @@ def calibrate(case: Case, recorded: pd.DataFrame, params: list[FitParameter], *,
                      "after": errors_of(fit_full, recorded, fit_shifts, scales)},
         holdout={"before": errors_of(base_full, recorded, held_shifts, scales),
                  "after": errors_of(fit_full, recorded, held_shifts, scales)},
-        evaluations=len(cache), history=history, split_shift=int(fit_shifts[-1]))
+        evaluations=len(history), history=history, split_shift=int(fit_shifts[-1]))

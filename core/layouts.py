@@ -84,3 +84,58 @@ def ped(result) -> pd.Series:
     ev = result.events
     ids = result.context.footprint.ids
     return ev[ev["kind"] == "dilution_entry"].set_index("drawpoint")["value"].reindex(ids)
+
+
+def caving_case(folder: Path, *, nx_dp: int = 4, ny_dp: int = 4, spacing: int = 6, contact_m: int = 18,
+                column_m: int = 28, width: float = 2.0, mean_tonnes: float = 12.0, draw_pct: float = 140.0,
+                seed: int = 7, rules: str = "") -> Path:
+    """A small caving sector for proving the diagnosis: `nx_dp` x `ny_dp` drawpoints `spacing`
+    m apart, 1 m cells, 2 t/m3; ore whose grade varies smoothly (0.7-1.3, a low-order field
+    drawn from `seed`) up to a contact at `contact_m` +/- 2 m, waste of grade 0.1 above (the
+    dilution marker); a mine-like schedule: rates differ by drawpoint (lognormal, 20 %) and
+    shift to shift (25 %), 5 % of shifts draw nothing, one drawpoint in four stands for a
+    while, each drawn to `draw_pct` % (+/- 10) of its ore column. Arching (threshold 4) and
+    surface flow (45 degrees, one-cell steps) are on; no other rule."""
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    nx, ny, nz = nx_dp * spacing, ny_dp * spacing, column_m
+    X, Y, Z = np.meshgrid(0.5 + np.arange(nx), 0.5 + np.arange(ny), 0.5 + np.arange(nz), indexing="ij")
+    a = rng.uniform(0, 2 * np.pi, 4)
+    field_ = (np.sin(2 * np.pi * X / nx + a[0]) * np.cos(2 * np.pi * Y / ny + a[1])
+              + 0.5 * np.sin(np.pi * (X + Y) / (nx + ny) * 3 + a[2]))
+    grade = 1.0 + 0.2 * field_ / 1.5
+    contact = contact_m + 2.0 * np.sin(2 * np.pi * X / nx + a[3]) * np.cos(np.pi * Y / ny)
+    ore = (Z < contact).ravel()
+    pd.DataFrame({"x": X.ravel(), "y": Y.ravel(), "z": Z.ravel(),
+                  "grade": np.where(ore, np.round(grade.ravel(), 3), 0.1),
+                  "material": np.where(ore, "ore", "waste")}).to_csv(folder / "block_model.csv", index=False)
+    dps = pd.DataFrame([{"id": f"P{a_}{b}", "x": spacing * (a_ + 0.5), "y": spacing * (b + 0.5), "z": 0.0,
+                         "width": width, "cluster": f"row{b}"} for a_ in range(nx_dp) for b in range(ny_dp)])
+    dps.to_csv(folder / "drawpoints.csv", index=False)
+    column_t = spacing * spacing * contact_m * DENSITY
+    rows = []
+    for d in dps["id"]:
+        rate = mean_tonnes * rng.lognormal(0.0, 0.2)
+        target = column_t * rng.uniform(draw_pct - 10, draw_pct + 10) / 100
+        stand_from = int(rng.integers(20, 120)) if rng.random() < 0.25 else -1
+        stand_to = stand_from + int(rng.integers(10, 30))
+        total, shift = 0.0, 0
+        while target - total > 0.5:
+            t = 0.0 if (stand_from <= shift < stand_to or rng.random() < 0.05) else \
+                max(0.0, rate * (1 + 0.25 * rng.standard_normal()))
+            t = round(min(t, target - total), 1)
+            rows.append((shift, d, t))
+            total += t
+            shift += 1
+    sched = pd.DataFrame(rows, columns=["shift", "drawpoint", "tonnes"]).sort_values(["shift", "drawpoint"],
+                                                                                   kind="stable")
+    sched.to_csv(folder / "schedule.csv", index=False)
+    (folder / "case.toml").write_text(_case_head(folder.name, seed) + f"""[dilution_entry]
+threshold_pct = 10.0
+window_shifts = 3
+[rules.arching]
+threshold = 4
+{SURFACE}
+{rules}
+""")
+    return folder

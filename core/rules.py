@@ -107,6 +107,17 @@ class RuleSet:
     # the grid is not compared with a copy every shift to find what changed
     keeps_void_counts: ClassVar[bool] = False
     enabled_by_default: ClassVar[bool] = False
+    # how `caveflow diagnose` fits this rule as a candidate left-out mechanism: the parameters
+    # it fits, each with the (lower, upper) range to search (None: every fittable parameter
+    # within its declared bounds; keep it to one or two, each fit costs ensembles), and
+    # discrete alternatives of options tried before the fit (e.g. which side a boundary is
+    # on). A rule with a `scope` option is also tried on the drawpoints the diagnosis located.
+    diagnosis_parameters: ClassVar[dict[str, tuple[float, float]] | None] = None
+    diagnosis_options: ClassVar[dict[str, tuple[Any, ...]]] = {}
+    # does the diagnosis try the rule's `scope` on parts of the footprint (the located
+    # drawpoints, the neighbourhoods of the worst ones)? None: yes if it has a scope option.
+    # False for a mechanism that acts across the whole footprint by nature
+    diagnosis_scoped: ClassVar[bool | None] = None
 
     def __init__(self, values: Mapping[str, Any] | None = None) -> None:
         values = dict(values or {})

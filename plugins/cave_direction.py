@@ -105,6 +105,12 @@ class CaveDirection(RuleSet):
                   fittable=True),
     )
     options = (scope_option(),)
+    # the diagnosis tries the four main directions, then fits how fast, how high the back
+    # starts and how strongly directional (the default back, 40 m, may lie above a column)
+    diagnosis_parameters = {"rate_m_per_shift": (0.02, 0.3), "back_height_m": (2.0, 12.0),
+                            "anisotropy": (0.3, 1.0)}
+    diagnosis_options = {"azimuth_deg": (0.0, 90.0, 180.0, 270.0)}
+    diagnosis_scoped = False  # it acts across the footprint (DOMAIN.md fingerprints)
     reads = ("state", "origin")
     writes = ("state", "origin")
 

@@ -96,6 +96,8 @@ class FinesMigration(RuleSet):
         Option("materials", None, "fine materials (default: the case's dilution materials)", _materials),
         scope_option(),
     )
+    diagnosis_parameters = {"percolation": (0.05, 1.0)}
+    diagnosis_scoped = False  # it acts across the footprint (DOMAIN.md fingerprints)
     reads = ("state", "origin", "insitu_material", "insitu_mass")
     writes = ("origin",)
 

@@ -79,6 +79,9 @@ class LateralDilution(RuleSet):
     )
     reads = ("state", "insitu_material")
     writes = ("state", "insitu_material", "insitu_grade")
+    # the diagnosis tries each side, then fits how far the sector reaches
+    diagnosis_parameters = {"reach_m": (1.0, 12.0)}
+    diagnosis_options = {"side": SIDES}
 
     def setup(self, run) -> None:
         grid = run.grid

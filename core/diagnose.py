@@ -1,0 +1,413 @@
+"""Diagnose: where the model and the mine disagree, which left-out mechanism explains it, and
+how much better the model gets with it, judged on shifts it did not fit.
+
+The steps (`diagnose`), each on ensembles of K realisations with the same seeds (common
+random numbers, so configurations differ by their physics, not their luck):
+
+1. **Split** the recorded shifts in time: the first `fit_fraction` calibrate, the rest are
+   held out (`calibrate.split_shifts`).
+2. **Baseline first**: the case as given, then its base parameters (flow.n and the
+   fittable parameters of the rules it uses: arching threshold, the repose angle where the
+   grid resolves it) refitted on the calibration shifts. The refit competes as an
+   explanation of its own, *miscalibration*, with the evidence rule below: if it explains
+   more than the best mechanism (and lowers the held-out error), the finding is
+   miscalibration, with the new values, and the verdict `none`. The mechanisms are fitted
+   on the case as given, so a refit cannot absorb part of their effect first.
+3. **Locate** (`locate.locate`) on the baseline: drawpoints, periods, footprint-wide bias,
+   spatial clustering and covariates of the binned, scaled residuals (`residuals`).
+4. **Attribute**: every registered rule set that the case leaves off and that declares
+   fittable parameters is a candidate (a user's plugin competes like the built-in ones).
+   Its discrete alternatives (`RuleSet.diagnosis_options`, and for a scoped rule the
+   located drawpoints and the neighbourhoods of the drawpoints furthest out of bounds) are
+   tried at three values of its first parameter (the others in the middle of their
+   ranges), the best is kept and its
+   `diagnosis_parameters` fitted (`calibrate.search`) to minimise the deviance D of the
+   calibration bins: their chi-square on the baseline's scale (its spread and the recordings'
+   noise, so every configuration is judged on one scale; on its own spread, K = 4 is too few
+   to trust bins where the realisations agree). Its evidence is the log-likelihood gained
+   over the baseline less a BIC penalty, (D_base - D) / 2 - k ln(N) / 2, with k the
+   parameters fitted plus one for a discrete choice and N the calibration bins, less ln A
+   for the choice among A alternatives.
+5. **Select**: the candidate of highest evidence, if that exceeds `EVIDENCE_MIN` and the
+   held-out error falls too (grade and dilution RMSE, each over the measured spread);
+   otherwise `none`. Candidates within `CONFOUND_MARGIN` of
+   the best are reported as confounded with it: the data cannot tell them apart.
+6. **Show the fit**: full replays of the baseline and the selected model; grade and
+   dilution RMSE on the calibration and the held-out shifts, and the residual map after.
+
+Outputs (`write_diagnosis`): `diagnosis.json` (../shared/CONTRACT.md, with more keys), a
+case fragment `diagnosis_case.toml` that switches the mechanism on with its fitted values,
+`residuals.parquet`, and `report.html`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .calibrate import FitParameter, errors_of, fittable_parameters, overrides_for, search, split_shifts
+from .case import Case
+from .compare import measured_scales
+from .ensemble import Ensemble, run_ensembles
+from .executor import Executor, SerialExecutor
+from .locate import locate
+from .residuals import bin_residuals
+
+EVIDENCE_MIN = 10.0    # log-evidence a candidate needs over the baseline (Kass & Raftery: > 5 is very strong)
+CONFOUND_MARGIN = 3.0  # candidates this close in log-evidence to the best are not told apart
+BASE_RULES = ("arching", "surface_flow")  # in the baseline; their parameters are refitted there
+
+
+@dataclass
+class Candidate:
+    mechanism: str
+    options: dict[str, Any]
+    parameters: dict[str, float]
+    overrides: tuple[str, ...]
+    chi2: float
+    k: int
+    evidence: float = 0.0
+    holdout_chi2: float | None = None
+    holdout_misfit: float | None = None
+    drawpoints: list[str] | str = "all"
+    evaluations: int = 0
+    alternatives: list[dict[str, Any]] = field(default_factory=list)
+
+    def row(self) -> dict[str, Any]:
+        return {"mechanism": self.mechanism, "drawpoints": self.drawpoints, "parameters": self.parameters,
+                "options": self.options, "evidence": round(self.evidence, 2), "deviance_calibration": round(self.chi2, 2),
+                "fitted_parameters": self.k, "deviance_holdout": None if self.holdout_chi2 is None else
+                round(self.holdout_chi2, 2), "misfit_holdout": None if self.holdout_misfit is None else
+                round(self.holdout_misfit, 4), "evaluations": self.evaluations}
+
+
+@dataclass
+class Diagnosis:
+    verdict: str
+    report: dict[str, Any]            # diagnosis.json
+    fragment: str                     # case.toml lines
+    residuals: pd.DataFrame           # binned residuals, baseline and selected
+    baseline: Ensemble
+    selected: Ensemble | None
+    recorded: pd.DataFrame
+    drawpoints: pd.DataFrame
+
+
+def candidate_rules(case: Case, registry) -> list[type]:
+    """Rule sets that may be the left-out mechanism: registered, off in this case, not the
+    baseline's own, with parameters to fit."""
+    from .engine import instantiate_rules
+
+    on = {r.name for r in instantiate_rules(case, registry)}
+    out = []
+    for name, cls in registry.rule_sets.items():
+        if name in on or name in BASE_RULES:
+            continue
+        if cls.diagnosis_parameters or any(p.fittable for p in cls.parameters):
+            out.append(cls)
+    return out
+
+
+def fit_parameters(cls) -> list[FitParameter]:
+    """The parameters the diagnosis fits for rule set `cls`, with their search ranges; each
+    `value` is the middle of its range."""
+    declared = {p.name: p for p in cls.parameters}
+    ranges = cls.diagnosis_parameters or {p.name: (p.lower, p.upper) for p in cls.parameters if p.fittable}
+    out = []
+    for name, (lo, hi) in ranges.items():
+        p = declared[name]
+        mid = (lo + hi) / 2  # the start, and where the alternatives are compared: a visible effect
+        out.append(FitParameter(f"rules.{cls.name}.{name}", lo, hi, float(round(mid) if p.integer else mid), p.integer))
+    return out
+
+
+def scope_alternatives(scores: pd.DataFrame, drawpoints: pd.DataFrame, located: list[str],
+                       seeds: int = 3, size: int = 4) -> list[list[str]]:
+    """Parts of the footprint a scoped mechanism is tried on: the located drawpoints, and the
+    neighbourhoods (the drawpoint and its `size` - 1 nearest) of the `seeds` drawpoints
+    furthest out of bounds (grade and dilution Z combined)."""
+    ids = [str(i) for i in drawpoints["id"]]
+    xy = drawpoints[["x", "y"]].to_numpy(float)
+    comb = scores.assign(z2=scores["Z"] ** 2).groupby("drawpoint")["z2"].sum().reindex(ids).fillna(0.0)
+    out = [sorted(located)] if located and len(located) < len(ids) else []
+    for dp in comb.sort_values(ascending=False).index[:seeds]:
+        c = ids.index(dp)
+        near = np.argsort(np.hypot(*(xy - xy[c]).T), kind="stable")[:size]
+        out.append(sorted(ids[i] for i in near))
+    unique = []
+    for s in out:
+        if s not in unique:
+            unique.append(s)
+    return unique
+
+
+def alternatives(cls, scopes: list[list[str]]) -> list[dict[str, Any]]:
+    """The discrete settings tried for `cls`: its diagnosis options, crossed with the scope
+    (all drawpoints, or one of `scopes`) when it is scoped (`RuleSet.diagnosis_scoped`)."""
+    axes = {name: list(values) for name, values in cls.diagnosis_options.items()}
+    has_scope = any(o.name == "scope" for o in cls.options)
+    scoped = has_scope if cls.diagnosis_scoped is None else (cls.diagnosis_scoped and has_scope)
+    if scoped and scopes:
+        axes["scope"] = ["all"] + [list(s) for s in scopes]
+    if not axes:
+        return [{}]
+    names = list(axes)
+    return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*axes.values())]
+
+
+def _option_overrides(mechanism: str, options: dict[str, Any]) -> tuple[str, ...]:
+    return (f"rules.{mechanism}.enabled=true",) + tuple(f"rules.{mechanism}.{k}={json.dumps(v)}"
+                                                       for k, v in options.items())
+
+
+def _bic(chi2_base: float, chi2: float, k: int, n: int) -> float:
+    return (chi2_base - chi2) / 2 - k * math.log(max(n, 2)) / 2
+
+
+def _explained(before: pd.DataFrame, after: pd.DataFrame, ids: list[str]) -> list[str] | str:
+    """Drawpoints whose chi-square the mechanism lowers by 4 or more (two standard errors);
+    "all" when that is most of them."""
+    b = before.groupby("drawpoint")["chi2"].sum()
+    a = after.groupby("drawpoint")["chi2"].sum().reindex(b.index)
+    better = [d for d in ids if d in b.index and b[d] - a[d] >= 4.0]
+    return "all" if len(better) >= 0.75 * len(ids) else better
+
+
+def _errors(ens: Ensemble, recorded: pd.DataFrame, shifts: np.ndarray, scales: dict[str, float]) -> dict[str, Any]:
+    e = errors_of(ens, recorded, shifts, scales)
+    return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in e.items()}
+
+
+def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: dict[str, Any],
+               miscal: dict[str, Any] | None, confounded: list[str], ids: list[str]) -> str:
+    """The plain-language paragraph of the report."""
+    parts = []
+    dil = [m for m in loc["mismatches"] if m["metric"] == "dilution_residual"]
+    grd = [m for m in loc["mismatches"] if m["metric"] == "grade_residual"]
+    for m in dil + grd:
+        what = "dilution" if m["metric"] == "dilution_residual" else "grade"
+        where = "all drawpoints" if m["drawpoints"] == "all" else f"drawpoints {_span(m['drawpoints'])}"
+        direction = "higher" if m["value"] > 0 else "lower"
+        parts.append(f"Measured {what} at {where} ran {direction} than simulated by {abs(m['value']):.2f} on "
+                     f"average (shifts {m['shift_from']}-{m['shift_to']}).")
+    if not parts:
+        parts.append("No drawpoint or period is out of the model's bounds (ensemble spread and measurement "
+                     "noise).")
+    if miscal:
+        parts.append("Refitting the base parameters removes it: this is miscalibration, not missing physics ("
+                     + ", ".join(f"{k} = {v}" for k, v in miscal.items()) + ").")
+    if verdict == "none":
+        if not miscal:
+            parts.append("No candidate mechanism explains the residual better than noise does: verdict none.")
+    else:
+        where = "everywhere" if sel.drawpoints == "all" else f"at {_span(sel.drawpoints)}"
+        values = ", ".join(f"{k.split('.')[-1]} = {v:g}" for k, v in sel.parameters.items())
+        opts = ", ".join(f"{k} = {v}" for k, v in sel.options.items() if k != "scope")
+        g, d = fit["holdout"], fit["dilution_rmse"]["holdout"]
+        parts.append(f"{verdict.replace('_', ' ').capitalize()} explains it best ({where}; {values}"
+                     f"{'; ' + opts if opts else ''}; evidence {sel.evidence:.1f}). With it the held-out grade RMSE "
+                     f"goes from {g['before']:.3f} to {g['after']:.3f} and the dilution RMSE from "
+                     f"{d['before']:.1f} to {d['after']:.1f}.")
+        if confounded:
+            parts.append("Warning: " + ", ".join(c.replace("_", " ") for c in confounded)
+                         + " explain(s) the residual almost as well; the data do not tell them apart.")
+    return " ".join(parts)
+
+
+def _span(dps: list[str]) -> str:
+    return ", ".join(dps) if len(dps) <= 6 else ", ".join(dps[:5]) + f" and {len(dps) - 5} more"
+
+
+def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed: int | None = None,
+             executor: Executor | None = None, fit_fraction: float = 0.7, max_evaluations: int = 12,
+             registry=None, log=None) -> Diagnosis:
+    """Run the diagnosis of `case` against `recorded` (module docstring)."""
+    from .registry import load_registry
+
+    t0 = time.perf_counter()
+    say = log or (lambda _m: None)
+    executor = executor or SerialExecutor()
+    registry = registry or load_registry()
+    seed = int(case.config["seed"] if seed is None else seed)
+    path, K = str(case.path), realisations
+    dps, sched = case.drawpoints, case.schedule
+    ids = [str(i) for i in dps["id"]]
+    fit_shifts, held_shifts = split_shifts(recorded, fit_fraction)
+    sched_shifts = np.sort(sched["shift"].unique())
+    n_fit = int(np.searchsorted(sched_shifts, fit_shifts[-1], side="right"))
+    rec_cal = recorded[recorded["shift"].isin(fit_shifts)]
+    rec_held = recorded[recorded["shift"].isin(held_shifts)]
+    scales = measured_scales(rec_cal)
+    runs = 0
+
+    # 1-2. the case as given, and its base parameters refitted
+    say(f"baseline: the case as given ({K} realisations)")
+    (given,) = run_ensembles(path, seed, K, [()], executor)
+    runs += K
+    given_bins, given_ref = bin_residuals(given, recorded)
+    loc_given = locate(given_bins.bins, dps, sched, seed)
+    g_cal, g_ref = bin_residuals(given, rec_cal)
+    base_params = fittable_parameters(case, registry)
+    say(f"baseline: refitting {', '.join(p.key for p in base_params)} on shifts up to {fit_shifts[-1]}")
+    fitted, chi_fit, hist = search(path, seed, K, executor, base_params,
+                                   lambda e: bin_residuals(e, rec_cal, g_ref, g_cal)[0].chi2(),
+                                   n_shifts=n_fit,
+                                   max_evaluations=max_evaluations, log=say)
+    runs += K * len(hist)
+    n_cal = len(g_cal.bins)
+    # miscalibration is an explanation like the mechanisms, on the same footing: its
+    # evidence is the refit's gain over the case as given
+    refit_overrides = overrides_for(base_params, fitted)
+    miscal_evidence = _bic(g_cal.chi2(), chi_fit, len(base_params), n_cal)
+    base_overrides: tuple[str, ...] = ()  # the candidates are fitted on the case as given
+    base, base_bins, ref_all, loc = given, given_bins, given_ref, loc_given
+    base_cal, ref_cal = g_cal, g_ref
+    base_held, ref_held = (bin_residuals(base, rec_held, scale=base_bins) if len(rec_held)
+                           else (None, None))
+    chi_base = base_cal.chi2()
+    say(f"located: {len(loc['mismatches'])} mismatch(es); drawpoints out of bounds: {loc['flagged'] or 'none'}")
+
+    scopes = scope_alternatives(loc["scores"], dps, loc["flagged"])
+
+    def chi2_cal(e: Ensemble) -> float:
+        """The calibration bins' chi-square on the baseline's scale (its spread and the
+        recordings' noise): the deviance of a Gaussian likelihood of fixed variance."""
+        return bin_residuals(e, rec_cal, ref_cal, base_cal)[0].chi2()
+
+    # 4. every candidate: its discrete alternatives, then its parameters
+    cands: list[Candidate] = []
+    for cls in candidate_rules(case, registry):
+        params = fit_parameters(cls)
+        alts = alternatives(cls, scopes)
+        # each alternative at three values of the first parameter (a quarter, half and three
+        # quarters of its range; the others in the middle): one point may show no effect
+        probes = [[p.from_unit(u) if i == 0 else p.value for i, p in enumerate(params)] for u in (0.25, 0.5, 0.75)]
+        confs = [tuple(base_overrides) + _option_overrides(cls.name, a) + overrides_for(params, v)
+                 for a in alts for v in probes]
+        chis = np.array([chi2_cal(e) for e in run_ensembles(path, seed, K, confs, executor, n_fit)])
+        runs += K * len(confs)
+        scored = chis.reshape(len(alts), len(probes)).min(axis=1)
+        best = int(np.argmin(scored))
+        start = probes[int(np.argmin(chis.reshape(len(alts), len(probes))[best]))]
+        fixed = tuple(base_overrides) + _option_overrides(cls.name, alts[best])
+        say(f"candidate {cls.name}: {len(alts)} alternative(s), best {alts[best] or 'defaults'}; fitting "
+            f"{', '.join(p.key.split('.')[-1] for p in params)}")
+        values, chi, h = search(path, seed, K, executor, params, chi2_cal, n_shifts=n_fit, base_overrides=fixed,
+                                max_evaluations=max_evaluations, start=start, log=say)
+        runs += K * len(h)
+        k = len(params) + (1 if len(alts) > 1 else 0)
+        # a choice among A alternatives costs ln A more (a uniform prior over them)
+        evidence = _bic(chi_base, chi, k, n_cal) - math.log(len(alts))
+        c = Candidate(cls.name, alts[best], {p.key: v for p, v in zip(params, values, strict=True)},
+                      fixed + overrides_for(params, values), chi, k, evidence,
+                      evaluations=len(h) + len(confs),
+                      alternatives=[{"options": a, "deviance": round(s, 2)} for a, s in zip(alts, scored, strict=True)])
+        cands.append(c)
+    cands.sort(key=lambda c: -c.evidence)
+
+    # 5. the held-out check of the leaders, then the verdict
+    leaders = [c for c in cands if c.evidence > EVIDENCE_MIN]
+    full = run_ensembles(path, seed, K, [c.overrides for c in leaders], executor) if leaders else []
+    runs += K * len(leaders)
+    full_of = {c.mechanism: e for c, e in zip(leaders, full, strict=True)}
+    chi_held_base = base_held.chi2() if base_held is not None else None
+    held_misfit_base = errors_of(base, recorded, held_shifts, scales)["misfit"]
+    for c in leaders:
+        if base_held is not None:
+            c.holdout_chi2 = bin_residuals(full_of[c.mechanism], rec_held, ref_held, base_held)[0].chi2()
+        c.holdout_misfit = errors_of(full_of[c.mechanism], recorded, held_shifts, scales)["misfit"]
+    # the held-out check: the shift-level grade and dilution RMSE (each over the measured
+    # spread) must fall; not the chi-square, whose scale is the baseline's, too narrow for
+    # a mechanism that adds spread of its own (an inclined back that hangs drawpoints up)
+    passing = [c for c in leaders if c.holdout_misfit < held_misfit_base]
+    sel = passing[0] if passing else None
+    verdict = sel.mechanism if sel else "none"
+    confounded = [c.mechanism for c in passing[1:] if sel.evidence - c.evidence < CONFOUND_MARGIN] if sel else []
+    warnings = []
+    if confounded:
+        warnings.append(f"confounded: {', '.join([verdict] + confounded)} explain the residual within "
+                        f"{CONFOUND_MARGIN} of each other in log-evidence")
+    for c in leaders:
+        if c not in passing:
+            warnings.append(f"{c.mechanism} fitted the calibration shifts (evidence {c.evidence:.1f}) but did not "
+                            f"lower the held-out error ({c.holdout_misfit:.3f} vs {held_misfit_base:.3f}): rejected")
+
+    # miscalibration wins when the refit of the base parameters explains more than the best
+    # mechanism and also lowers the held-out error
+    miscal = None
+    sel_ens = full_of.get(verdict)
+    if miscal_evidence > EVIDENCE_MIN and (sel is None or miscal_evidence > sel.evidence):
+        (refit_ens,) = run_ensembles(path, seed, K, [refit_overrides], executor)
+        runs += K
+        refit_misfit = errors_of(refit_ens, recorded, held_shifts, scales)["misfit"]
+        if refit_misfit < held_misfit_base:
+            miscal = {p.key: v for p, v in zip(base_params, fitted, strict=True)}
+            if sel is not None:
+                warnings.append(f"{sel.mechanism} (evidence {sel.evidence:.1f}) explains less than refitting the base "
+                                f"parameters (evidence {miscal_evidence:.1f})")
+            sel, verdict, confounded, sel_ens = None, "none", [], refit_ens
+            base_overrides = refit_overrides
+
+    # 6. the fit, before and after
+    after = sel_ens or base
+    sel_bins = bin_residuals(after, recorded, ref_all, base_bins)[0] if sel_ens is not None else base_bins
+    loc_after = locate(sel_bins.bins, dps, sched, seed)
+    if sel:
+        sel.drawpoints = _explained(loc["scores"], loc_after["scores"], ids)
+    errs = {name: {"before": _errors(base, recorded, s, scales), "after": _errors(after, recorded, s, scales)}
+            for name, s in (("calibration", fit_shifts), ("holdout", held_shifts))}
+    fit = {"metric": "grade_rmse",
+           "calibration": {k: errs["calibration"][k].get("grade_rmse") for k in ("before", "after")},
+           "holdout": {k: errs["holdout"][k].get("grade_rmse") for k in ("before", "after")},
+           "dilution_rmse": {n: {k: errs[n][k].get("dilution_rmse") for k in ("before", "after")} for n in errs},
+           "deviance": {"calibration": {"before": round(chi_base, 2), "after": round(sel.chi2 if sel else (chi_fit if miscal else chi_base), 2)},
+                    "holdout": {"before": None if chi_held_base is None else round(chi_held_base, 2),
+                                "after": None if chi_held_base is None else
+                                round(sel.holdout_chi2 if sel and sel.holdout_chi2 is not None else chi_held_base, 2)}}}
+    explanations = [dict(c.row(), selected=c is sel) for c in cands]
+    report = {
+        "verdict": verdict,
+        "mismatches": loc["mismatches"],
+        "explanations": explanations,
+        "fit": fit,
+        "confounded": confounded,
+        "warnings": warnings,
+        "baseline": {"recalibrated": miscal is not None, "overrides": list(base_overrides),
+                     "refit": {p.key: v for p, v in zip(base_params, fitted, strict=True)},
+                     "as_given": {p.key: p.value for p in base_params},
+                     "refit_evidence": round(miscal_evidence, 2),
+                     "deviance_as_given": round(g_cal.chi2(), 2), "deviance_refitted": round(chi_fit, 2),
+                     "miscalibration": miscal, "as_given_mismatches": loc_given["mismatches"]},
+        "locate": {k: loc[k] for k in ("thresholds", "footprint", "spatial", "covariates", "flagged")},
+        "after": {"mismatches": loc_after["mismatches"], "flagged": loc_after["flagged"]},
+        "noise_estimate": base_bins.noise_var,
+        "split_shift": int(fit_shifts[-1]), "calibration_bins": n_cal, "realisations": K,
+        "evidence_min": EVIDENCE_MIN, "holdout_misfit_baseline": round(held_misfit_base, 4), "replays": runs, "wall_s": round(time.perf_counter() - t0, 1),
+    }
+    report["summary"] = _narrative(verdict, loc, sel, fit, miscal, confounded, ids)
+    residuals = pd.concat([base_bins.bins.assign(model="baseline"), sel_bins.bins.assign(model="selected")]
+                          if sel_ens is not None else [base_bins.bins.assign(model="baseline")], ignore_index=True)
+    return Diagnosis(verdict, report, _fragment(base_overrides, sel), residuals, base, sel_ens, recorded, dps)
+
+
+def _fragment(base_overrides: tuple[str, ...], sel: Candidate | None) -> str:
+    """case.toml lines: the refitted base parameters and the selected mechanism switched on."""
+    sections: dict[str, list[str]] = {}
+    for kv in tuple(base_overrides) + (sel.overrides[len(base_overrides):] if sel else ()):
+        key, value = kv.split("=", 1)
+        section, name = key.rsplit(".", 1)
+        sections.setdefault(section, []).append(f"{name} = {value}")
+    lines = ["# written by caveflow diagnose: the baseline's refitted parameters and the mechanism it found",
+             f"# verdict: {sel.mechanism if sel else 'none'} (evidence and held-out errors in diagnosis.json)"]
+    for s, kv in sections.items():
+        lines += ["", f"[{s}]"] + kv
+    return "\n".join(lines) + "\n"
+

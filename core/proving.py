@@ -1,0 +1,134 @@
+"""Blind trials of the diagnosis on concealed recordings: the confusion test's engine.
+
+A trial (`run_trial`): a caving sector is generated (`layouts.caving_case`, its own seed),
+one mechanism (or none) is concealed with random parameters and location
+(`synth.random_concealment`), recordings are synthesised and sampled with noise, and
+`diagnose` runs on them blind. Then, knowing the truth, the trial is scored:
+
+* the verdict against the concealed mechanism;
+* the located drawpoints against those the mechanism acts on (overlap: do they share any,
+  and the fraction of the located ones that are true);
+* the fitted parameters beside the true ones;
+* on the held-out shifts, the fraction of the gap closed: (baseline error - fitted error) /
+  (baseline error - true model's error), for grade RMSE and dilution RMSE, where the true
+  model is the case with the concealment switched on, run as an ensemble with the same
+  seeds (its error is the noise floor).
+
+`confusion` tallies trials into a matrix (rows: concealed, columns: verdict).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .calibrate import split_shifts
+from .case import load_case
+from .compare import measured_scales
+from .diagnose import diagnose
+from .diagnose import _errors as errors
+from .ensemble import run_ensembles
+from .executor import Executor
+from .layouts import caving_case
+from .synth import MECHANISMS, random_concealment, synthesize
+
+CLASSES = MECHANISMS + ("none",)
+
+
+@dataclass
+class Trial:
+    concealed: str
+    verdict: str
+    true_drawpoints: list[str]
+    located: list[str]
+    explained: list[str] | str
+    true_settings: dict[str, Any]
+    fitted: dict[str, Any]
+    gap_closed_grade: float | None
+    gap_closed_dilution: float | None
+    holdout: dict[str, dict[str, float | None]]
+    evidence: dict[str, float]
+    wall_s: float
+    seed: int
+
+    @property
+    def correct(self) -> bool:
+        return self.concealed == self.verdict
+
+    def overlap(self) -> bool | None:
+        """Do the located drawpoints (or, if none were located, the explained ones) include a
+        true one? None for `none`."""
+        if self.concealed == "none":
+            return None
+        found = self.located or ([] if self.explained == "all" else list(self.explained))
+        if self.explained == "all" and not found:
+            return True
+        return bool(set(found) & set(self.true_drawpoints))
+
+
+def _gap(before: float | None, after: float | None, floor: float | None) -> float | None:
+    if None in (before, after, floor) or before - floor <= 1e-9:
+        return None
+    return float((before - after) / (before - floor))
+
+
+def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, realisations: int = 4,
+              max_evaluations: int = 12, case_kw: dict[str, Any] | None = None) -> Trial:
+    """One blind trial (module docstring), in `folder`."""
+    t0 = time.perf_counter()
+    case_dir = caving_case(folder / "case", seed=1000 + seed, **(case_kw or {}))
+    conc = random_concealment(case_dir, mechanism, np.random.default_rng(seed))
+    synthesize(case_dir, conc, case_dir / "recorded.csv", folder / "truth", noise_seed=seed)
+    case = load_case(case_dir, ['tables.recorded="recorded.csv"'])
+    rec = case.recorded
+    d = diagnose(case, rec, realisations=realisations, executor=executor, max_evaluations=max_evaluations)
+    r = d.report
+    # the true model's own held-out error: the noise floor
+    _, held = split_shifts(rec, 0.7)
+    fit_shifts, _ = split_shifts(rec, 0.7)
+    scales = measured_scales(rec[rec["shift"].isin(fit_shifts)])
+    seed_case = int(case.config["seed"])
+    (true_ens,) = run_ensembles(str(case.path), seed_case, realisations,
+                                [tuple(_base(r)) + tuple(conc.overrides())], executor)
+    floor = errors(true_ens, rec, held, scales)
+    g, dl = r["fit"]["holdout"], r["fit"]["dilution_rmse"]["holdout"]
+    sel = next((e for e in r["explanations"] if e["selected"]), None)
+    return Trial(
+        concealed=mechanism, verdict=r["verdict"], true_drawpoints=list(conc.drawpoints),
+        located=list(r["locate"]["flagged"]), explained=sel["drawpoints"] if sel else [],
+        true_settings=conc.settings, fitted={**(sel["parameters"] if sel else {}), **(sel["options"] if sel else {})},
+        gap_closed_grade=_gap(g["before"], g["after"], floor.get("grade_rmse")),
+        gap_closed_dilution=_gap(dl["before"], dl["after"], floor.get("dilution_rmse")),
+        holdout={"grade_rmse": {"baseline": g["before"], "fitted": g["after"], "true": floor.get("grade_rmse")},
+                 "dilution_rmse": {"baseline": dl["before"], "fitted": dl["after"], "true": floor.get("dilution_rmse")}},
+        evidence={e["mechanism"]: e["evidence"] for e in r["explanations"]},
+        wall_s=round(time.perf_counter() - t0, 1), seed=seed)
+
+
+def _base(report: dict[str, Any]) -> list[str]:
+    """The baseline's overrides as the diagnosis used them (refitted base parameters)."""
+    return list(report["baseline"]["overrides"])
+
+
+def confusion(trials: list[Trial]) -> pd.DataFrame:
+    """Rows: the concealed mechanism; columns: the verdict; counts."""
+    df = pd.DataFrame({"concealed": [t.concealed for t in trials], "verdict": [t.verdict for t in trials]})
+    m = pd.crosstab(df["concealed"], df["verdict"]).reindex(index=list(CLASSES), columns=list(CLASSES), fill_value=0)
+    return m.fillna(0).astype(int)
+
+
+def markdown(matrix: pd.DataFrame) -> str:
+    cols = list(matrix.columns)
+    lines = ["| concealed \\ verdict | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for name, row in matrix.iterrows():
+        lines.append(f"| {name} | " + " | ".join(f"**{v}**" if c == name else str(v) for c, v in row.items()) + " |")
+    return "\n".join(lines)
+
+
+def trial_record(t: Trial) -> dict[str, Any]:
+    return {**asdict(t), "correct": t.correct, "overlap": t.overlap()}

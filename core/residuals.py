@@ -1,0 +1,152 @@
+"""Residuals of recordings against an ensemble, binned and scaled: what the diagnosis reads.
+
+Metrics: grade, dilution % and, when the recordings report them, the tonnes drawn.
+
+Shift-level values of a cellular automaton are very noisy (a few cells per drawpoint per
+shift), so residuals (measured minus ensemble mean) are averaged per drawpoint over bins of
+the column drawn (`BIN_PCT` % of the ore column each, DIAGNOSIS.md), and each bin mean is
+divided by its standard error under the hypothesis that the model is right, from two parts:
+
+* the model's own randomness: the mine is one more realisation, so a bin mean of (measured -
+  ensemble mean) varies as much as one realisation's bin mean about the others', times
+  (1 + 1/K). That is measured from the K realisations themselves (each against the mean of
+  the others, leave-one-out), at the recorded shifts, so the autocorrelation of the walk from
+  shift to shift is in it; it is pooled over drawpoints per bin, half and half with the
+  drawpoint's own estimate (K is small);
+* measurement noise, per recorded value: the part of the shift-to-shift variance of the
+  recorded residuals that the realisations do not have (successive differences, Rice's
+  estimator), so the diagnosis needs no noise figure from the user.
+
+z = bin mean / sqrt(var_model (1 + 1/K) + var_noise / n) is then close to standard normal
+where the model is right (implausibility in the sense of history matching: Vernon,
+Goldstein & Bower 2010). Bins are assigned from one reference ensemble (the baseline) and
+kept for every other configuration, so chi-squares of configurations are comparable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from .ensemble import Ensemble
+
+BIN_PCT = 10.0
+# what is compared: grade, dilution %, and the reported tonnes (a model that cannot draw what
+# the mine drew, e.g. hung up under a lagging cave back, must not gain by the rows it loses)
+METRICS = {"grade": "grade", "dilution": "dilution_pct", "tonnes": "tonnes"}
+MAX_GAP_SHIFTS = 3  # successive recorded shifts of a drawpoint this close count as a pair
+
+
+@dataclass
+class Binned:
+    """Per (metric, drawpoint, bin): `n` rows, `shift_from`/`shift_to`, `pct` (mid % of
+    column), `resid` (mean measured - simulated), `var_model`, `sigma`, `z`."""
+
+    bins: pd.DataFrame
+    noise_var: dict[str, float]
+    k: int
+    floor: dict[str, float]  # the least model variance of a bin, per metric
+    def chi2(self) -> float:
+        return float((self.bins["z"] ** 2).sum())
+
+
+def row_values(ensemble: Ensemble, recorded: pd.DataFrame) -> dict[str, pd.DataFrame]:
+    """Per metric: the recorded rows with the measured value `m`, each realisation's value
+    (columns r0..r{K-1}, NaN where it did not draw that shift) and `pct` (ensemble-mean % of
+    column)."""
+    long = ensemble.long()
+    idx = ["shift", "drawpoint"]
+    pct = long.groupby(idx)["pct_column"].mean().rename("pct")
+    out = {}
+    for metric, col in METRICS.items():
+        if col not in recorded:
+            continue
+        wide = long.set_index(idx + ["realisation"])[col].unstack("realisation")
+        wide.columns = [f"r{int(c)}" for c in wide.columns]
+        rec = recorded[idx + [col]].dropna().rename(columns={col: "m"})
+        rows = rec.merge(wide, left_on=idx, right_index=True, how="inner").merge(pct, left_on=idx, right_index=True)
+        out[metric] = rows.reset_index(drop=True)
+    return out
+
+
+def _rice(values: pd.DataFrame, column: str) -> float:
+    """Half the mean squared difference of `column` between successive recorded shifts of a
+    drawpoint at most MAX_GAP_SHIFTS apart (Rice 1984): the short-range variance."""
+    v = values.sort_values(["drawpoint", "shift"])
+    same = (v["drawpoint"].to_numpy()[1:] == v["drawpoint"].to_numpy()[:-1]) & \
+           (np.diff(v["shift"].to_numpy()) <= MAX_GAP_SHIFTS)
+    d = np.diff(v[column].to_numpy(float))[same]
+    d = d[np.isfinite(d)]
+    return float(np.mean(d ** 2) / 2) if len(d) > 10 else float("nan")
+
+
+def assign_bins(rows: dict[str, pd.DataFrame]) -> dict[str, pd.DataFrame]:
+    """The bin of every recorded row (from its % of column): the reference binning."""
+    return {m: r[["shift", "drawpoint"]].assign(bin=np.floor(r["pct"].to_numpy() / BIN_PCT).astype(int))
+            for m, r in rows.items()}
+
+
+def bin_residuals(ensemble: Ensemble, recorded: pd.DataFrame, reference: dict[str, pd.DataFrame] | None = None,
+                  scale: Binned | None = None
+                  ) -> tuple[Binned, dict[str, pd.DataFrame]]:
+    """Binned, scaled residuals of `recorded` against `ensemble` (module docstring).
+
+    `reference`: the bins of each recorded row (`assign_bins`; default: from this ensemble).
+    `scale`: take var_model and the noise from this result instead (so that candidates are
+    judged on the baseline's scale). Returns (binned, reference)."""
+    rows = row_values(ensemble, recorded)
+    if reference is None:
+        reference = assign_bins(rows)
+    k = ensemble.k
+    frames, noise = [], {}
+    for metric, r in rows.items():
+        r = r.merge(reference[metric], on=["shift", "drawpoint"], how="inner")
+        real = r[[c for c in r.columns if c.startswith("r") and c[1:].isdigit()]].to_numpy(float)
+        present = np.isfinite(real).sum(axis=1)
+        keep = present >= 2
+        r, real, present = r[keep].reset_index(drop=True), real[keep], present[keep]
+        mean = np.nanmean(real, axis=1)
+        r["e"] = r["m"].to_numpy(float) - mean
+        loo = (real - mean[:, None]) * (present / (present - 1))[:, None]  # each against the others' mean
+        for c in range(real.shape[1]):
+            r[f"u{c}"] = loo[:, c]
+        # measurement noise: the recorded residuals' short-range variance beyond the model's
+        u_rice = np.nanmean([_rice(r.assign(_u=loo[:, c] * (present - 1) / present), "_u")
+                             for c in range(real.shape[1])])
+        model_short = u_rice * (1 + 1 / k) / max(1e-9, 1 - 1 / k)
+        noise[metric] = float(max(0.0, _rice(r, "e") - model_short)) if np.isfinite(u_rice) else 0.0
+        g = r.groupby(["drawpoint", "bin"])
+        b = g.agg(n=("e", "size"), shift_from=("shift", "min"), shift_to=("shift", "max"), resid=("e", "mean"))
+        loo_means = g[[f"u{c}" for c in range(real.shape[1])]].mean().to_numpy(float)
+        own = np.nanmean(loo_means ** 2, axis=1) * (k - 1) / k
+        b["var_own"] = own
+        b = b.reset_index()
+        b["metric"] = metric
+        frames.append(b)
+    bins = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(
+        columns=["metric", "drawpoint", "bin", "n", "shift_from", "shift_to", "resid", "var_own"])
+    bins["pct"] = (bins["bin"] + 0.5) * BIN_PCT
+    if scale is not None:
+        ref = scale.bins.set_index(["metric", "drawpoint", "bin"])[["var_model"]]
+        bins = bins.join(ref, on=["metric", "drawpoint", "bin"])
+        pooled = scale.bins.groupby(["metric"])["var_model"].median()
+        bins["var_model"] = bins["var_model"].fillna(bins["metric"].map(pooled))
+        noise = dict(scale.noise_var)
+    else:
+        pooled = bins.groupby(["metric", "bin"])["var_own"].transform("median")
+        bins["var_model"] = 0.5 * bins["var_own"].fillna(pooled) + 0.5 * pooled
+    # a floor under the model variance: a twentieth of the median bin's (where all K
+    # realisations agree, K is too few to say the model has no spread there)
+    # (or, for a metric the model hardly varies, as tonnes drawn to schedule, the square of
+    # 2 % of its mean level)
+    level = {m: float(np.nanmean(np.abs(rows[m]["m"]))) for m in rows}
+    ref_floor = scale.floor if scale is not None else {
+        m: max(float(np.nanmedian(v)) * 0.05, (0.02 * level.get(m, 0.0)) ** 2, 1e-12)
+        for m, v in bins.groupby("metric")["var_model"]}
+    var = np.maximum(bins["var_model"], bins["metric"].map(ref_floor).fillna(1e-12)) * (1 + 1 / k) \
+        + bins["metric"].map(noise).fillna(0.0) / bins["n"]
+    bins["sigma"] = np.sqrt(var)
+    bins["z"] = bins["resid"] / bins["sigma"]
+    return Binned(bins.drop(columns=["var_own"]), noise, k, dict(ref_floor)), reference

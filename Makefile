@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 CASE := schedules/teniente_30x15
 
-.PHONY: demo test lint bench bench-quick validate clean
+.PHONY: demo test lint bench bench-quick confusion validate clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -15,6 +15,7 @@ $(BIN)/.installed: pyproject.toml
 demo: $(BIN)/.installed
 	$(BIN)/caveflow run $(CASE) --out out/teniente_30x15
 	$(BIN)/caveflow compare schedules/salvador_55 --out out/salvador_55 --realisations 4
+	$(BIN)/caveflow diagnose schedules/concealed_demo --out out/concealed_demo --quiet
 
 test: $(BIN)/.installed
 	$(BIN)/python -m pytest -q
@@ -27,6 +28,9 @@ bench: $(BIN)/.installed         # speed and memory figures of the README (sever
 
 bench-quick: $(BIN)/.installed   # the same, small, under a minute
 	$(BIN)/python benchmarks/run.py --quick
+
+confusion: $(BIN)/.installed     # the diagnosis's full confusion matrix (5 trials x 5 classes, about an hour)
+	$(BIN)/python benchmarks/confusion.py --trials 5 --markdown
 
 validate: $(BIN)/.installed      # the long validation sweeps and their charts (out/validation)
 	$(BIN)/python benchmarks/validation.py --quick

@@ -1,4 +1,4 @@
-"""The `caveflow` command line: `run`, `compare`, `calibrate`, `check`, `plugins`.
+"""The `caveflow` command line: `run`, `compare`, `calibrate`, `diagnose`, `synth`, `check`, `plugins`.
 
 Bad input prints one paragraph naming the file, row and column at fault and exits with
 status 2, leaving earlier outputs untouched; a rule that fails mid-run exits with status 3.
@@ -180,6 +180,67 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    from .case import load_case
+    from .diagnose import diagnose
+    from .diagnose_report import print_diagnosis, write_diagnosis
+
+    case = load_case(args.case, args.set)
+    recorded, rec_name = _recorded(case, args.recorded)
+    if args.realisations < 2:
+        raise CaseError(case.path, f"--realisations {args.realisations}: the diagnosis needs 2 or more (it measures "
+                        "the model's spread from them)")
+    if not 0.2 <= args.fit_fraction <= 0.95:
+        raise CaseError(case.path, f"--fit-fraction {args.fit_fraction}: expected 0.2 to 0.95")
+    print(f"diagnosing {case.name} against {rec_name}: {args.realisations} realisations a configuration")
+    t = time.perf_counter()
+    executor = _executor(args)
+    try:
+        d = diagnose(case, recorded, realisations=args.realisations, seed=args.seed, executor=executor,
+                     fit_fraction=args.fit_fraction, max_evaluations=args.max_evaluations,
+                     log=None if args.quiet else print)
+    except ValueError as exc:
+        raise CaseError(Path(rec_name), str(exc)) from exc
+    finally:
+        executor.close()
+    files = write_diagnosis(d, case.name, Path(args.out))
+    print_diagnosis(d, sys.stdout)
+    print(f"{d.report['replays']} replays on {executor.name} in {time.perf_counter() - t:.0f} s; outputs in "
+          f"{args.out}/: {', '.join(files)}")
+    return 0
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    import json
+
+    import numpy as np
+
+    from .case import load_case
+    from .synth import MECHANISMS, Concealment, Sampling, random_concealment, synthesize
+
+    case = load_case(args.case, ['tables.recorded=""'])  # validates the case first: exit 2 on bad input
+    rng = np.random.default_rng(args.noise_seed)
+    if args.mechanism not in MECHANISMS + ("none",):
+        raise CaseError(case.path, f"--mechanism {args.mechanism!r}: expected one of "
+                        f"{', '.join(MECHANISMS + ('none',))}", column="mechanism")
+    fixed = {}
+    for kv in args.set:
+        key, _, value = kv.partition("=")
+        try:
+            fixed[key] = json.loads(value)
+        except json.JSONDecodeError:
+            fixed[key] = value
+    conc = random_concealment(case.path, args.mechanism, rng, fixed)
+    out = Path(args.out)
+    truth = Path(args.truth) if args.truth else out.parent / "truth"
+    sampling = Sampling(sampled_fraction=args.sampled_fraction, grade_noise=args.grade_noise,
+                        dilution_noise_pct=args.dilution_noise)
+    rec = synthesize(case.path, conc, out, truth, noise_seed=args.noise_seed, sampling=sampling)
+    print(f"wrote {out} ({len(rec)} recorded rows) with {conc.mechanism} concealed; the truth is in {truth}/ "
+          "(the diagnosis never reads it)")
+    return 0
+
+
 def cmd_check(args: argparse.Namespace) -> int:
     from .case import load_case
     from .engine import instantiate_rules
@@ -259,6 +320,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="do not list the candidates")
     many_args(p)
     p.set_defaults(func=cmd_calibrate, realisations=4)
+
+    p = sub.add_parser("diagnose", help="locate the mismatch with the recordings, name the left-out mechanism, "
+                       "fit it and show the held-out error fall")
+    case_args(p)
+    p.add_argument("--recorded", default=None, metavar="FILE", help="recordings CSV/Parquet (default: the case's)")
+    p.add_argument("--out", required=True, help="output folder (diagnosis.json, diagnosis_case.toml, report.html)")
+    p.add_argument("--fit-fraction", type=float, default=0.7,
+                   help="fraction of the recorded shifts, earliest first, to fit on; the rest are held out")
+    p.add_argument("--max-evaluations", type=int, default=12,
+                   help="candidates to replay per parameter fit, about this many (default 12)")
+    p.add_argument("--quiet", action="store_true", help="do not list each step")
+    many_args(p)
+    p.set_defaults(func=cmd_diagnose, realisations=4)
+
+    p = sub.add_parser("synth", help="make recordings from the case with a mechanism concealed, to prove the diagnosis")
+    p.add_argument("case", help="case folder or its case.toml")
+    p.add_argument("--mechanism", required=True,
+                   help="brow_wear, fines_migration, cave_direction, lateral_dilution or none")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="fix one of the mechanism's settings (default: random, from --noise-seed), "
+                        "e.g. --set side=\"east\" --set reach_m=4")
+    p.add_argument("--out", required=True, help="recordings file to write (CSV)")
+    p.add_argument("--truth", default=None, help="folder for what was concealed (default: truth/ beside --out)")
+    p.add_argument("--noise-seed", type=int, default=0, help="seed of the random settings, sampling and noise")
+    p.add_argument("--sampled-fraction", type=float, default=0.35, help="fraction of drawn shifts sampled")
+    p.add_argument("--grade-noise", type=float, default=0.12, help="lognormal sigma of the assays")
+    p.add_argument("--dilution-noise", type=float, default=4.0, help="points of %% of the eye reading")
+    p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("check", help="validate a case without running it")
     case_args(p)

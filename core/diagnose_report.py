@@ -102,8 +102,8 @@ def html_report(d: Diagnosis, case_name: str) -> str:
         ("Dilution over time (drawpoints furthest out of bounds)",
          f"<img src='data:image/png;base64,{_series(d, 'dilution_pct', 'dilution_pct', 'dilution %', shown)}'>"),
         ("Grade over time", f"<img src='data:image/png;base64,{_series(d, 'grade', 'grade', 'grade', shown)}'>"),
-        ("Baseline", f"<p>Base parameters {html.escape(base_text)}. Calibration chi-square as given "
-                     f"{base['chi2_as_given']:.1f}, refitted {base['chi2_refitted']:.1f}.</p>"),
+        ("Baseline", f"<p>Base parameters {html.escape(base_text)}. Calibration deviance as given "
+                     f"{base['deviance_as_given']:.1f}, refitted {base['deviance_refitted']:.1f}.</p>"),
     ]
     intro = (f"<p class='note'>Case {html.escape(case_name)}; {r['realisations']} realisations a configuration "
              f"(common random numbers); fitted on shifts up to {r['split_shift']}, judged on the later ones; "

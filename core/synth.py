@@ -87,46 +87,60 @@ def _neighbourhood(dps: pd.DataFrame, rng: np.random.Generator, size: int) -> li
     return [str(dps["id"].iloc[i]) for i in sorted(near)]
 
 
-def random_concealment(case_path: str | Path, mechanism: str, rng: np.random.Generator) -> Concealment:
-    """A concealment of `mechanism` with random parameters and location (module docstring)."""
+def random_concealment(case_path: str | Path, mechanism: str, rng: np.random.Generator,
+                       fixed: dict[str, Any] | None = None) -> Concealment:
+    """A concealment of `mechanism` with random parameters and location (module docstring);
+    settings in `fixed` replace the random ones (the drawpoints it acts on follow them)."""
     case = load_case(case_path, ['tables.recorded=""'])
     dps = case.drawpoints
+    if mechanism == "none":
+        settings: dict[str, Any] = {}
+    elif mechanism == "brow_wear":
+        chosen = _neighbourhood(dps, rng, int(rng.integers(3, 6)))
+        settings = {"rate_m_per_kt": round(float(rng.uniform(1.5, 4.0)), 2),
+                    "max_width_m": round(float(rng.uniform(6.0, 9.0)), 1), "scope": chosen}
+    elif mechanism == "fines_migration":
+        settings = {"percolation": round(float(rng.uniform(0.5, 0.9)), 2),
+                    "fade_height_m": round(float(rng.uniform(60.0, 200.0)), 0)}
+    elif mechanism == "cave_direction":
+        az = float(rng.choice([0.0, 90.0, 180.0, 270.0]) + rng.uniform(-20, 20)) % 360
+        settings = {"azimuth_deg": round(az, 1), "anisotropy": round(float(rng.uniform(0.7, 1.0)), 2),
+                    "back_height_m": round(float(rng.uniform(4.0, 8.0)), 1),
+                    "rate_m_per_shift": round(float(rng.uniform(0.05, 0.15)), 3)}
+    elif mechanism == "lateral_dilution":
+        settings = {"side": str(rng.choice(["west", "east", "south", "north"])),
+                    "reach_m": round(float(rng.uniform(3.0, 6.0)), 1)}
+    else:
+        raise ValueError(f"unknown mechanism {mechanism!r}: one of {', '.join(MECHANISMS + ('none',))}")
+    settings.update(fixed or {})
+    return Concealment(mechanism, settings, _acts_on(dps, mechanism, settings))
+
+
+def _acts_on(dps: pd.DataFrame, mechanism: str, settings: dict[str, Any]) -> list[str]:
+    """The drawpoints a concealment acts on directly: brow wear's scope, the row along lateral
+    dilution's side, every drawpoint for the others (none for `none`)."""
     ids = [str(i) for i in dps["id"]]
     if mechanism == "none":
-        return Concealment("none")
-    if mechanism == "brow_wear":
-        chosen = _neighbourhood(dps, rng, int(rng.integers(3, 6)))
-        return Concealment("brow_wear", {"rate_m_per_kt": round(float(rng.uniform(1.5, 4.0)), 2),
-                                         "max_width_m": round(float(rng.uniform(6.0, 9.0)), 1),
-                                         "scope": chosen}, chosen)
-    if mechanism == "fines_migration":
-        return Concealment("fines_migration", {"percolation": round(float(rng.uniform(0.5, 0.9)), 2),
-                                               "fade_height_m": round(float(rng.uniform(60.0, 200.0)), 0)}, ids)
-    if mechanism == "cave_direction":
-        az = float(rng.choice([0.0, 90.0, 180.0, 270.0]) + rng.uniform(-20, 20)) % 360
-        return Concealment("cave_direction", {"azimuth_deg": round(az, 1),
-                                              "anisotropy": round(float(rng.uniform(0.7, 1.0)), 2),
-                                              "back_height_m": round(float(rng.uniform(4.0, 8.0)), 1),
-                                              "rate_m_per_shift": round(float(rng.uniform(0.05, 0.15)), 3)}, ids)
+        return []
+    scope = settings.get("scope", "all")
+    if isinstance(scope, list):
+        return list(scope)
     if mechanism == "lateral_dilution":
-        side = str(rng.choice(["west", "east", "south", "north"]))
-        reach = round(float(rng.uniform(3.0, 6.0)), 1)
-        geom_x = dps["x"].to_numpy(float)
-        geom_y = dps["y"].to_numpy(float)
-        coord = {"west": geom_x, "east": -geom_x, "south": geom_y, "north": -geom_y}[side]
-        near = [ids[i] for i in np.flatnonzero(coord <= coord.min() + 1e-6)]  # the row along that side
-        return Concealment("lateral_dilution", {"side": side, "reach_m": reach}, near)
-    raise ValueError(f"unknown mechanism {mechanism!r}: one of {', '.join(MECHANISMS + ('none',))}")
+        x, y = dps["x"].to_numpy(float), dps["y"].to_numpy(float)
+        coord = {"west": x, "east": -x, "south": y, "north": -y}[settings.get("side", "west")]
+        return [ids[i] for i in np.flatnonzero(coord <= coord.min() + 1e-6)]
+    return ids
 
 
 def synthesize(case_path: str | Path, concealment: Concealment, out: Path, truth: Path, *,
-               noise_seed: int = 0, sampling: Sampling = Sampling()) -> pd.DataFrame:
-    """Replay `case_path` with the concealment switched on (seed TRUTH_SEED), write the
+               noise_seed: int = 0, sampling: Sampling = Sampling(), overrides: tuple[str, ...] = ()) -> pd.DataFrame:
+    """Replay `case_path` with the concealment switched on (seed TRUTH_SEED) and any other
+    `overrides` of the truth (e.g. a flow exponent other than the case's), write the
     sampled recordings to `out` (CSV) and the truth (concealment, sampling, noise-free draw)
     to the folder `truth`; return the recordings."""
     from .engine import simulate
 
-    case = load_case(case_path, ['tables.recorded=""'] + concealment.overrides())
+    case = load_case(case_path, ['tables.recorded=""', *overrides] + concealment.overrides())
     result = simulate(case, seed=TRUTH_SEED, progress=False)
     draw = result.draw[["shift", "drawpoint", "tonnes", "grade", "dilution_pct", "pct_column"]]
     rec = sample_recordings(draw, np.random.default_rng(noise_seed), sampling)
@@ -137,7 +151,7 @@ def synthesize(case_path: str | Path, concealment: Concealment, out: Path, truth
     truth.mkdir(parents=True, exist_ok=True)
     draw.to_parquet(truth / "noise_free_draw.parquet", index=False)
     (truth / "truth.json").write_text(json.dumps({
-        "concealed": asdict(concealment), "seed": TRUTH_SEED, "noise_seed": noise_seed,
+        "concealed": asdict(concealment), "overrides": list(overrides), "seed": TRUTH_SEED, "noise_seed": noise_seed,
         "sampling": asdict(sampling), "recordings": str(out), "rows": int(len(rec))}, indent=2))
     return rec
 

@@ -1,0 +1,184 @@
+"""The diagnosis: residual scaling, locating, synthetic recordings, and blind verdicts on
+concealed mechanisms (the CI-sized confusion test; the full matrix is benchmarks/confusion.py)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from caveflow.core.case import load_case
+from caveflow.core.cli import main as caveflow
+from caveflow.core.ensemble import run_ensemble
+from caveflow.core.executor import LocalExecutor
+from caveflow.core.layouts import caving_case
+from caveflow.core.locate import locate, morans_i, neighbours
+from caveflow.core.proving import CLASSES, confusion, run_trial
+from caveflow.core.residuals import bin_residuals
+from caveflow.core.synth import Concealment, random_concealment, read_truth, synthesize
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = {"nx_dp": 4, "ny_dp": 3}
+TINY = {"nx_dp": 3, "ny_dp": 3, "contact_m": 14, "column_m": 22}  # the CI size of benchmarks/confusion.py
+
+
+@pytest.fixture(scope="module")
+def small_case(tmp_path_factory):
+    return caving_case(tmp_path_factory.mktemp("dg") / "case", seed=5, **SMALL)
+
+
+def test_a_realisation_is_within_bounds_of_the_others(small_case):
+    """The scaling: recordings that are one more realisation of the model (no noise added)
+    give z of unit scale, and nothing is located."""
+    case = load_case(small_case)
+    ens = run_ensemble(str(case.path), 77, 5)
+    truth = ens.results[4].draw  # the fifth realisation plays the mine
+    rec = truth[["shift", "drawpoint", "grade", "dilution_pct"]]
+    from caveflow.core.ensemble import Ensemble
+    others = Ensemble(ens.case_path, (), ens.results[:4])
+    binned, _ = bin_residuals(others, rec)
+    z = binned.bins["z"].to_numpy()
+    assert 0.5 < np.mean(z ** 2) < 1.6, np.mean(z ** 2)
+    loc = locate(binned.bins, case.drawpoints, case.schedule)
+    assert loc["flagged"] == []
+
+
+def test_locate_finds_a_planted_bias_and_its_cluster(small_case):
+    case = load_case(small_case)
+    ens = run_ensemble(str(case.path), 77, 4)
+    rec = ens.results[0].draw[["shift", "drawpoint", "grade", "dilution_pct"]].copy()
+    hit = ["P00", "P01", "P10"]
+    rec.loc[rec["drawpoint"].isin(hit), "dilution_pct"] += 25.0
+    from caveflow.core.ensemble import Ensemble
+    binned, _ = bin_residuals(Ensemble(ens.case_path, (), ens.results[1:]), rec)
+    loc = locate(binned.bins, case.drawpoints, case.schedule)
+    assert set(hit) <= set(loc["flagged"])
+    dil = [m for m in loc["mismatches"] if m["metric"] == "dilution_residual" and m["value"] > 0]
+    assert dil and set(hit) <= set(dil[0]["drawpoints"])
+    # a clustered pattern has a high Moran's I; a shuffled one does not
+    w = neighbours(case.drawpoints)
+    v = np.array([5.0 if d in hit else 0.0 for d in case.drawpoints["id"]])
+    i, p = morans_i(v, w, np.random.default_rng(0))
+    assert i > 0.2 and p < 0.05
+
+
+def test_synth_writes_recordings_and_keeps_the_truth_apart(tmp_path, small_case, capsys):
+    out = tmp_path / "rec" / "recorded.csv"
+    code = caveflow(["synth", str(small_case), "--mechanism", "lateral_dilution", "--set", 'side="east"',
+                     "--out", str(out), "--truth", str(tmp_path / "truth"), "--noise-seed", "3"])
+    assert code == 0
+    rec = pd.read_csv(out)
+    assert set(rec.columns) == {"shift", "drawpoint", "grade", "dilution_pct", "tonnes"}  # nothing of the truth
+    assert (rec["dilution_pct"] % 5 == 0).all() and rec["dilution_pct"].between(0, 100).all()
+    truth = read_truth(tmp_path / "truth")
+    assert truth.mechanism == "lateral_dilution" and truth.settings["side"] == "east"
+    assert truth.drawpoints == ["P30", "P31", "P32"]  # the row along the east side
+    drawn = load_case(small_case).schedule.query("tonnes >= 1")
+    assert 0.2 < len(rec) / len(drawn) < 0.5  # sparse
+    # bad input: exit 2, one line, nothing written
+    assert caveflow(["synth", str(small_case), "--mechanism", "gremlins", "--out", str(tmp_path / "x.csv")]) == 2
+    assert "gremlins" in capsys.readouterr().err and not (tmp_path / "x.csv").exists()
+
+
+def test_random_concealments_vary_and_act_somewhere(small_case):
+    rng = np.random.default_rng(0)
+    brows = [random_concealment(small_case, "brow_wear", rng) for _ in range(4)]
+    assert len({tuple(b.drawpoints) for b in brows}) > 1
+    for b in brows:
+        assert 3 <= len(b.drawpoints) <= 5 and b.settings["scope"] == b.drawpoints
+    assert random_concealment(small_case, "none", rng).overrides() == []
+    with pytest.raises(ValueError, match="unknown mechanism"):
+        random_concealment(small_case, "gremlins", rng)
+
+
+def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp_path, capsys):
+    """The CLI, end to end, on a concealed strip of waste to the east: verdict, located
+    drawpoints on that side, diagnosis.json as in CONTRACT.md, a fragment that loads, the
+    held-out error lower, and a self-contained report."""
+    folder = caving_case(tmp_path / "case", seed=9, **TINY)
+    synthesize(folder, Concealment("lateral_dilution", {"side": "east", "reach_m": 5.0}, ["P20", "P21", "P22"]),
+               folder / "recorded.csv", tmp_path / "truth", noise_seed=4)
+    out = tmp_path / "dg"
+    code = caveflow(["diagnose", str(folder), "--recorded", str(folder / "recorded.csv"), "--out", str(out),
+                     "--realisations", "3", "--max-evaluations", "4", "--workers", "2", "--quiet"])
+    assert code == 0
+    d = json.loads((out / "diagnosis.json").read_text())
+    assert d["verdict"] == "lateral_dilution"
+    assert {"verdict", "mismatches", "explanations", "fit"} <= set(d)
+    sel = [e for e in d["explanations"] if e["selected"]]
+    assert len(sel) == 1 and sel[0]["mechanism"] == "lateral_dilution"
+    assert {"mechanism", "drawpoints", "parameters", "evidence", "selected"} <= set(sel[0])
+    assert sel[0]["options"]["side"] == "east"
+    assert set(d["explanations"][0]) >= {"mechanism", "evidence"}
+    assert {e["mechanism"] for e in d["explanations"]} >= {"brow_wear", "fines_migration", "cave_direction"}
+    assert set(d["locate"]["flagged"]) & {"P20", "P21", "P22"}
+    for m in d["mismatches"]:
+        assert {"drawpoints", "shift_from", "shift_to", "metric", "value"} <= set(m)
+    fit = d["fit"]
+    assert fit["metric"] == "grade_rmse"
+    assert fit["holdout"]["after"] < fit["holdout"]["before"]
+    assert fit["dilution_rmse"]["calibration"]["after"] < fit["dilution_rmse"]["calibration"]["before"]
+    frag = tomllib.loads((out / "diagnosis_case.toml").read_text())
+    assert frag["rules"]["lateral_dilution"]["enabled"] is True
+    assert frag["rules"]["lateral_dilution"]["side"] == "east"
+    page = (out / "report.html").read_text()
+    assert "lateral" in page.lower() and "data:image/png;base64," in page
+    assert "http://" not in page and "https://" not in page and "<script" not in page
+    assert "verdict: lateral_dilution" in capsys.readouterr().out
+
+
+def test_a_mismatch_that_a_refit_removes_is_miscalibration(tmp_path):
+    """Recordings made with flow.n = 3.5 (the case says 2) and nothing concealed: the verdict
+    is none, and the report names the refit as miscalibration with n near the truth."""
+    folder = caving_case(tmp_path / "case", seed=12, **TINY)
+    synthesize(folder, Concealment("none"), folder / "recorded.csv", tmp_path / "truth", noise_seed=6,
+               overrides=("flow.n=3.5",))
+    case = load_case(folder, ['tables.recorded="recorded.csv"'])
+    ex = LocalExecutor(2)
+    try:
+        from caveflow.core.diagnose import diagnose
+        d = diagnose(case, case.recorded, realisations=3, executor=ex, max_evaluations=6)
+    finally:
+        ex.close()
+    r = d.report
+    print(r["summary"], r["baseline"])
+    assert r["verdict"] == "none"
+    assert r["baseline"]["miscalibration"] is not None
+    assert abs(r["baseline"]["miscalibration"]["flow.n"] - 3.5) < 0.75
+    assert "miscalibration" in r["summary"]
+    assert r["fit"]["holdout"]["after"] < r["fit"]["holdout"]["before"]
+
+
+def test_fast_confusion_one_blind_trial_per_class(tmp_path):
+    """Each of the five classes concealed once, at random, on its own small sector; the
+    diagnosis runs blind. Every verdict must be right (the full matrix, 5 trials a class on
+    the full-size sector, is in the README from benchmarks/confusion.py)."""
+    ex = LocalExecutor(2)
+    try:
+        trials = [run_trial(cls, 1, tmp_path / cls, ex, realisations=3, max_evaluations=6, case_kw=TINY)
+                  for cls in CLASSES]
+    finally:
+        ex.close()
+    m = confusion(trials)
+    print(m)
+    for t in trials:
+        print(t.concealed, t.verdict, t.evidence, t.true_settings, t.fitted, t.gap_closed_grade, t.gap_closed_dilution)
+    assert np.trace(m.to_numpy()) == len(CLASSES), m
+    for t in trials:
+        if t.concealed != "none":
+            assert t.overlap()
+
+
+def test_make_demo_case_script_makes_the_shipped_case(tmp_path):
+    subprocess.run([sys.executable, str(ROOT / "schedules" / "concealed_demo" / "make_case.py"), "--out",
+                    str(tmp_path)], check=True, capture_output=True)
+    for name in ("drawpoints.csv", "schedule.csv", "recorded.csv"):
+        pd.testing.assert_frame_equal(pd.read_csv(tmp_path / name),
+                                      pd.read_csv(ROOT / "schedules" / "concealed_demo" / name))
+    assert read_truth(tmp_path / "truth").mechanism == "lateral_dilution"

@@ -216,7 +216,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .case import load_case
-    from .synth import MECHANISMS, Concealment, Sampling, random_concealment, synthesize
+    from .synth import MECHANISMS, Sampling, random_concealment, synthesize
 
     case = load_case(args.case, ['tables.recorded=""'])  # validates the case first: exit 2 on bad input
     rng = np.random.default_rng(args.noise_seed)

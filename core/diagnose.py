@@ -47,13 +47,19 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from .calibrate import FitParameter, errors_of, fittable_parameters, overrides_for, search, split_shifts
+from .calibrate import (
+    FitParameter,
+    errors_of,
+    fittable_parameters,
+    overrides_for,
+    search,
+    split_shifts,
+)
 from .case import Case
 from .compare import measured_scales
 from .ensemble import Ensemble, run_ensembles

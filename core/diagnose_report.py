@@ -59,7 +59,7 @@ def _maps(d: Diagnosis) -> str:
                 continue
             z = b.groupby("drawpoint")["z"].agg(lambda v: v.sum() / np.sqrt(len(v))).rename("Z").reset_index()
             title = f"{metric} residual Z, {'baseline' if model == 'baseline' else 'with ' + d.verdict}"
-            out.append(f"<figure><img src='data:image/png;base64,{footprint_map(z, d.drawpoints, 'Z', title)}'>"
+            out.append(f"<figure>{footprint_map(z, d.drawpoints, 'Z', title)}"
                        f"<figcaption>{html.escape(title)}</figcaption></figure>")
     return "".join(out)
 
@@ -100,8 +100,8 @@ def html_report(d: Diagnosis, case_name: str) -> str:
         ("Candidates", table_html(cands)),
         ("Error before and after", table_html(fit_rows, 3)),
         ("Dilution over time (drawpoints furthest out of bounds)",
-         f"<img src='data:image/png;base64,{_series(d, 'dilution_pct', 'dilution_pct', 'dilution %', shown)}'>"),
-        ("Grade over time", f"<img src='data:image/png;base64,{_series(d, 'grade', 'grade', 'grade', shown)}'>"),
+         _series(d, "dilution_pct", "dilution_pct", "dilution %", shown)),
+        ("Grade over time", _series(d, "grade", "grade", "grade", shown)),
         ("Baseline", f"<p>Base parameters {html.escape(base_text)}. Calibration deviance as given "
                      f"{base['deviance_as_given']:.1f}, refitted {base['deviance_refitted']:.1f}.</p>"),
     ]

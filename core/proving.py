@@ -9,6 +9,9 @@ one mechanism (or none) is concealed with random parameters and location
 * the located drawpoints against those the mechanism acts on (overlap: do they share any,
   and the fraction of the located ones that are true);
 * the fitted parameters beside the true ones;
+* how detectable the concealment was: the evidence the true model itself has over the
+  baseline (`true_evidence`, the same BIC rule, its parameters counted); below the
+  threshold, a `none` is the right answer for these recordings;
 * on the held-out shifts, the fraction of the gap closed: (baseline error - fitted error) /
   (baseline error - true model's error), for grade RMSE and dilution RMSE, where the true
   model is the case with the concealment switched on, run as an ensemble with the same
@@ -30,11 +33,12 @@ import pandas as pd
 from .calibrate import split_shifts
 from .case import load_case
 from .compare import measured_scales
-from .diagnose import diagnose
+from .diagnose import EVIDENCE_MIN, _bic, diagnose
 from .diagnose import _errors as errors
 from .ensemble import run_ensembles
 from .executor import Executor
 from .layouts import caving_case
+from .residuals import bin_residuals
 from .synth import MECHANISMS, random_concealment, synthesize
 
 CLASSES = MECHANISMS + ("none",)
@@ -53,8 +57,15 @@ class Trial:
     gap_closed_dilution: float | None
     holdout: dict[str, dict[str, float | None]]
     evidence: dict[str, float]
+    true_evidence: float      # what the true model itself gains over the baseline (BIC rule)
     wall_s: float
     seed: int
+
+    @property
+    def detectable(self) -> bool:
+        """Would the true model itself pass the evidence threshold? If not, a miss says the
+        effect is below what these recordings can show, not that the diagnosis failed."""
+        return self.concealed == "none" or self.true_evidence > EVIDENCE_MIN
 
     @property
     def correct(self) -> bool:
@@ -93,9 +104,15 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     fit_shifts, _ = split_shifts(rec, 0.7)
     scales = measured_scales(rec[rec["shift"].isin(fit_shifts)])
     seed_case = int(case.config["seed"])
-    (true_ens,) = run_ensembles(str(case.path), seed_case, realisations,
-                                [tuple(_base(r)) + tuple(conc.overrides())], executor)
+    # the true model is the case as given with the concealment on (as synth made it), not
+    # the diagnosis's baseline: a refit found there is the diagnosis's, not the truth
+    (true_ens,) = run_ensembles(str(case.path), seed_case, realisations, [tuple(conc.overrides())], executor)
     floor = errors(true_ens, rec, held, scales)
+    rec_cal = rec[rec["shift"].isin(fit_shifts)]
+    base_cal, ref_cal = bin_residuals(d.baseline, rec_cal)
+    k_true = len(conc.settings) if conc.mechanism != "none" else 0
+    true_evidence = _bic(base_cal.chi2(), bin_residuals(true_ens, rec_cal, ref_cal, base_cal)[0].chi2(), k_true,
+                         len(base_cal.bins))
     g, dl = r["fit"]["holdout"], r["fit"]["dilution_rmse"]["holdout"]
     sel = next((e for e in r["explanations"] if e["selected"]), None)
     return Trial(
@@ -106,13 +123,8 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
         gap_closed_dilution=_gap(dl["before"], dl["after"], floor.get("dilution_rmse")),
         holdout={"grade_rmse": {"baseline": g["before"], "fitted": g["after"], "true": floor.get("grade_rmse")},
                  "dilution_rmse": {"baseline": dl["before"], "fitted": dl["after"], "true": floor.get("dilution_rmse")}},
-        evidence={e["mechanism"]: e["evidence"] for e in r["explanations"]},
+        evidence={e["mechanism"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),
         wall_s=round(time.perf_counter() - t0, 1), seed=seed)
-
-
-def _base(report: dict[str, Any]) -> list[str]:
-    """The baseline's overrides as the diagnosis used them (refitted base parameters)."""
-    return list(report["baseline"]["overrides"])
 
 
 def confusion(trials: list[Trial]) -> pd.DataFrame:
@@ -131,4 +143,4 @@ def markdown(matrix: pd.DataFrame) -> str:
 
 
 def trial_record(t: Trial) -> dict[str, Any]:
-    return {**asdict(t), "correct": t.correct, "overlap": t.overlap()}
+    return {**asdict(t), "correct": t.correct, "overlap": t.overlap(), "detectable": t.detectable}

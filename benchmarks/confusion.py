@@ -1,0 +1,104 @@
+"""The diagnosis's confusion matrix: blind trials on recordings with a concealed mechanism.
+
+For each class (brow_wear, fines_migration, cave_direction, lateral_dilution, none) and each
+trial, a caving sector is generated with its own seed, the mechanism concealed with random
+parameters and location, recordings synthesised with sampling noise, and `caveflow
+diagnose` run blind (core/proving.py). Prints one JSON object: the matrix, its diagonal
+share, the rate of `none` on pure noise, the located-drawpoint overlap, the held-out gap
+closed (grade and dilution) per class, and every trial; `--markdown` also prints the matrix
+as the README shows it.
+
+Usage: python benchmarks/confusion.py [--trials 5] [--workers 2] [--quick] [--classes a,b]
+`--quick` is the CI-sized version: one trial per class on a smaller sector, 3 realisations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from caveflow.core.executor import LocalExecutor
+from caveflow.core.proving import CLASSES, confusion, markdown, run_trial, trial_record
+
+QUICK = {"realisations": 3, "max_evaluations": 6, "case_kw": {"nx_dp": 3, "ny_dp": 3, "contact_m": 14, "column_m": 22}}
+FULL = {"realisations": 4, "max_evaluations": 12, "case_kw": {}}
+
+
+def summarise(trials) -> dict:
+    m = confusion(trials)
+    out = {"matrix": {r: {c: int(v) for c, v in row.items()} for r, row in m.iterrows()},
+           "diagonal_share": float(np.trace(m.to_numpy()) / max(1, m.to_numpy().sum())),
+           "trials": len(trials)}
+    per = {}
+    for cls in CLASSES:
+        ts = [t for t in trials if t.concealed == cls]
+        if not ts:
+            continue
+        g = [t.gap_closed_grade for t in ts if t.correct and t.gap_closed_grade is not None]
+        d = [t.gap_closed_dilution for t in ts if t.correct and t.gap_closed_dilution is not None]
+        ov = [t.overlap() for t in ts if t.correct and t.overlap() is not None]
+        per[cls] = {"correct": sum(t.correct for t in ts), "of": len(ts),
+                    "located_overlap": f"{sum(ov)} of {len(ov)}" if ov else None,
+                    "median_gap_closed_grade": float(np.median(g)) if g else None,
+                    "median_gap_closed_dilution": float(np.median(d)) if d else None,
+                    "median_wall_s": float(np.median([t.wall_s for t in ts])),
+                    "detectable": sum(t.detectable for t in ts),
+                    "median_true_evidence": float(np.median([t.true_evidence for t in ts]))}
+    out["per_class"] = per
+    det = [t for t in trials if t.detectable]
+    if det:
+        md = confusion(det)
+        out["detectable_trials"] = len(det)
+        out["detectable_matrix"] = {r: {c: int(v) for c, v in row.items()} for r, row in md.iterrows()}
+        out["detectable_diagonal_share"] = float(np.trace(md.to_numpy()) / max(1, md.to_numpy().sum()))
+    if "none" in per:
+        out["none_on_pure_noise"] = f"{per['none']['correct']} of {per['none']['of']}"
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=5, help="trials per class (default 5)")
+    ap.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
+    ap.add_argument("--quick", action="store_true", help="CI size: one trial per class, a smaller sector")
+    ap.add_argument("--classes", default=",".join(CLASSES), help="comma-separated classes to run")
+    ap.add_argument("--markdown", action="store_true", help="also print the matrix as a Markdown table")
+    ap.add_argument("--first-seed", type=int, default=1, help="seed of the first trial (trial t uses first + t)")
+    a = ap.parse_args()
+    kw = QUICK if a.quick else FULL
+    trials_per = 1 if a.quick else a.trials
+    classes = [c for c in a.classes.split(",") if c]
+    ex = LocalExecutor(a.workers)
+    t0 = time.perf_counter()
+    trials = []
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            for cls in classes:
+                for t in range(trials_per):
+                    seed = a.first_seed + t
+                    trial = run_trial(cls, seed, Path(tmp) / f"{cls}_{seed}", ex, **kw)
+                    trials.append(trial)
+                    print(f"{cls} seed {seed}: verdict {trial.verdict} ({trial.wall_s:.0f} s)", file=sys.stderr)
+    finally:
+        ex.close()
+    out = summarise(trials)
+    out["settings"] = {**kw, "trials_per_class": trials_per}
+    out["wall_s"] = round(time.perf_counter() - t0, 1)
+    out["trial_records"] = [trial_record(t) for t in trials]
+    print(json.dumps(out, indent=1, default=str))
+    if a.markdown:
+        print(markdown(confusion(trials)))
+        det = [t for t in trials if t.detectable]
+        if det:
+            print(f"\ndetectable trials only ({len(det)}):")
+            print(markdown(confusion(det)))
+
+
+if __name__ == "__main__":
+    main()

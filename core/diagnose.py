@@ -64,7 +64,7 @@ from .case import Case
 from .compare import measured_scales
 from .ensemble import Ensemble, run_ensembles
 from .executor import Executor, SerialExecutor
-from .locate import locate
+from .locate import locate, nearest
 from .residuals import bin_residuals
 
 EVIDENCE_MIN = 10.0    # log-evidence a candidate needs over the baseline (Kass & Raftery: > 5 is very strong)
@@ -141,13 +141,9 @@ def scope_alternatives(scores: pd.DataFrame, drawpoints: pd.DataFrame, located: 
     neighbourhoods (the drawpoint and its `size` - 1 nearest) of the `seeds` drawpoints
     furthest out of bounds (grade and dilution Z combined)."""
     ids = [str(i) for i in drawpoints["id"]]
-    xy = drawpoints[["x", "y"]].to_numpy(float)
     comb = scores.assign(z2=scores["Z"] ** 2).groupby("drawpoint")["z2"].sum().reindex(ids).fillna(0.0)
     out = [sorted(located)] if located and len(located) < len(ids) else []
-    for dp in comb.sort_values(ascending=False).index[:seeds]:
-        c = ids.index(dp)
-        near = np.argsort(np.hypot(*(xy - xy[c]).T), kind="stable")[:size]
-        out.append(sorted(ids[i] for i in near))
+    out += [nearest(drawpoints, ids.index(dp), size) for dp in comb.sort_values(ascending=False).index[:seeds]]
     unique = []
     for s in out:
         if s not in unique:
@@ -193,7 +189,7 @@ def _errors(ens: Ensemble, recorded: pd.DataFrame, shifts: np.ndarray, scales: d
 
 
 def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: dict[str, Any],
-               miscal: dict[str, Any] | None, confounded: list[str], ids: list[str]) -> str:
+               miscal: dict[str, Any] | None, confounded: list[str]) -> str:
     """The plain-language paragraph of the report."""
     parts = []
     dil = [m for m in loc["mismatches"] if m["metric"] == "dilution_residual"]
@@ -256,29 +252,28 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
 
     # 1-2. the case as given, and its base parameters refitted
     say(f"baseline: the case as given ({K} realisations)")
-    (given,) = run_ensembles(path, seed, K, [()], executor)
+    (base,) = run_ensembles(path, seed, K, [()], executor)
     runs += K
-    given_bins, given_ref = bin_residuals(given, recorded)
-    loc_given = locate(given_bins.bins, dps, sched, seed)
-    g_cal, g_ref = bin_residuals(given, rec_cal)
+    base_bins, ref_all = bin_residuals(base, recorded)
+    loc = locate(base_bins.bins, dps, sched, seed)
+    base_cal, ref_cal = bin_residuals(base, rec_cal)
+    chi_base, n_cal = base_cal.chi2(), len(base_cal.bins)
     base_params = fittable_parameters(case, registry)
     say(f"baseline: refitting {', '.join(p.key for p in base_params)} on shifts up to {fit_shifts[-1]}")
     fitted, chi_fit, hist = search(path, seed, K, executor, base_params,
-                                   lambda e: bin_residuals(e, rec_cal, g_ref, g_cal)[0].chi2(),
+                                   lambda e: bin_residuals(e, rec_cal, ref_cal, base_cal)[0].chi2(),
                                    n_shifts=n_fit,
                                    max_evaluations=max_evaluations, log=say)
     runs += K * len(hist)
-    n_cal = len(g_cal.bins)
     # miscalibration is an explanation like the mechanisms, on the same footing: its
-    # evidence is the refit's gain over the case as given
+    # evidence is the refit's gain over the case as given (on which the mechanisms are fitted)
     refit_overrides = overrides_for(base_params, fitted)
-    miscal_evidence = _bic(g_cal.chi2(), chi_fit, len(base_params), n_cal)
-    base_overrides: tuple[str, ...] = ()  # the candidates are fitted on the case as given
-    base, base_bins, ref_all, loc = given, given_bins, given_ref, loc_given
-    base_cal, ref_cal = g_cal, g_ref
+    miscal_evidence = _bic(chi_base, chi_fit, len(base_params), n_cal)
     base_held, ref_held = (bin_residuals(base, rec_held, scale=base_bins) if len(rec_held)
                            else (None, None))
-    chi_base = base_cal.chi2()
+
+    def chi2_held(e: Ensemble) -> float | None:
+        return bin_residuals(e, rec_held, ref_held, base_held)[0].chi2() if base_held is not None else None
     say(f"located: {len(loc['mismatches'])} mismatch(es); drawpoints out of bounds: {loc['flagged'] or 'none'}")
 
     scopes = scope_alternatives(loc["scores"], dps, loc["flagged"])
@@ -296,14 +291,13 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         # each alternative at three values of the first parameter (a quarter, half and three
         # quarters of its range; the others in the middle): one point may show no effect
         probes = [[p.from_unit(u) if i == 0 else p.value for i, p in enumerate(params)] for u in (0.25, 0.5, 0.75)]
-        confs = [tuple(base_overrides) + _option_overrides(cls.name, a) + overrides_for(params, v)
-                 for a in alts for v in probes]
+        confs = [_option_overrides(cls.name, a) + overrides_for(params, v) for a in alts for v in probes]
         chis = np.array([chi2_cal(e) for e in run_ensembles(path, seed, K, confs, executor, n_fit)])
         runs += K * len(confs)
         scored = chis.reshape(len(alts), len(probes)).min(axis=1)
         best = int(np.argmin(scored))
         start = probes[int(np.argmin(chis.reshape(len(alts), len(probes))[best]))]
-        fixed = tuple(base_overrides) + _option_overrides(cls.name, alts[best])
+        fixed = _option_overrides(cls.name, alts[best])
         say(f"candidate {cls.name}: {len(alts)} alternative(s), best {alts[best] or 'defaults'}; fitting "
             f"{', '.join(p.key.split('.')[-1] for p in params)}")
         values, chi, h = search(path, seed, K, executor, params, chi2_cal, n_shifts=n_fit, base_overrides=fixed,
@@ -327,8 +321,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     chi_held_base = base_held.chi2() if base_held is not None else None
     held_misfit_base = errors_of(base, recorded, held_shifts, scales)["misfit"]
     for c in leaders:
-        if base_held is not None:
-            c.holdout_chi2 = bin_residuals(full_of[c.mechanism], rec_held, ref_held, base_held)[0].chi2()
+        c.holdout_chi2 = chi2_held(full_of[c.mechanism])
         c.holdout_misfit = errors_of(full_of[c.mechanism], recorded, held_shifts, scales)["misfit"]
     # the held-out check: the shift-level grade and dilution RMSE (each over the measured
     # spread) must fall; not the chi-square, whose scale is the baseline's, too narrow for
@@ -350,6 +343,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     # mechanism and also lowers the held-out error
     miscal = None
     sel_ens = full_of.get(verdict)
+    base_overrides: tuple[str, ...] = ()  # the fragment's base parameters: the refit, if it wins
     if miscal_evidence > EVIDENCE_MIN and (sel is None or miscal_evidence > sel.evidence):
         (refit_ens,) = run_ensembles(path, seed, K, [refit_overrides], executor)
         runs += K
@@ -361,6 +355,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
                                 f"parameters (evidence {miscal_evidence:.1f})")
             sel, verdict, confounded, sel_ens = None, "none", [], refit_ens
             base_overrides = refit_overrides
+    held_after = chi2_held(sel_ens) if sel_ens is not None else chi_held_base
 
     # 6. the fit, before and after
     after = sel_ens or base
@@ -374,10 +369,10 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
            "calibration": {k: errs["calibration"][k].get("grade_rmse") for k in ("before", "after")},
            "holdout": {k: errs["holdout"][k].get("grade_rmse") for k in ("before", "after")},
            "dilution_rmse": {n: {k: errs[n][k].get("dilution_rmse") for k in ("before", "after")} for n in errs},
-           "deviance": {"calibration": {"before": round(chi_base, 2), "after": round(sel.chi2 if sel else (chi_fit if miscal else chi_base), 2)},
-                    "holdout": {"before": None if chi_held_base is None else round(chi_held_base, 2),
-                                "after": None if chi_held_base is None else
-                                round(sel.holdout_chi2 if sel and sel.holdout_chi2 is not None else chi_held_base, 2)}}}
+           "deviance": {"calibration": {"before": round(chi_base, 2),
+                                        "after": round(sel.chi2 if sel else (chi_fit if miscal else chi_base), 2)},
+                        "holdout": {"before": None if chi_held_base is None else round(chi_held_base, 2),
+                                    "after": None if held_after is None else round(held_after, 2)}}}
     explanations = [dict(c.row(), selected=c is sel) for c in cands]
     report = {
         "verdict": verdict,
@@ -390,15 +385,16 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
                      "refit": {p.key: v for p, v in zip(base_params, fitted, strict=True)},
                      "as_given": {p.key: p.value for p in base_params},
                      "refit_evidence": round(miscal_evidence, 2),
-                     "deviance_as_given": round(g_cal.chi2(), 2), "deviance_refitted": round(chi_fit, 2),
-                     "miscalibration": miscal, "as_given_mismatches": loc_given["mismatches"]},
+                     "deviance_as_given": round(chi_base, 2), "deviance_refitted": round(chi_fit, 2),
+                     "miscalibration": miscal},
         "locate": {k: loc[k] for k in ("thresholds", "footprint", "spatial", "covariates", "flagged")},
         "after": {"mismatches": loc_after["mismatches"], "flagged": loc_after["flagged"]},
         "noise_estimate": base_bins.noise_var,
         "split_shift": int(fit_shifts[-1]), "calibration_bins": n_cal, "realisations": K,
-        "evidence_min": EVIDENCE_MIN, "holdout_misfit_baseline": round(held_misfit_base, 4), "replays": runs, "wall_s": round(time.perf_counter() - t0, 1),
+        "evidence_min": EVIDENCE_MIN, "holdout_misfit_baseline": round(held_misfit_base, 4), "replays": runs,
+        "wall_s": round(time.perf_counter() - t0, 1),
     }
-    report["summary"] = _narrative(verdict, loc, sel, fit, miscal, confounded, ids)
+    report["summary"] = _narrative(verdict, loc, sel, fit, miscal, confounded)
     residuals = pd.concat([base_bins.bins.assign(model="baseline"), sel_bins.bins.assign(model="selected")]
                           if sel_ens is not None else [base_bins.bins.assign(model="baseline")], ignore_index=True)
     return Diagnosis(verdict, report, _fragment(base_overrides, sel), residuals, base, sel_ens, recorded, dps)
@@ -407,7 +403,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
 def _fragment(base_overrides: tuple[str, ...], sel: Candidate | None) -> str:
     """case.toml lines: the refitted base parameters and the selected mechanism switched on."""
     sections: dict[str, list[str]] = {}
-    for kv in tuple(base_overrides) + (sel.overrides[len(base_overrides):] if sel else ()):
+    for kv in tuple(base_overrides) + (sel.overrides if sel else ()):
         key, value = kv.split("=", 1)
         section, name = key.rsplit(".", 1)
         sections.setdefault(section, []).append(f"{name} = {value}")

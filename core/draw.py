@@ -216,7 +216,7 @@ class ShiftDrawer:
         s = np.uint64(self.kernel.stream_state(self.seed, STREAM_RULE_WAKE, key))
         steps = self.kernel.wake_changed(self.grid.state, self.grid.origin, self.weights, self.rule_params,
                                          self.queued, changed, n_changed, self.counts.counts, self.threshold,
-                                         self.touched, s)
+                                         self.touched, s, -FAR, FAR)
         self.counts.walked()
         self.seconds["rule_wakes"] += time.perf_counter() - t0
         return int(steps)

@@ -695,7 +695,7 @@ def resume_parked(state, origin, weights, rule_params, queued, entries, meta, wa
 
 @numba.njit(cache=True, nogil=True)
 def wake_changed(state, origin, weights, rule_params, queued, changed, n_changed, void_count,
-                 arch_threshold, touched, s):
+                 arch_threshold, touched, s, lo, hi):
     """Climb the stalled voids that a rule acting between shifts may have freed.
 
     `changed[:n_changed]` lists the cells the rule changed, as flat index * 2, + 1 for a cell
@@ -703,7 +703,8 @@ def wake_changed(state, origin, weights, rule_params, queued, changed, n_changed
     A cell that became air adds a void to the 3 x 3 x 2 blocks of the voids round it at its
     level and at the level below; one that became rock lets the voids just below it fall (as
     `_wake` says for a move of the walk). Those voids are queued and climb as after a draw,
-    with random state `s`, over the whole grid. Returns the void steps taken."""
+    with random state `s`, in columns lo..hi (the caller passes the whole grid: nothing may
+    park). Returns the void steps taken."""
     nx, ny, nz = state.shape
     sflat = state.reshape(-1)
     thr = np.int64(arch_threshold)
@@ -725,7 +726,5 @@ def wake_changed(state, origin, weights, rule_params, queued, changed, n_changed
     meta[0] = 0
     meta[1] = sp
     meta[2] = np.int64(s)
-    far = np.int64(1 << 40)
-    steps, _, _, parked = resume_parked(state, origin, weights, rule_params, queued, stack[:sp].copy(), meta,
-                                        np.zeros(1, np.int64), void_count, arch_threshold, touched, -far, far)
-    return steps
+    return resume_parked(state, origin, weights, rule_params, queued, stack[:sp], meta, np.zeros(1, np.int64),
+                         void_count, arch_threshold, touched, lo, hi)[0]

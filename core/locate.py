@@ -60,6 +60,13 @@ def neighbours(drawpoints: pd.DataFrame) -> np.ndarray:
     return w
 
 
+def nearest(drawpoints: pd.DataFrame, index: int, size: int) -> list[str]:
+    """The drawpoint at row `index` and its `size` - 1 nearest (ids, sorted)."""
+    xy = drawpoints[["x", "y"]].to_numpy(float)
+    near = np.argsort(np.hypot(*(xy - xy[index]).T), kind="stable")[:size]
+    return sorted(str(drawpoints["id"].iloc[i]) for i in near)
+
+
 def morans_i(values: np.ndarray, w: np.ndarray, rng: np.random.Generator, permutations: int = 999) -> tuple[float, float]:
     """Moran's I of `values` on weights `w`, and its two-sided permutation p-value."""
     ok = np.isfinite(values)
@@ -142,7 +149,7 @@ def locate(bins: pd.DataFrame, drawpoints: pd.DataFrame, schedule: pd.DataFrame,
                 if best is None or abs(r.statistic) > abs(best["rho"]):
                     best = {"covariate": c, "rho": float(r.statistic), "p_value": float(r.pvalue)}
         out["covariates"][metric] = best
-        flagged = s[s["flagged"] == True]  # noqa: E712 - NaN-safe on an object column
+        flagged = s[s["flagged"].eq(True)]  # NaN (no bins) counts as not flagged
         for sgn in (1, -1):
             part = flagged[np.sign(flagged["Z"]) == sgn]
             if len(part):

@@ -42,6 +42,7 @@ from .residuals import bin_residuals
 from .synth import MECHANISMS, random_concealment, synthesize
 
 CLASSES = MECHANISMS + ("none",)
+FIT_FRACTION = 0.7  # the diagnosis's default split
 
 
 @dataclass
@@ -97,11 +98,11 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     synthesize(case_dir, conc, case_dir / "recorded.csv", folder / "truth", noise_seed=seed)
     case = load_case(case_dir, ['tables.recorded="recorded.csv"'])
     rec = case.recorded
-    d = diagnose(case, rec, realisations=realisations, executor=executor, max_evaluations=max_evaluations)
+    d = diagnose(case, rec, realisations=realisations, executor=executor, max_evaluations=max_evaluations,
+                 fit_fraction=FIT_FRACTION)
     r = d.report
     # the true model's own held-out error: the noise floor
-    _, held = split_shifts(rec, 0.7)
-    fit_shifts, _ = split_shifts(rec, 0.7)
+    fit_shifts, held = split_shifts(rec, FIT_FRACTION)
     scales = measured_scales(rec[rec["shift"].isin(fit_shifts)])
     seed_case = int(case.config["seed"])
     # the true model is the case as given with the concealment on (as synth made it), not

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from .case import load_case
+from .locate import nearest
 
 TRUTH_SEED = 987_654_321  # the seed of the concealed run: realisation seeds never reach it
 MECHANISMS = ("brow_wear", "fines_migration", "cave_direction", "lateral_dilution")
@@ -81,10 +82,7 @@ def sample_recordings(draw: pd.DataFrame, rng: np.random.Generator, sampling: Sa
 
 def _neighbourhood(dps: pd.DataFrame, rng: np.random.Generator, size: int) -> list[str]:
     """`size` drawpoints next to each other: a random one and its nearest."""
-    xy = dps[["x", "y"]].to_numpy(float)
-    c = int(rng.integers(len(dps)))
-    near = np.argsort(np.hypot(*(xy - xy[c]).T), kind="stable")[:size]
-    return [str(dps["id"].iloc[i]) for i in sorted(near)]
+    return nearest(dps, int(rng.integers(len(dps))), size)
 
 
 def random_concealment(case_path: str | Path, mechanism: str, rng: np.random.Generator,

@@ -244,7 +244,8 @@ class SurfaceFlow(RuleSet):
         # result is the same either way, only the time differs)
         self.others_write_state = any("state" in r.writes for r in run.rules if r is not self)
         self.no_counts = np.zeros(1, np.uint8)
-        self.changed = np.zeros(1024, np.int64)  # cut to one element when no void can stall
+        self.changed = np.zeros(1024, np.int64)  # the cells slides moved, when voids can stall
+        self.no_changes = np.zeros(1, np.int64)  # record nothing
 
     def after_shift(self, run, shift: int) -> None:
         """Relax the surface. Where slides may have freed stalled voids (arching), the cells
@@ -252,15 +253,15 @@ class SurfaceFlow(RuleSet):
         the shift; the columns they move are relaxed with the next shift's."""
         full = self.full_next or self.others_write_state or run.touched_columns.size == 0
         counts = run.void_counts if run.rules_keep_void_counts else self.no_counts
-        if not run.voids_stall:
-            self.changed = self.changed[:1]
-        moves, self.changed, n_changed = relax_surface(
+        record = self.changed if run.voids_stall else self.no_changes
+        moves, record, n_changed = relax_surface(
             run.grid.state, run.grid.origin, self.limit_x, self.limit_y, np.uint64(run.seed), shift,
-            self.heights, run.touched_columns, full, counts, self.changed)
+            self.heights, run.touched_columns, full, counts, record)
         self.moved += moves
         self.full_next = False
         if n_changed:
-            run.request_wakes(self.changed[:n_changed])
+            self.changed = record  # it may have grown
+            run.request_wakes(record[:n_changed])
 
 
 @hookimpl

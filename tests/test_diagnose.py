@@ -44,6 +44,7 @@ def test_a_realisation_is_within_bounds_of_the_others(small_case):
     others = Ensemble(ens.case_path, (), ens.results[:4])
     binned, _ = bin_residuals(others, rec)
     z = binned.bins["z"].to_numpy()
+    print("mean z^2 of one more realisation:", round(float(np.mean(z ** 2)), 2))
     assert 0.5 < np.mean(z ** 2) < 1.6, np.mean(z ** 2)
     loc = locate(binned.bins, case.drawpoints, case.schedule)
     assert loc["flagged"] == []

@@ -109,14 +109,15 @@ def bin_residuals(ensemble: Ensemble, recorded: pd.DataFrame, reference: dict[st
         r, real, present = r[keep].reset_index(drop=True), real[keep], present[keep]
         mean = np.nanmean(real, axis=1)
         r["e"] = r["m"].to_numpy(float) - mean
-        loo = (real - mean[:, None]) * (present / (present - 1))[:, None]  # each against the others' mean
+        dev = real - mean[:, None]
+        loo = dev * (present / (present - 1))[:, None]  # each against the others' mean
         for c in range(real.shape[1]):
             r[f"u{c}"] = loo[:, c]
-        # measurement noise: the recorded residuals' short-range variance beyond the model's
-        u_rice = np.nanmean([_rice(r.assign(_u=loo[:, c] * (present - 1) / present), "_u")
-                             for c in range(real.shape[1])])
-        model_short = u_rice * (1 + 1 / k) / max(1e-9, 1 - 1 / k)
-        noise[metric] = float(max(0.0, _rice(r, "e") - model_short)) if np.isfinite(u_rice) else 0.0
+        if scale is None:
+            # measurement noise: the recorded residuals' short-range variance beyond the model's
+            u_rice = np.nanmean([_rice(r.assign(_u=dev[:, c]), "_u") for c in range(real.shape[1])])
+            model_short = u_rice * (1 + 1 / k) / max(1e-9, 1 - 1 / k)
+            noise[metric] = float(max(0.0, _rice(r, "e") - model_short)) if np.isfinite(u_rice) else 0.0
         g = r.groupby(["drawpoint", "bin"])
         b = g.agg(n=("e", "size"), shift_from=("shift", "min"), shift_to=("shift", "max"), resid=("e", "mean"))
         loo_means = g[[f"u{c}" for c in range(real.shape[1])]].mean().to_numpy(float)

@@ -480,10 +480,15 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
             steps += 1
             if marks:
                 # a pile top can change only where the rock moved was a column's top (g) or
-                # landed above a column's top (f); cells above both exist (k + 1 < nz)
+                # landed above a column's top (f); cells above both exist (k + 1 < nz). A climb
+                # straight up (c == 4, g = f + 1) only swaps rock and void inside one column:
+                # its top moves only if g was the top, which the first test marks. Without
+                # that exception every vertical step of every void in the mass marked its
+                # column (g, now void, is above f), and surface flow re-measured half the
+                # footprint every shift
                 if k + 2 >= nz or sflat[g + 1] != GRANULAR:
                     touched[g // nz] = 1
-                if sflat[f + 1] != GRANULAR:
+                if c != 4 and sflat[f + 1] != GRANULAR:
                     touched[f // nz] = 1
             pi = i + c // 3 - 1
             pj = j + c % 3 - 1

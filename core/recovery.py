@@ -57,7 +57,8 @@ def _drawn(result: RunResult, slice_m: float) -> pd.DataFrame:
 
 
 def _insitu_slices(result: RunResult, slice_m: float) -> pd.DataFrame:
-    """In-situ tonnes, ore tonnes and metal of each slice inside the drawpoints' areas."""
+    """In-situ tonnes, ore tonnes and metal of each slice inside the drawpoints' areas (the
+    slices that hold at least one cell)."""
     ctx = result.context
     grid, fp = ctx.grid, ctx.footprint
     geom = grid.geometry
@@ -68,7 +69,9 @@ def _insitu_slices(result: RunResult, slice_m: float) -> pd.DataFrame:
     is_dil_code = np.zeros(len(grid.materials), bool)
     is_dil_code[ctx.dilution_codes] = True
     k = np.arange(nz)
-    parts = []
+    n_slices = int(np.floor((nz - 1) * geom.cell_size[2] / slice_m)) + 1
+    cells = np.zeros(n_slices, np.int64)
+    sums = np.zeros((3, n_slices))  # in-situ t, ore t, metal
     for i in range(nx):  # one x-slice at a time: no whole-grid temporary
         owner = fp.influence[i]
         valid = owner >= 0
@@ -77,13 +80,15 @@ def _insitu_slices(result: RunResult, slice_m: float) -> pd.DataFrame:
         if not keep.any():
             continue
         mass = mass_cells[i][keep].astype(np.float64)
-        is_dil = is_dil_code[material[i][keep]]
         sl = np.floor(above[keep] * geom.cell_size[2] / slice_m).astype(np.int64)
-        parts.append(pd.DataFrame({"slice": sl, "insitu_t": mass, "insitu_ore_t": mass * ~is_dil,
-                                   "insitu_metal": mass * grade_cells[i][keep]}).groupby("slice").sum())
-    df = pd.concat(parts).groupby(level=0).sum()
-    df.index.name = "slice"
-    return df
+        cells += np.bincount(sl, minlength=n_slices)
+        sums[0] += np.bincount(sl, mass, n_slices)
+        sums[1] += np.bincount(sl, mass * ~is_dil_code[material[i][keep]], n_slices)
+        sums[2] += np.bincount(sl, mass * grade_cells[i][keep], n_slices)
+    present = cells > 0
+    return pd.DataFrame({"insitu_t": sums[0][present], "insitu_ore_t": sums[1][present],
+                         "insitu_metal": sums[2][present]},
+                        index=pd.Index(np.flatnonzero(present), name="slice"))
 
 
 def mixing_and_recovery(result: RunResult, slice_m: float = 10.0, band_m: float = 5.0
@@ -168,18 +173,23 @@ def achieved_recovery(result: RunResult) -> dict[str, float]:
     """What a run (with its own shut-off rules) recovered: % of the in-situ ore tonnes and metal
     of the drawpoints' columns, mean dilution of the last shift before each shut-off, and mean
     extracted height at shut-off (m)."""
-    drawn = _drawn(result, 1e9)
+    ctx = result.context
+    grid = ctx.grid
+    o = result.extraction["origin"].to_numpy(np.int64)
+    m = grid.insitu_mass[o].astype(np.float64)
+    drawn_ore_t = float(m[~np.isin(grid.insitu_material[o], ctx.dilution_codes)].sum())
+    drawn_metal = float(m @ grid.insitu_grade[o].astype(np.float64))
     insitu = _insitu_slices(result, 1e9).sum()
     ev = result.events
     shut = ev[ev["kind"] == "shut_off"]
-    fp = result.context.footprint
-    t_per_m = pd.Series(tonnes_per_metre(result.context.grid, fp.influence, fp.level), index=fp.ids)
+    fp = ctx.footprint
+    t_per_m = pd.Series(tonnes_per_metre(grid, fp.influence, fp.level), index=fp.ids)
     # each drawpoint's row of the shift it shut in: what it had drawn then, and that shift's dilution
     at_shut = result.draw.merge(shut[["drawpoint", "shift"]], on=["drawpoint", "shift"])
     heights = (at_shut["cum_tonnes"] / t_per_m.reindex(at_shut["drawpoint"]).to_numpy()).tolist()
     return {
-        "ore_recovery_pct": 100 * float(drawn["ore_t"].sum()) / float(insitu["insitu_ore_t"]),
-        "metal_recovery_pct": 100 * float(drawn["metal"].sum()) / float(insitu["insitu_metal"]),
+        "ore_recovery_pct": 100 * drawn_ore_t / float(insitu["insitu_ore_t"]),
+        "metal_recovery_pct": 100 * drawn_metal / float(insitu["insitu_metal"]),
         "dilution_at_shutoff_pct": float(at_shut["dilution_pct"].mean()) if len(at_shut) else float("nan"),
         "height_at_shutoff_m": float(np.mean(heights)) if heights else float("nan"),
         "drawpoints_shut": int(len(shut)),

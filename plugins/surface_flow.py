@@ -80,34 +80,30 @@ def pile_heights(state):
     return h
 
 
-@numba.njit(cache=True)
-def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full, void_count, changed):
-    """Slide top cells until every adjacent height difference is within the limits (in cells).
+class SurfaceWork:
+    """Work arrays of `relax_surface` for a grid of n columns, kept between shifts (one
+    allocation per run, not per shift): the visiting order, the queue of columns to visit
+    again, and one flag per column each for 'may be unstable' and 'queued'."""
 
-    limit_x / limit_y: largest stable difference, in cells, to neighbours along x / y (>= 1).
-    `h` holds the pile heights, kept here between calls: with `full` every column is measured
-    again, otherwise only the columns whose top the walk may have changed (`touched`, one per
-    column; the others' tops did not move). The columns are taken in the same random order either way, and a
-    column round which nothing changed is skipped (it is stable, so visiting it would do
-    nothing): the result does not depend on which columns were measured, only the time does.
-    `void_count` (one per cell, or one element for none) is kept right for every cell moved
-    (the walk's arching counts, kernel_template.void_counts): a cell that slides leaves air,
-    one void more round it at its level; where it lands, one less.
-    `changed` (int64, length >= 1; length 1: record nothing) gets the cells moved, for the
-    walk to wake the stalled voids they free (kernel_template.wake_changed): flat index * 2
-    of a cell a slide left, flat index * 2 + 1 of one it landed on; it grows when full.
-    Returns (cells moved, `changed`, entries in `changed`).
-    """
+    def __init__(self, n: int) -> None:
+        self.queue = np.empty(n, np.int64)
+        self.fifo = np.empty(n, np.int64)
+        self.active = np.zeros(n, np.uint8)
+        self.inq = np.empty(n, np.uint8)
+        # the loop's own state, so it can stop to grow `changed` and resume:
+        # [next in the first pass, fifo head, fifo count, moves, entries in changed]
+        self.loop = np.zeros(5, np.int64)
+        self.rng = np.zeros(1, np.uint64)
+
+
+@numba.njit(cache=True)
+def _prepare(state, h, touched, full, seed, shift, queue, active, inq, rng):
+    """Measure the pile heights (all, or those of the touched columns), flag the columns that
+    may be unstable (a touched column and its four neighbours), and shuffle the visiting order."""
     nx, ny, nz = state.shape
     n = nx * ny
-    counts = void_count.shape[0] > 1
-    record = changed.shape[0] > 1
-    n_changed = 0
-    # active: columns that may be unstable on the first pass (every column when `full`; else
-    # those the walk changed and their neighbours: the others are as the last relaxation left
-    # them, stable, and visiting them would do nothing)
-    active = np.ones(n, np.uint8) if full else np.zeros(n, np.uint8)
     if full:
+        active[:] = 1
         h[:, :] = pile_heights(state)
     else:
         flat = state.reshape(-1)
@@ -127,32 +123,58 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
                 if j < ny - 1:
                     active[c + 1] = 1
     s = stream_state(seed, STREAM_SURFACE, shift)
-    queue = np.arange(n)
+    for a in range(n):
+        queue[a] = a
     for a in range(n - 1, 0, -1):  # Fisher-Yates: visit columns in random order
         s, u = next_uniform(s)
         b = int(u * (a + 1))
         queue[a], queue[b] = queue[b], queue[a]
-    inq = np.ones(n, np.uint8)
-    head = 0
-    count = n
-    moves = 0
-    di = np.array([1, -1, 0, 0])
-    dj = np.array([0, 0, 1, -1])
+    inq[:] = 1
+    rng[0] = s
+
+
+@numba.njit(cache=True)
+def _relax_loop(state, origin, limit_x, limit_y, h, void_count, changed, queue, fifo, active, inq, loop, rng):
+    """The relaxation proper (see `relax_surface`), resumable: its scalars live in `loop` and
+    `rng`. Returns 0 when the surface is stable, 1 when `changed` is full (the caller grows
+    it and calls again). No array is reassigned in here: numba would then count references
+    on every pass of the loop, which cost more than the relaxation itself."""
+    nx, ny, nz = state.shape
+    n = nx * ny
+    counts = void_count.shape[0] > 1
+    record = changed.shape[0] > 1
+    p, head, count, moves, n_changed = loop[0], loop[1], loop[2], loop[3], loop[4]
+    s = rng[0]
+    di = (1, -1, 0, 0)
+    dj = (0, 0, 1, -1)
     cand = np.empty(4, np.int64)
-    popped = 0
-    while count > 0:
-        c = queue[head]
-        head = (head + 1) % n
-        count -= 1
-        inq[c] = 0
-        popped += 1
-        if popped <= n and active[c] == 0:
-            continue  # first pass over a column nothing has changed round: stable
+    status = 0
+    while p < n or count > 0:
+        if record and n_changed + 2 > changed.shape[0]:
+            status = 1
+            break
+        # first pass: every column in the shuffled order, skipping those nothing changed
+        # round (stable: visiting them would do nothing); then the columns queued again
+        if p < n:
+            c = queue[p]
+            p += 1
+            inq[c] = 0
+            if active[c] == 0:
+                continue
+        else:
+            c = fifo[head]
+            head += 1
+            if head == n:
+                head = 0
+            count -= 1
+            inq[c] = 0
         i = c // ny
         j = c % ny
         hc = h[i, j]
-        if hc == 0 or state[i, j, hc - 1] != GRANULAR:
-            continue
+        if hc == 0:
+            continue  # h is exact (measured where the walk may have moved a top, kept here
+            # for every slide), so state[i, j, hc - 1] is the column's top rock: not read
+            # again, which saved a cache miss per column visited
         nd = 0
         for d in range(4):
             ni = i + di[d]
@@ -179,17 +201,15 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
             _count_add(void_count, nx, ny, nz, ni, nj, hn, -1)  # was air or a void
             _count_add(void_count, nx, ny, nz, i, j, hc - 1, 1)
         if record:
-            if n_changed + 2 > changed.shape[0]:
-                grown = np.empty(2 * changed.shape[0], np.int64)
-                grown[:n_changed] = changed[:n_changed]
-                changed = grown
             changed[n_changed] = ((i * ny + j) * nz + hc - 1) * 2
             changed[n_changed + 1] = ((ni * ny + nj) * nz + hn) * 2 + 1
             n_changed += 2
         h[i, j] = _top(state, i, j, hc - 2) if hc >= 2 else 0
         h[ni, nj] = hn + 1
         moves += 1
-        for (ci, cj) in ((i, j), (ni, nj)):
+        for side in range(2):
+            ci = i if side == 0 else ni
+            cj = j if side == 0 else nj
             for e in range(-1, 4):
                 qi = ci + (di[e] if e >= 0 else 0)
                 qj = cj + (dj[e] if e >= 0 else 0)
@@ -199,9 +219,48 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
                 active[q] = 1
                 if inq[q] == 0:
                     inq[q] = 1
-                    queue[(head + count) % n] = q
+                    t = head + count
+                    if t >= n:
+                        t -= n
+                    fifo[t] = q
                     count += 1
-    return moves, changed, n_changed
+    loop[0], loop[1], loop[2], loop[3], loop[4] = p, head, count, moves, n_changed
+    rng[0] = s
+    if status == 0:
+        active[:] = 0  # ready for the next shift
+    return status
+
+
+def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full, void_count, changed,
+                  work: SurfaceWork | None = None):
+    """Slide top cells until every adjacent height difference is within the limits (in cells).
+
+    limit_x / limit_y: largest stable difference, in cells, to neighbours along x / y (>= 1).
+    `h` holds the pile heights, kept here between calls: with `full` every column is measured
+    again, otherwise only the columns whose top the walk may have changed (`touched`, one per
+    column; the others' tops did not move). The columns are taken in the same random order
+    either way, and a column round which nothing changed is skipped on the first pass (it is
+    stable, so visiting it would do nothing); a column next to a slide is queued again: the
+    result does not depend on which columns were measured, only the time does.
+    `void_count` (one per cell, or one element for none) is kept right for every cell moved
+    (the walk's arching counts, kernel_template.void_counts): a cell that slides leaves air,
+    one void more round it at its level; where it lands, one less.
+    `changed` (int64, length >= 1; length 1: record nothing) gets the cells moved, for the
+    walk to wake the stalled voids they free (kernel_template.wake_changed): flat index * 2
+    of a cell a slide left, flat index * 2 + 1 of one it landed on; it grows when full.
+    `work`: the run's `SurfaceWork` (made here when not given).
+    Returns (cells moved, `changed`, entries in `changed`).
+    """
+    nx, ny, _ = state.shape
+    work = work if work is not None else SurfaceWork(nx * ny)
+    _prepare(state, h, touched, full, seed, shift, work.queue, work.active, work.inq, work.rng)
+    work.loop[:] = 0
+    while _relax_loop(state, origin, limit_x, limit_y, h, void_count, changed, work.queue, work.fifo,
+                      work.active, work.inq, work.loop, work.rng):
+        grown = np.empty(2 * changed.shape[0], np.int64)
+        grown[: work.loop[4]] = changed[: work.loop[4]]
+        changed = grown
+    return int(work.loop[3]), changed, int(work.loop[4])
 
 
 def stable_step_cells(repose_angle_deg: float, d: float, dz: float) -> int:
@@ -246,6 +305,7 @@ class SurfaceFlow(RuleSet):
         self.no_counts = np.zeros(1, np.uint8)
         self.changed = np.zeros(1024, np.int64)  # the cells slides moved, when voids can stall
         self.no_changes = np.zeros(1, np.int64)  # record nothing
+        self.work = SurfaceWork(nx * ny)
 
     def after_shift(self, run, shift: int) -> None:
         """Relax the surface. Where slides may have freed stalled voids (arching), the cells
@@ -256,7 +316,7 @@ class SurfaceFlow(RuleSet):
         record = self.changed if run.voids_stall else self.no_changes
         moves, record, n_changed = relax_surface(
             run.grid.state, run.grid.origin, self.limit_x, self.limit_y, np.uint64(run.seed), shift,
-            self.heights, run.touched_columns, full, counts, record)
+            self.heights, run.touched_columns, full, counts, record, self.work)
         self.moved += moves
         self.full_next = False
         if n_changed:

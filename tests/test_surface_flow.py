@@ -111,3 +111,30 @@ def test_warns_when_the_grid_cannot_resolve_the_angle(tmp_path):
                         rules="[rules.surface_flow]\nrepose_angle = 37\n")
     with pytest.warns(UserWarning, match="below the finest slope"):
         simulate(load_case(folder))
+
+
+def test_walk_marks_every_column_whose_top_it_moves(tmp_path, monkeypatch):
+    """Surface flow re-measures only the columns the walk marked (`touched_columns`) and trusts
+    its kept heights elsewhere. Measuring every column every shift must give the same run:
+    a column the walk changed but did not mark would make the two differ."""
+    from caveflow.plugins.surface_flow import SurfaceFlow
+
+    folder = write_case(tmp_path / "marks", nx=16, ny=12, nz=30, contact_k=16,
+                        surface_k=lambda i, j: 22 if i < 8 else 30,
+                        drawpoints=((4.0, 4.0), (11.0, 6.0), (6.0, 9.0)), tonnes=[8.0, 5.0, 6.0],
+                        shifts=70, rules=f"[rules.surface_flow]\nrepose_angle = {REPOSE}\n")
+    marked = simulate(load_case(folder))
+    assert marked.context.rule("surface_flow").moved > 0
+
+    relax = SurfaceFlow.after_shift
+
+    def measure_all(self, run, shift):
+        self.full_next = True
+        relax(self, run, shift)
+
+    monkeypatch.setattr(SurfaceFlow, "after_shift", measure_all)
+    every = simulate(load_case(folder))
+    assert marked.context.rule("surface_flow").moved == every.context.rule("surface_flow").moved
+    assert marked.draw.equals(every.draw)
+    assert np.array_equal(marked.context.grid.state, every.context.grid.state)
+    assert np.array_equal(marked.context.grid.origin, every.context.grid.origin)

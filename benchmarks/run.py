@@ -13,7 +13,11 @@ Keys (all measured in this invocation, on this machine):
   240-million-cell block model (Parquet), read, laid on the grid and stepped;
 * ``startup_s``: ``caveflow run`` on the shipped 16-drawpoint case for its first shift, with
   the compilation cache warm (imports, reading the case, loading the kernel, outputs);
-* ``scaling``: replay wall time as cells, drawpoints and tonnes drawn grow (three sizes each).
+* ``scaling``: replay wall time as cells, drawpoints and tonnes drawn grow (three sizes each);
+* ``rerun_overhead_pct``: how much longer ``caveflow run --rerun-save FILE.rrd`` (default
+  frame settings; the same logging as streaming to a viewer) takes than ``caveflow run``,
+  whole process, median of alternating repetitions, on the shipped cases and a generated
+  1/16 panel cave; the largest of them, and each case's replay-only figure too.
 
 Every group of figures carries ``cpu_steal_pct``: the share of the machine's CPU time the
 hypervisor gave to other guests while it was measured (/proc/stat). On a shared VM it can
@@ -242,14 +246,52 @@ def scaling(quick: bool) -> dict:
     return out
 
 
+# ---- live streaming to Rerun ---------------------------------------------------------------
+
+def rerun_overhead(tmp: Path, quick: bool) -> dict:
+    """Whole-process wall time of `caveflow run` with and without `--rerun-save`, alternating."""
+    cases = {"teniente_30x15": REPO / "schedules" / "teniente_30x15"}
+    if not quick:
+        cases["salvador_55"] = REPO / "schedules" / "salvador_55"
+        cases["panel_1_16"] = panel_cave(tmp / "panel_rerun", n_drifts=5, per_drift=5, draw_mt=10.0)
+    reps = 1 if quick else 3
+    out: dict = {"reps": reps, "cases": {}}
+    for name, folder in cases.items():
+        plain, live, replay_plain, replay_live, logging = [], [], [], [], []
+        run_child(["run", str(folder), "--out", str(tmp / "warm"), "--quiet", "--shifts", "2",
+                   "--rerun-save", str(tmp / "warm.rrd")])  # compile caches warm
+        for _ in range(reps):
+            for streamed in (False, True):
+                o = tmp / f"{name}_{streamed}"
+                argv = ["run", str(folder), "--out", str(o), "--quiet"]
+                if streamed:
+                    argv += ["--rerun-save", str(tmp / f"{name}.rrd")]
+                r = run_child(argv)
+                rec = json.loads((o / "run.json").read_text())
+                (live if streamed else plain).append(r["process_wall_s"])
+                (replay_live if streamed else replay_plain).append(rec["wall_time_s"])
+                if streamed:
+                    logging.append(rec["timing_s"].get("rerun_logging", float("nan")))
+        size = (tmp / f"{name}.rrd").stat().st_size
+        med = {k: float(np.median(v)) for k, v in
+               {"plain": plain, "live": live, "replay_plain": replay_plain, "replay_live": replay_live}.items()}
+        out["cases"][name] = {"wall_s": med["plain"], "wall_with_rerun_s": med["live"],
+                              "overhead_pct": 100 * (med["live"] / med["plain"] - 1),
+                              "replay_overhead_pct": 100 * (med["replay_live"] / med["replay_plain"] - 1),
+                              "rrd_mb": size / 1e6,
+                              "logging_s": float(np.median(logging))}
+    out["rerun_overhead_pct"] = max(c["overhead_pct"] for c in out["cases"].values())
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small versions of each figure, under a minute")
     ap.add_argument("--keep", type=Path, default=None, help="keep the generated cases in this folder")
-    ap.add_argument("--only", choices=("startup", "kernel", "panel", "grid", "scaling"), action="append",
+    ap.add_argument("--only", choices=("startup", "kernel", "panel", "grid", "scaling", "rerun"), action="append",
                     help="measure only these groups (repeatable); default all")
     a = ap.parse_args()
-    want = set(a.only or ("startup", "kernel", "panel", "grid", "scaling"))
+    want = set(a.only or ("startup", "kernel", "panel", "grid", "scaling", "rerun"))
     t0 = time.perf_counter()
     out: dict = {"quick": a.quick, "cpu_count": os.cpu_count()}
     tmp_ctx = tempfile.TemporaryDirectory() if a.keep is None else None
@@ -271,6 +313,9 @@ def main() -> None:
             out["grid_240m_peak_gb"] = out["grid_240m"]["peak_gb"]
         if "scaling" in want:
             out["scaling"] = measured(scaling, a.quick)
+        if "rerun" in want:
+            out["rerun"] = measured(rerun_overhead, tmp, a.quick)
+            out["rerun_overhead_pct"] = out["rerun"]["rerun_overhead_pct"]
     finally:
         if tmp_ctx:
             tmp_ctx.cleanup()

@@ -25,13 +25,14 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from caveflow.core.case import load_case  # noqa: E402
+from caveflow.core.charts import mixing_chart, ped_design_chart, recovery_chart, save  # noqa: E402
 from caveflow.core.engine import simulate  # noqa: E402
 from caveflow.core.layouts import layout_case, ped  # noqa: E402
 from caveflow.core.recovery import mixing_and_recovery, recovery_at_cutoff  # noqa: E402
+from caveflow.core.report import figure  # noqa: E402
 from caveflow.core.zones import flow_zone_ratio, kinematic_growth  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -53,22 +54,20 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="caveflow-validation-"))
     t0 = time.perf_counter()
     seeds = range(1, 3) if args.quick else range(1, 7)
-    fig_style = {"figsize": (6, 4), "dpi": 120}
     report: dict = {}
     try:
         kin = kinematic_exponent(tmp, seeds)
         report["kinematic_exponent"] = {"mean": float(np.mean(kin["exponents"])), "seeds": kin["exponents"],
                                         "expected": "0.5 +/- 0.1 (Nedderman & Tuzun 1978)"}
-        fig, ax = plt.subplots(**fig_style)
+        fig = figure(5.5, 3.6)
+        ax = fig.add_subplot(1, 1, 1)
         ax.loglog(kin["levels"], kin["sigma"], "o", ms=3, label="caveflow, no arching")
         ref = kin["sigma"][0] * np.sqrt(kin["levels"] / kin["levels"][0])
         ax.loglog(kin["levels"], ref, "-", label="sqrt(height)")
         ax.set(xlabel="height above the opening (cells)", ylabel="lateral spread of displacement (cells)",
                title=f"Kinematic growth: exponent {report['kinematic_exponent']['mean']:.3f}")
         ax.legend()
-        fig.tight_layout()
-        fig.savefig(out / "kinematic_width.png")
-        plt.close(fig)
+        save(fig, out / "kinematic_width.png")
 
         ns = (2.0, 3.0) if args.quick else (2.0, 3.0, 4.0)
         thresholds = (3, 4) if args.quick else (2, 3, 4, 5)
@@ -81,7 +80,8 @@ def main() -> None:
                                                      "seeds": len(r)}
         report["flow_zone_ratio"] = {"table": table, "expected": "2.7-3 (Sanchez, Castro & Palma 2019)",
                                      "stage": "movement zone first 6 opening widths high"}
-        fig, ax = plt.subplots(**fig_style)
+        fig = figure(5.5, 3.6)
+        ax = fig.add_subplot(1, 1, 1)
         for n in ns:
             ax.errorbar(thresholds, [table[f"n={n:g},threshold={t}"]["mean"] for t in thresholds],
                         yerr=[table[f"n={n:g},threshold={t}"]["std"] for t in thresholds], marker="o",
@@ -90,9 +90,7 @@ def main() -> None:
         ax.set(xlabel="arching threshold (voids)", ylabel="flow-zone width / drawpoint width",
                title="Flow-zone width at 6 opening widths high")
         ax.legend()
-        fig.tight_layout()
-        fig.savefig(out / "flow_zone_ratio.png")
-        plt.close(fig)
+        save(fig, out / "flow_zone_ratio.png")
 
         spacings = (4, 6, 8) if args.quick else (4, 5, 6, 7, 8, 10)
         contacts = (12, 20, 28) if args.quick else (12, 16, 20, 24, 28, 32)
@@ -102,15 +100,8 @@ def main() -> None:
                                                                    column_m=c + 10)))).mean()) for c in contacts}
         report["ped_vs_spacing"] = {"pct": by_spacing, "expected": "falls as spacing grows (seed Fig. 6)"}
         report["ped_vs_column_height"] = {"pct": by_height, "expected": "rises with column height (seed text)"}
-        fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.6), dpi=120)
-        a1.plot(list(by_spacing), list(by_spacing.values()), "o-")
-        a1.set(xlabel="drawpoint spacing (m, square layout, 2 m openings)", ylabel="mean PED (% of column)")
-        a2.plot(list(by_height), list(by_height.values()), "o-")
-        a2.set(xlabel="ore column height (m)", ylabel="mean PED (% of column)")
-        fig.suptitle("PED against layout (seed Fig. 6)")
-        fig.tight_layout()
-        fig.savefig(out / "ped_design.png")
-        plt.close(fig)
+        save(ped_design_chart(by_spacing, by_height, "drawpoint spacing (m, square layout, 2 m openings)"),
+             out / "ped_design.png")
 
         case = load_case(REPO / "schedules" / "teniente_30x15", ["shut_off.cutoff_grade=0"])
         tables = mixing_and_recovery(simulate(case))
@@ -118,22 +109,10 @@ def main() -> None:
         report["seed_example"] = {"height_m": cut.height_m, "dilution_pct": cut.dilution_pct,
                                   "metal_recovery_pct": cut.metal_recovery_pct,
                                   "expected": "about 70 m, 40 % dilution, 74 % recovery (seed)"}
-        mix = tables["mixing"]
-        fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4), dpi=120)
-        piv = mix.pivot_table(index="extracted_height_m", columns="slice", values="fraction", fill_value=0)
-        a1.stackplot(piv.index, piv.T.to_numpy() * 100, labels=[f"{int(s * 10)}-{int(s * 10 + 10)} m" for s in piv.columns])
-        a1.set(xlabel="extracted height (m)", ylabel="% of drawn material", title="Mixing chart (seed Fig. 7)")
-        a1.legend(fontsize=5, ncol=2, loc="upper left")
-        rec = tables["recovery"]
-        for s, g in rec.groupby("slice"):
-            if s < 9:
-                a2.plot(g["extracted_height_m"], g["recovered_pct"], label=f"slice {s}")
-        a2.axvline(cut.height_m, color="k", ls="--", lw=0.8)
-        a2.set(xlabel="extracted height (m)", ylabel="recovered % of slice", title="Recovery curves (seed Fig. 8)")
-        a2.legend(fontsize=6)
-        fig.tight_layout()
-        fig.savefig(out / "mixing_recovery.png")
-        plt.close(fig)
+        save(mixing_chart(tables["mixing"], "teniente_30x15 drawn past cut-off: mixing chart (seed Fig. 7)"),
+             out / "mixing.png")
+        save(recovery_chart(tables["recovery"], tables["recovery_curve"], cut.height_m,
+                            "teniente_30x15 drawn past cut-off: recovery curves (seed Fig. 8)"), out / "recovery.png")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     report["wall_s"] = round(time.perf_counter() - t0, 1)

@@ -68,13 +68,57 @@ def cmd_run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CaseError(out, "--out names a file; expected a folder for the run's outputs")
     registry = load_registry()
+    sink = _rerun_sink(args, case.name)
+    if sink is not None:
+        registry.register(sink, name="caveflow-rerun")
     progress = False if args.quiet else None
-    result = simulate(case, seed=args.seed, registry=registry, progress=progress)
+    try:
+        result = simulate(case, seed=args.seed, registry=registry, progress=progress)
+    finally:
+        if sink is not None:
+            sink.close()  # the recording is complete (footer written) even if the run failed
     out = write_outputs(result, args.out, sys.argv, registry.problems)
     if not args.quiet:
         _print_summary(result)
-        print(f"outputs in {out}/: draw.parquet, events.parquet, events.mcap, run.json, "
-              "mixing.parquet, recovery.parquet, recovery_curve.parquet")
+        print(f"outputs in {out}/: draw.parquet, events.parquet, events.mcap, run.json, drawpoints.parquet, "
+              "mixing.parquet, recovery.parquet, recovery_curve.parquet, mixing.png, recovery.png")
+        if sink is not None:
+            where = args.rerun_save or args.rerun_connect or "the viewer"
+            print(f"rerun: {len(sink.frames)} frames to {where} ({sink.seconds:.2f} s of logging)")
+    return 0
+
+
+def _rerun_sink(args: argparse.Namespace, name: str):
+    """The Rerun observer asked for by --rerun / --rerun-save / --rerun-connect, else None."""
+    if not (args.rerun or args.rerun_save or args.rerun_connect):
+        return None
+    from .live import RerunSink, open_stream
+
+    if args.rerun_every is not None and args.rerun_every < 1:
+        raise CaseError("--rerun-every", f"{args.rerun_every}: expected a whole number of shifts >= 1")
+    if args.rerun_points < 1:
+        raise CaseError("--rerun-points", f"{args.rerun_points}: expected a whole number >= 1")
+    if args.rerun_save and Path(args.rerun_save).is_dir():
+        raise CaseError(args.rerun_save, "--rerun-save names a folder; expected a file such as run.rrd")
+    stream = open_stream(name, spawn=args.rerun, save=args.rerun_save, connect=args.rerun_connect)
+    return RerunSink(stream, every=args.rerun_every, max_points=args.rerun_points)
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from .live import open_stream, run_tables, view_run
+
+    draw, _, _, record = run_tables(args.out_dir)  # fails early, before a viewer opens
+    name = (record.get("config") or {}).get("name") or Path(args.out_dir).name
+    if args.save and Path(args.save).is_dir():
+        raise CaseError(args.save, "--save names a folder; expected a file such as run.rrd")
+    stream = open_stream(name, spawn=not (args.save or args.connect), save=args.save,
+                         connect=args.connect)
+    try:
+        n = view_run(args.out_dir, stream)
+    finally:
+        stream.disconnect()
+    where = args.save or args.connect or "the viewer"
+    print(f"{args.out_dir}: {n['shifts']} shifts of {n['drawpoints']} drawpoints and {n['events']} events to {where}")
     return 0
 
 
@@ -291,7 +335,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     p.add_argument("--shifts", type=int, default=None, metavar="N",
                    help="replay only the schedule's first N shifts (e.g. to try a case quickly)")
+    live = p.add_argument_group("live view in Rerun (needs caveflow[rerun])")
+    live.add_argument("--rerun", action="store_true", help="spawn the Rerun viewer and stream the replay to it")
+    live.add_argument("--rerun-save", default=None, metavar="FILE.rrd", help="record the stream to a file (headless)")
+    live.add_argument("--rerun-connect", default=None, metavar="URL",
+                      help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    live.add_argument("--rerun-every", type=int, default=None, metavar="N",
+                      help="a frame every N shifts (default: about 400 a run at most, and never more than "
+                           "logging in 2 %% of the run's time allows)")
+    live.add_argument("--rerun-points", type=int, default=20_000, metavar="N",
+                      help="most moved cells shown per frame (default 20000)")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("view", help="open a finished run's outputs in the Rerun viewer (or save them as .rrd)")
+    p.add_argument("out_dir", help="the --out folder of `caveflow run`")
+    p.add_argument("--save", default=None, metavar="FILE.rrd", help="write a recording instead of opening a viewer")
+    p.add_argument("--connect", default=None, metavar="URL", help="stream to a running viewer")
+    p.set_defaults(func=cmd_view)
 
     def many_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--realisations", type=int, default=8, metavar="K",

@@ -1,6 +1,7 @@
-"""Writing a run's outputs (`draw.parquet`, `events.parquet`, `events.mcap`, `run.json`, and
-the seed's mixing chart and recovery curves: `mixing.parquet`, `recovery.parquet`,
-`recovery_curve.parquet`, see `recovery`).
+"""Writing a run's outputs (`draw.parquet`, `events.parquet`, `events.mcap`, `run.json`,
+`drawpoints.parquet`, and the seed's mixing chart and recovery curves: `mixing.parquet`,
+`recovery.parquet`, `recovery_curve.parquet`, see `recovery`, drawn as `mixing.png` and
+`recovery.png`, see `charts`).
 
 Files are written into a fresh folder beside the output folder and moved into it only when
 all are complete, so a failed run leaves earlier outputs untouched. Parquet files are built
@@ -157,18 +158,54 @@ def run_record(result: RunResult, argv: list[str] | None = None) -> dict[str, An
     }
 
 
+def drawpoint_table(result: RunResult) -> pd.DataFrame:
+    """The drawpoints as the run laid them: id, cluster, x, y, z (m) and opening width (m, after
+    any brow wear), so a run's outputs can be viewed without its case (`caveflow view`)."""
+    fp = result.context.footprint
+    dps = result.context.case.drawpoints.assign(id=lambda d: d["id"].astype(str)).set_index("id").loc[fp.ids]
+    return pd.DataFrame({"id": fp.ids, "cluster": fp.clusters, "x": dps["x"].to_numpy(float),
+                         "y": dps["y"].to_numpy(float), "z": dps["z"].to_numpy(float),
+                         "width": np.asarray(fp.width, float)})
+
+
+def write_charts(result: RunResult, tables: dict[str, pd.DataFrame], folder: Path) -> None:
+    """`mixing.png` and `recovery.png` (seed Figs. 7 and 8, `charts`); the recovery chart marks
+    where the drawn grade falls below the case's cut-off, when it has one and the run drew past it."""
+    from .charts import mixing_chart, recovery_chart, save
+    from .recovery import recovery_at_cutoff
+
+    name = result.context.case.name
+    save(mixing_chart(tables["mixing"], f"{name}: mixing chart (seed Fig. 7)"), folder / "mixing.png")
+    cutoff = (result.context.config.get("shut_off") or {}).get("cutoff_grade")
+    height = None
+    if cutoff:
+        try:
+            height = recovery_at_cutoff(tables["recovery_curve"], float(cutoff)).height_m
+        except ValueError:
+            height = None
+    save(recovery_chart(tables["recovery"], tables["recovery_curve"], height,
+                        f"{name}: recovery curves (seed Fig. 8)"), folder / "recovery.png")
+
+
 def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None = None,
-                  plugin_problems: list[str] | None = None) -> Path:
-    """Write all outputs into `out_dir`, replacing earlier ones only once all are written."""
+                  plugin_problems: list[str] | None = None, *, charts: bool = True) -> Path:
+    """Write all outputs into `out_dir`, replacing earlier ones only once all are written
+    (`charts`: also the PNG charts)."""
     out = Path(out_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
-        write_parquet(result.draw, DRAW_SCHEMA, tmp / "draw.parquet")
+        # the schedule's date of each shift goes along when it has one (`caveflow view`'s date time line)
+        draw_schema = DRAW_SCHEMA.append(pa.field("date", pa.timestamp("us"))) if "date" in result.draw else DRAW_SCHEMA
+        write_parquet(result.draw, draw_schema, tmp / "draw.parquet")
         write_parquet(result.events, EVENT_SCHEMA, tmp / "events.parquet")
         write_mcap(result, tmp / "events.mcap")
-        for name, table in mixing_and_recovery(result).items():
+        write_parquet(drawpoint_table(result), None, tmp / "drawpoints.parquet")
+        tables = mixing_and_recovery(result)
+        for name, table in tables.items():
             write_parquet(table, None, tmp / f"{name}.parquet")
+        if charts:
+            write_charts(result, tables, tmp)
         record = run_record(result, argv)
         record["recovery"] = achieved_recovery(result)
         record["plugin_problems"] = list(plugin_problems or [])

@@ -28,7 +28,12 @@ def run_dir(tmp_path_factory):
 def test_files_and_columns(run_dir):
     _, out, res = run_dir
     assert {p.name for p in out.iterdir()} == {"draw.parquet", "events.parquet", "events.mcap", "run.json",
-                                               "mixing.parquet", "recovery.parquet", "recovery_curve.parquet"}
+                                               "mixing.parquet", "recovery.parquet", "recovery_curve.parquet",
+                                               "drawpoints.parquet", "mixing.png", "recovery.png"}
+    for chart in ("mixing.png", "recovery.png"):
+        assert (out / chart).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    dps = pd.read_parquet(out / "drawpoints.parquet")
+    assert list(dps.columns) == ["id", "cluster", "x", "y", "z", "width"] and len(dps) == 2
     mix = pd.read_parquet(out / "mixing.parquet")
     assert list(mix.columns) == ["extracted_height_m", "slice", "slice_bottom_m", "slice_top_m", "mass_t",
                                  "fraction"]

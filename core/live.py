@@ -1,0 +1,479 @@
+"""Live state of a replay in the Rerun viewer (rerun-sdk 0.41, extra `caveflow[rerun]`).
+
+`RerunSink` is an observer plugin (hooks `caveflow_run_started`, `caveflow_shift_finished`,
+`caveflow_run_finished`): the engine knows nothing of it. Every `every` shifts (and at the
+last) it logs, on the time lines `shift` (sequence) and `date` (the schedule's, when it has
+one):
+
+* ``cave/drawpoints``: the drawpoints as points at their openings, labelled with their ids,
+  coloured by status (open, diluting, shut, hung up: an annotation context gives the legend);
+* ``cave/moved``: the rock that has moved from its in-situ cell, as a voxel cloud coloured by
+  material (dilution materials warm, the others cool), subsampled to at most `max_points`
+  (every k-th moved cell in grid order, so a frame is reproducible);
+* ``cave/surface``: the free surface, the top of the broken pile, as a mesh on at most
+  `surface_side` x `surface_side` columns, each vertex coloured by the material at the top;
+* ``series/grade``, ``series/dilution_pct``, ``series/pct_column``: per drawpoint, one line
+  each (named by the drawpoint id), the value of its last shift drawn;
+* ``events``: every event (dilution entry, shut-off, hang-up, arch broken, ...) as a text
+  log at the shift it happened, whether or not that shift is a logged frame (sent in one
+  batch with each frame).
+
+The grid is only read, between shifts, on the engine's thread. Rerun batches and writes on
+its own thread; `benchmarks/run.py --only rerun` measures what streaming costs a run.
+
+`view_run(out_dir, stream)` logs a finished run's outputs (draw and event tables, Parquet or
+MCAP) the same way, without the voxel cloud and surface (a run's outputs hold no grid state).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numba
+import numpy as np
+import pandas as pd
+
+from .errors import CaseError
+from .hookspecs import hookimpl
+
+GRANULAR = 0
+STATUS_COLOURS = {  # matches engine.STATUS order
+    "open": (46, 160, 67), "diluting": (230, 145, 20), "shut": (200, 40, 40), "hung_up": (140, 70, 200)}
+ORE_COLOURS = ((70, 130, 200), (60, 170, 170), (120, 110, 210), (90, 160, 110))
+DILUTION_COLOURS = ((205, 80, 50), (180, 120, 60), (220, 170, 60), (160, 70, 90))
+EVENT_LEVELS = {"shut_off": "WARN", "hang_up": "WARN", "not_drawn": "WARN", "dilution_entry": "INFO"}
+METRICS = (("grade", "grade"), ("dilution_pct", "dilution %"), ("pct_column", "% of column"))
+FRAMES = 400  # default: about this many frames per run, so a multi-year replay stays smooth
+MAX_POINTS = 20_000
+BUDGET = 0.02  # default: logging takes at most about this share of the engine thread's time
+SURFACE_SIDE = 120
+
+
+def require_rerun():
+    """The rerun module, or a CaseError (exit status 2) saying how to install it."""
+    try:
+        import rerun as rr
+    except ImportError as exc:  # pragma: no cover - the dev install has it
+        raise CaseError("rerun-sdk", "live streaming needs the Rerun SDK: pip install 'caveflow[rerun]'") from exc
+    return rr
+
+
+def default_every(n_shifts: int, frames: int = FRAMES) -> int:
+    """Shifts between logged frames so a run of `n_shifts` gives about `frames` frames."""
+    return max(1, math.ceil(n_shifts / frames))
+
+
+def material_colours(materials: Sequence[str], dilution: Sequence[str]) -> np.ndarray:
+    """(n_materials, 3) uint8: dilution materials warm, the others cool, each distinct."""
+    out = np.zeros((len(materials), 3), np.uint8)
+    n_dil = n_ore = 0
+    for code, name in enumerate(materials):
+        if name in dilution:
+            out[code] = DILUTION_COLOURS[n_dil % len(DILUTION_COLOURS)]
+            n_dil += 1
+        else:
+            out[code] = ORE_COLOURS[n_ore % len(ORE_COLOURS)]
+            n_ore += 1
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def count_moved(origin):
+    """Cells holding rock that is not in its own in-situ cell (origin >= 0 and != the cell)."""
+    flat = origin.reshape(-1)
+    n = 0
+    for f in range(flat.shape[0]):
+        o = flat[f]
+        if o >= 0 and o != f:
+            n += 1
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def moved_sample(origin, material, stride, origin_m, cell_m, xyz, mat):
+    """Every `stride`-th moved cell in grid order: its centroid (m) into `xyz` (float32, k x 3)
+    and the material code of its rock into `mat`; returns how many were written (<= k).
+    `origin_m`, `cell_m`: the grid's first centroid and cell sizes."""
+    flat = origin.reshape(-1)
+    _, ny, nz = origin.shape
+    seen = 0
+    m = 0
+    for f in range(flat.shape[0]):
+        o = flat[f]
+        if o >= 0 and o != f:
+            if seen % stride == 0 and m < xyz.shape[0]:
+                i = f // (ny * nz)
+                j = (f // nz) % ny
+                k = f % nz
+                xyz[m, 0] = origin_m[0] + cell_m[0] * i
+                xyz[m, 1] = origin_m[1] + cell_m[1] * j
+                xyz[m, 2] = origin_m[2] + cell_m[2] * k
+                mat[m] = material[o]
+                m += 1
+            seen += 1
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def surface_tops(state, origin, ii, jj):
+    """Pile height (cells: 1 + index of the highest granular cell, 0 if none) and the in-situ
+    origin of that top cell (-1 if none) of the columns (ii[a], jj[b])."""
+    nz = state.shape[2]
+    h = np.zeros((ii.shape[0], jj.shape[0]), np.int64)
+    top = np.full((ii.shape[0], jj.shape[0]), -1, np.int64)
+    for a in range(ii.shape[0]):
+        for b in range(jj.shape[0]):
+            for k in range(nz - 1, -1, -1):
+                if state[ii[a], jj[b], k] == GRANULAR:
+                    h[a, b] = k + 1
+                    top[a, b] = origin[ii[a], jj[b], k]
+                    break
+    return h, top
+
+
+def grid_mesh(n_i: int, n_j: int) -> np.ndarray:
+    """Triangle indices (two per cell) of a regular n_i x n_j vertex grid, row-major."""
+    a = (np.arange(n_i - 1)[:, None] * n_j + np.arange(n_j - 1)[None, :]).ravel()
+    return np.concatenate([np.stack([a, a + n_j, a + 1], 1), np.stack([a + 1, a + n_j, a + n_j + 1], 1)]).astype(np.uint32)
+
+
+def blueprint():
+    """The layout the viewer opens on: the cave in 3D on the left; grade, dilution and the
+    event log on the right."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="/cave", name="Cave"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/series/grade", name="Grade"),
+                rrb.TimeSeriesView(origin="/series/dilution_pct", name="Dilution %"),
+                rrb.TimeSeriesView(origin="/series/pct_column", name="% of column"),
+                rrb.TextLogView(origin="/events", name="Events"),
+                row_shares=[2, 2, 1, 2],
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(state="collapsed"),
+        collapse_panels=False,
+    )
+
+
+def open_stream(application_id: str, *, spawn: bool = False, save: str | Path | None = None,
+                connect: str | None = None):
+    """A Rerun recording stream with its sink(s): a spawned viewer, an .rrd file, a running
+    viewer at a gRPC URL (rerun+http://host:9876/proxy). The blueprint goes with each."""
+    rr = require_rerun()
+    stream = rr.RecordingStream(application_name(application_id))
+    bp = blueprint()
+    if save is not None:
+        path = Path(save)
+        if path.parent and not path.parent.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+        stream.save(path, default_blueprint=bp)
+    if connect is not None:
+        stream.connect_grpc(connect, default_blueprint=bp)
+    if spawn:
+        try:
+            stream.spawn(default_blueprint=bp)
+        except Exception as exc:  # no viewer binary, no display
+            raise CaseError("--rerun", f"could not start the Rerun viewer: {exc}. Record headless "
+                            "with --rerun-save FILE.rrd and open it later with `rerun FILE.rrd`") from exc
+    return stream
+
+
+def application_name(name: str) -> str:
+    """`caveflow-<name>` with only letters, digits, '-' and '_' (what Rerun accepts as is)."""
+    return "caveflow-" + re.sub(r"[^A-Za-z0-9_-]+", "-", name).strip("-")
+
+
+def _dates(schedule: pd.DataFrame) -> dict[int, Any]:
+    if "date" not in schedule:
+        return {}
+    d = pd.to_datetime(schedule.groupby("shift")["date"].first(), errors="coerce").dropna()
+    return {int(s): np.datetime64(t.to_datetime64(), "ns") for s, t in d.items()}
+
+
+class RerunSink:
+    """Observer plugin streaming a run to a Rerun `stream` (see the module docstring).
+
+    Frames: with `every`, exactly every `every` shifts, plus the first and the last (what a
+    test or a movie wants). By default (`every=None`) at most one frame each
+    `default_every` shifts (about `FRAMES` a run), and only once the run has spent
+    `1 / budget` times the last frame's cost since it: logging then takes at most about
+    `budget` of the engine thread's time whatever the case's size (a small case replays
+    thousands of shifts a second, and a frame costs milliseconds). Which shifts become frames
+    then depends on the machine's speed; the run's results never do.
+    `max_points`: the voxel cloud's bound; `surface_side`: most surface vertices per axis."""
+
+    def __init__(self, stream, *, every: int | None = None, max_points: int = MAX_POINTS,
+                 surface_side: int = SURFACE_SIDE, budget: float = BUDGET) -> None:
+        if every is not None and every < 1:
+            raise ValueError("every must be >= 1")
+        self.rr = require_rerun()
+        self.stream = stream
+        self.every = every
+        self.max_points = int(max_points)
+        self.surface_side = int(surface_side)
+        self.budget = float(budget)
+        self.frames: list[int] = []  # shifts logged as frames
+        self.seconds = 0.0           # engine-thread time spent logging
+
+    # -- hooks ------------------------------------------------------------------------------
+    @hookimpl
+    def caveflow_run_started(self, run) -> None:
+        t0 = time.perf_counter()
+        rr, st = self.rr, self.stream
+        case, grid, fp = run.case, run.grid, run.footprint
+        geom = grid.geometry
+        shifts = case.schedule["shift"].to_numpy()
+        self.last_shift = int(shifts.max()) if len(shifts) else 0
+        self.step = self.every or default_every(int(len(np.unique(shifts))))
+        self.dates = _dates(case.schedule)
+        self.n_events = 0
+        self.since = 0
+        self.next_at = 0.0
+        self.colours = material_colours(grid.materials, run.config["dilution_materials"])
+        self.xyz = np.empty((self.max_points, 3), np.float32)
+        self.mat = np.empty(self.max_points, np.uint8)
+        self.geom_origin = np.array(geom.origin, np.float64)
+        self.geom_cell = np.array(geom.cell_size, np.float64)
+        dps = case.drawpoints.set_index("id").loc[fp.ids]
+        dp_xyz = np.stack([dps["x"], dps["y"], dps["z"]], 1).astype(np.float32)
+        self.last = {m: np.full(fp.n, np.nan) for m, _ in METRICS}
+        lo = [geom.lower_edge(a) for a in range(3)]
+        hi = [geom.upper_edge(a) for a in range(3)]
+        nx, ny, _ = geom.shape
+        self.si = np.unique(np.linspace(0, nx - 1, min(nx, self.surface_side)).round().astype(np.int64))
+        self.sj = np.unique(np.linspace(0, ny - 1, min(ny, self.surface_side)).round().astype(np.int64))
+        self.sx = np.repeat(geom.origin[0] + geom.cell_size[0] * self.si, len(self.sj)).astype(np.float32)
+        self.sy = np.tile(geom.origin[1] + geom.cell_size[1] * self.sj, len(self.si)).astype(np.float32)
+
+        st.log("cave", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        st.log("cave/grid", rr.Boxes3D(mins=[lo], sizes=[np.subtract(hi, lo)], colors=[(150, 150, 150)],
+                                       labels=[case.name]), static=True)
+        _log_drawpoints_static(rr, st, dp_xyz, fp.ids, np.maximum(fp.width / 2, 0.5 * min(geom.cell_size[:2])))
+        # the surface's topology never changes: its triangles are static, each frame moves the vertices
+        st.log("cave/surface", rr.Mesh3D.from_fields(triangle_indices=grid_mesh(len(self.si), len(self.sj))),
+               static=True)
+        st.log("cave/moved", rr.Points3D.from_fields(radii=np.float32(0.5 * min(geom.cell_size))), static=True)
+        for metric, _ in METRICS:
+            st.log(f"series/{metric}", rr.SeriesLines(names=fp.ids, widths=1.0), static=True)
+        self.seconds += time.perf_counter() - t0
+        self._frame(run, int(shifts.min()) if len(shifts) else 0, np.zeros(fp.n, np.int64))
+
+    @hookimpl
+    def caveflow_shift_finished(self, run, tally) -> None:
+        t0 = time.perf_counter()
+        drew = tally.tonnes > 0
+        for metric, _ in METRICS:
+            vals = getattr(tally, metric)
+            ok = np.isfinite(vals) & (drew | (metric == "pct_column"))
+            self.last[metric][ok] = vals[ok]
+        self.since += 1
+        self.seconds += time.perf_counter() - t0
+        due = self.since >= self.step and (self.every is not None or t0 >= self.next_at)
+        if due or tally.shift == self.last_shift:
+            self.since = 0
+            self._frame(run, tally.shift, tally.status)
+
+    @hookimpl
+    def caveflow_run_finished(self, run, result) -> None:
+        t0 = time.perf_counter()
+        self._events(run)
+        self.stream.flush()
+        self.seconds += time.perf_counter() - t0
+        # in run.json's timing_s: engine-thread time spent logging, the final flush included
+        result.timing["rerun_logging"] = self.seconds
+
+    def close(self) -> None:
+        """Flush and close the stream's sinks (an .rrd file gets its footer): the owner of the
+        stream calls this once the run is over."""
+        self.stream.flush()
+        self.stream.disconnect()
+
+    # -- logging ----------------------------------------------------------------------------
+    def _time(self, shift: int) -> None:
+        self.stream.set_time("shift", sequence=int(shift))
+        date = self.dates.get(int(shift))
+        if date is not None:
+            self.stream.set_time("date", timestamp=date)
+
+    def _events(self, run) -> None:
+        """Send the events since the last call in one batch (`send_columns`), each at its own
+        shift: a case with tens of thousands of hang-ups would spend seconds logging them one
+        by one."""
+        new = run.events[self.n_events:]
+        self.n_events = len(run.events)
+        if not new:
+            return
+        rr = self.rr
+        ids = run.footprint.ids
+        shifts = np.array([e[0] for e in new], np.int64)
+        text = [f"{ids[d]}: {kind.replace('_', ' ')} ({value:.4g}) {detail}" for _, d, kind, value, detail in new]
+        level = [EVENT_LEVELS.get(e[2], "DEBUG") for e in new]
+        times = [rr.TimeColumn("shift", sequence=shifts)]
+        if self.dates:
+            dates = [self.dates.get(int(v)) for v in shifts]
+            if all(d is not None for d in dates):
+                times.append(rr.TimeColumn("date", timestamp=np.array(dates, "datetime64[ns]")))
+        self.stream.send_columns("events", indexes=times, columns=rr.TextLog.columns(text=text, level=level))
+
+    def _frame(self, run, shift: int, status: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        rr, st = self.rr, self.stream
+        grid = run.grid
+        geom = grid.geometry
+        self._events(run)
+        self._time(shift)
+        self.frames.append(int(shift))
+        st.log("cave/drawpoints", rr.Points3D.from_fields(class_ids=np.asarray(status, np.uint16)))
+        for metric, _ in METRICS:
+            st.log(f"series/{metric}", rr.Scalars(self.last[metric]))
+
+        stride = max(1, math.ceil(count_moved(grid.origin) / self.max_points))
+        m = moved_sample(grid.origin, grid.insitu_material, stride, self.geom_origin, self.geom_cell,
+                         self.xyz, self.mat)
+        st.log("cave/moved", rr.Points3D.from_fields(positions=self.xyz[:m], colors=self.colours[self.mat[:m]]))
+
+        h, top = surface_tops(grid.state, grid.origin, self.si, self.sj)
+        zs = (geom.lower_edge(2) + geom.cell_size[2] * h.ravel()).astype(np.float32)
+        top = top.ravel()
+        colour = self.colours[grid.insitu_material[np.maximum(top, 0)]]
+        colour[top < 0] = 90
+        st.log("cave/surface", rr.Mesh3D.from_fields(vertex_positions=np.stack([self.sx, self.sy, zs], 1),
+                                                     vertex_colors=colour))
+        cost = time.perf_counter() - t0
+        self.seconds += cost
+        if len(self.frames) > 1:  # the first frame loads the compiled helpers: not a frame's cost
+            self.next_at = time.perf_counter() + cost / self.budget
+
+
+def _log_drawpoints_static(rr, st, xyz: np.ndarray, ids: Sequence[str], radii: np.ndarray) -> None:
+    """The drawpoints' positions, labels and the status legend (static: only status changes)."""
+    st.log("cave/drawpoints", rr.AnnotationContext(
+        [(code, name.replace("_", " "), colour) for code, (name, colour) in enumerate(STATUS_COLOURS.items())]),
+        static=True)
+    st.log("cave/drawpoints", rr.Points3D(np.asarray(xyz, np.float32), radii=np.asarray(radii, np.float32),
+                                          labels=list(ids)), static=True)
+
+
+def _read_table(out: Path, name: str) -> pd.DataFrame | None:
+    p = out / f"{name}.parquet"
+    return pd.read_parquet(p) if p.is_file() else None
+
+
+def _mcap_tables(path: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The draw records and events of a run's `events.mcap` (see outputs.write_mcap)."""
+    import json
+
+    from mcap.reader import make_reader
+
+    draw, events = [], []
+    with open(path, "rb") as fh:
+        for _, channel, message in make_reader(fh).iter_messages():
+            body = json.loads(message.data)
+            if channel.topic == "/draw":
+                draw.extend(body["records"])
+            elif channel.topic.startswith("/events/"):
+                events.append(body)
+    return pd.DataFrame(draw), pd.DataFrame(events)
+
+
+def run_tables(out_dir: str | Path) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame, dict]:
+    """(draw, events, drawpoints, run record) of a finished run's output folder. The draw and
+    event tables come from the Parquet files, else from `events.mcap`; drawpoint positions from
+    `drawpoints.parquet`, else from the case named in `run.json`."""
+    import json
+
+    from .case import load_case
+
+    out = Path(out_dir)
+    if not out.is_dir():
+        raise CaseError(out, "no such run folder (expected the --out folder of `caveflow run`)")
+    record_path = out / "run.json"
+    record = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    draw, events = _read_table(out, "draw"), _read_table(out, "events")
+    if draw is None or events is None:
+        mcap = out / "events.mcap"
+        if not mcap.is_file():
+            raise CaseError(out, "neither draw.parquet and events.parquet nor events.mcap: not a run's outputs")
+        m_draw, m_events = _mcap_tables(mcap)
+        draw = m_draw if draw is None else draw
+        events = m_events if events is None else events
+    for col in ("shift", "drawpoint"):
+        if col not in draw:
+            raise CaseError(out / "draw.parquet", f"no column '{col}'", column=col)
+    dps = _read_table(out, "drawpoints")
+    if dps is None:
+        case_path = record.get("case")
+        if not case_path or not Path(case_path).exists():
+            raise CaseError(out, "no drawpoints.parquet, and the case named in run.json "
+                            f"({case_path or 'none'}) is not here: cannot place the drawpoints")
+        dps = load_case(case_path).drawpoints
+    return draw, events, dps, record
+
+
+def view_run(out_dir: str | Path, stream) -> dict[str, int]:
+    """Log a finished run's outputs to `stream` (columns at once: `send_columns`). Returns the
+    counts logged: shifts, drawpoints, events."""
+    rr = require_rerun()
+    draw, events, dps, record = run_tables(out_dir)
+    ids = list(dict.fromkeys(dps["id"].astype(str)))
+    dps = dps.assign(id=dps["id"].astype(str)).set_index("id").loc[ids]
+    draw = draw.assign(drawpoint=draw["drawpoint"].astype(str))
+    unknown = sorted(set(draw["drawpoint"]) - set(ids))
+    if unknown:
+        raise CaseError(Path(out_dir) / "draw.parquet", f"drawpoints not in the drawpoint table: {unknown[:5]}",
+                        column="drawpoint")
+    shifts = np.sort(draw["shift"].unique()).astype(np.int64)
+    pos = {d: i for i, d in enumerate(ids)}
+    col = draw["drawpoint"].map(pos).to_numpy()
+    row = np.searchsorted(shifts, draw["shift"].to_numpy())
+    times = [rr.TimeColumn("shift", sequence=shifts)]
+    if "date" in draw and draw["date"].notna().any():
+        d = pd.to_datetime(draw.groupby("shift")["date"].first().reindex(shifts), errors="coerce")
+        if d.notna().all():
+            times.append(rr.TimeColumn("date", timestamp=d.to_numpy().astype("datetime64[ns]")))
+
+    def matrix(values: np.ndarray, fill_forward: bool) -> np.ndarray:
+        m = np.full((len(shifts), len(ids)), np.nan)
+        m[row, col] = values
+        return pd.DataFrame(m).ffill().to_numpy() if fill_forward else m
+
+    st = stream
+    st.log("cave", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    width = dps["width"].to_numpy(np.float32) / 2 if "width" in dps else np.full(len(ids), 1.0, np.float32)
+    _log_drawpoints_static(rr, st, dps[["x", "y", "z"]].to_numpy(np.float32), ids, width)
+    codes = {s: i for i, s in enumerate(STATUS_COLOURS)}
+    status = np.full((len(shifts), len(ids)), np.nan)
+    status[row, col] = draw["status"].map(codes).to_numpy(float) if "status" in draw else 0
+    status = pd.DataFrame(status).ffill().fillna(0).to_numpy(np.uint16)
+    st.send_columns("cave/drawpoints", indexes=times,
+                    columns=rr.Points3D.columns(class_ids=status.ravel()).partition([len(ids)] * len(shifts)))
+    for metric, _ in METRICS:
+        if metric not in draw:
+            continue
+        values = draw[metric].to_numpy(float)
+        if metric != "pct_column" and "tonnes" in draw:
+            values = np.where(draw["tonnes"].to_numpy(float) > 0, values, np.nan)
+        m = matrix(values, fill_forward=True)
+        st.log(f"series/{metric}", rr.SeriesLines(names=ids, widths=1.0), static=True)
+        st.send_columns(f"series/{metric}", indexes=times,
+                        columns=rr.Scalars.columns(scalars=m.ravel()).partition([len(ids)] * len(shifts)))
+    n_events = 0
+    if len(events):
+        ev = events.sort_values("shift", kind="stable")
+        text = [f"{d}: {k.replace('_', ' ')} ({v:.4g}) {t}" for d, k, v, t in
+                zip(ev["drawpoint"], ev["kind"], ev["value"].astype(float), ev.get("detail", ""), strict=True)]
+        level = [EVENT_LEVELS.get(k, "DEBUG") for k in ev["kind"]]
+        ev_times = [rr.TimeColumn("shift", sequence=ev["shift"].to_numpy(np.int64))]
+        st.send_columns("events", indexes=ev_times, columns=rr.TextLog.columns(text=text, level=level))
+        n_events = len(ev)
+    st.flush()
+    return {"shifts": len(shifts), "drawpoints": len(ids), "events": n_events}

@@ -4,6 +4,7 @@ concealed mechanisms (the CI-sized confusion test; the full matrix is benchmarks
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tomllib
@@ -135,6 +136,8 @@ def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp
     assert "verdict: lateral_dilution" in capsys.readouterr().out
 
 
+@pytest.mark.skipif(not os.environ.get("CAVEFLOW_KNOWN_LIMITS"),
+                    reason="a known limitation that costs 50 s of CI: run with CAVEFLOW_KNOWN_LIMITS=1")
 @pytest.mark.xfail(strict=True, reason="known limitation (README): fines migration, fitted on the case as given, "
                    "explains a wrong arching threshold better than the refit does, so the verdict is fines_migration")
 def test_a_mismatch_that_a_refit_removes_is_miscalibration(tmp_path):

@@ -28,8 +28,12 @@ MCAP) the same way, without the voxel cloud and surface (a run's outputs hold no
 from __future__ import annotations
 
 import math
+import os
 import re
+import shutil
+import sys
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -179,6 +183,15 @@ def open_stream(application_id: str, *, spawn: bool = False, save: str | Path | 
     if connect is not None:
         stream.connect_grpc(connect, default_blueprint=bp)
     if spawn:
+        # the viewer binary comes with the SDK, beside this interpreter: found even when the
+        # environment is not activated (e.g. .venv/bin/caveflow run ... --rerun)
+        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise CaseError("--rerun", "no display to open the Rerun viewer on (neither DISPLAY nor "
+                            "WAYLAND_DISPLAY is set). Record headless with --rerun-save FILE.rrd, or stream to a "
+                            "viewer elsewhere with --rerun-connect URL")
+        here = str(Path(sys.executable).parent)
+        if shutil.which("rerun") is None and shutil.which("rerun", path=here):
+            os.environ["PATH"] = here + os.pathsep + os.environ.get("PATH", "")
         try:
             stream.spawn(default_blueprint=bp)
         except Exception as exc:  # no viewer binary, no display
@@ -286,7 +299,7 @@ class RerunSink:
     def caveflow_run_finished(self, run, result) -> None:
         t0 = time.perf_counter()
         self._events(run)
-        self.stream.flush()
+        self._flush()
         self.seconds += time.perf_counter() - t0
         # in run.json's timing_s: engine-thread time spent logging, the final flush included
         result.timing["rerun_logging"] = self.seconds
@@ -294,8 +307,20 @@ class RerunSink:
     def close(self) -> None:
         """Flush and close the stream's sinks (an .rrd file gets its footer): the owner of the
         stream calls this once the run is over."""
-        self.stream.flush()
+        self._flush()
         self.stream.disconnect()
+
+    def _flush(self) -> None:
+        """Flush the stream; a viewer that went away or never listened costs the live view,
+        never the run: a warning, and the run's outputs are written as usual."""
+        if getattr(self, "failed", False):
+            return
+        try:
+            self.stream.flush()
+        except RuntimeError as exc:
+            self.failed = True
+            warnings.warn(f"rerun: the live stream failed ({exc}); the run goes on and writes its outputs",
+                          stacklevel=2)
 
     # -- logging ----------------------------------------------------------------------------
     def _time(self, shift: int) -> None:

@@ -116,6 +116,16 @@ def test_bad_live_options_are_errors_and_keep_earlier_outputs(tmp_path, capsys):
     assert (out / "draw.parquet").read_bytes() == before
 
 
+def test_spawning_a_viewer_without_a_display_says_what_to_do_instead(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr("sys.platform", "linux")
+    assert main(["run", str(CASE), "--out", str(tmp_path / "run"), "--quiet", "--shifts", "3", "--rerun"]) == 2
+    err = capsys.readouterr().err
+    assert "no display" in err and "--rerun-save" in err
+    assert not (tmp_path / "run").exists()
+
+
 def test_helpers():
     assert default_every(2819) == 8 and default_every(10) == 1
     tris = grid_mesh(3, 4)

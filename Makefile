@@ -17,8 +17,8 @@ demo: $(BIN)/.installed
 	$(BIN)/caveflow compare schedules/salvador_55 --out out/salvador_55 --realisations 4
 	$(BIN)/caveflow diagnose schedules/concealed_demo --out out/concealed_demo --quiet
 
-test: $(BIN)/.installed
-	$(BIN)/python -m pytest -q
+test: $(BIN)/.installed          # two workers (pytest-xdist): the longest tests start first, see tests/conftest.py
+	$(BIN)/python -m pytest -q -n 2
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check core plugins tests benchmarks schedules examples

@@ -71,20 +71,37 @@ def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
 
 
 # ---- the validation suite's record of measured vs published values (tests/validation) ----
-_RESULTS: list[tuple[str, str, str, str]] = []
+VALIDATION = "caveflow_validation"
+
+# the longest tests, started first so that with `pytest -n 2` (make test) one worker runs
+# them while the other runs everything else; in seconds as measured, longest first
+LONGEST = ("test_fast_confusion_one_blind_trial_per_class",
+           "test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract",
+           "test_committed_tables_and_recordings_are_what_the_script_makes",
+           "test_flow_zone_is_2_7_to_3_drawpoint_widths_with_the_default_n_and_threshold")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: n for n, name in enumerate(LONGEST)}
+    items.sort(key=lambda item: rank.get(item.originalname or item.name, len(LONGEST)))
 
 
 @pytest.fixture
-def record():
+def record(request):
+    """Record a validation figure (check, measured, expected, source) for the summary at the
+    end of the run; kept on the test's report so it survives pytest-xdist's workers."""
     def _record(check: str, measured: str, expected: str, source: str) -> None:
-        _RESULTS.append((check, measured, expected, source))
+        request.node.user_properties.append((VALIDATION, (check, measured, expected, source)))
     return _record
 
 
 def pytest_terminal_summary(terminalreporter):
-    if not _RESULTS:
+    rows = [value for reports in terminalreporter.stats.values() for rep in reports
+            if getattr(rep, "when", None) == "call"
+            for key, value in getattr(rep, "user_properties", []) if key == VALIDATION]
+    if not rows:
         return
     tr = terminalreporter
     tr.section("caveflow validation: measured vs published")
-    for check, measured, expected, source in _RESULTS:
+    for check, measured, expected, source in rows:
         tr.write_line(f"{check}: measured {measured}; expected {expected} ({source})")

@@ -473,6 +473,12 @@ def view_run(out_dir: str | Path, stream) -> dict[str, int]:
 
     st = stream
     st.log("cave", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    grid = record.get("grid") or {}
+    if {"origin_m", "cell_size_m", "shape"} <= set(grid):  # the block model's extent, from run.json
+        size = np.multiply(grid["cell_size_m"], grid["shape"])
+        lo = np.subtract(grid["origin_m"], np.multiply(grid["cell_size_m"], 0.5))
+        st.log("cave/grid", rr.Boxes3D(mins=[lo], sizes=[size], colors=[(150, 150, 150)],
+                                       labels=[str((record.get("config") or {}).get("name", ""))]), static=True)
     width = dps["width"].to_numpy(np.float32) / 2 if "width" in dps else np.full(len(ids), 1.0, np.float32)
     _log_drawpoints_static(rr, st, dps[["x", "y", "z"]].to_numpy(np.float32), ids, width)
     codes = {s: i for i, s in enumerate(STATUS_COLOURS)}

@@ -97,6 +97,7 @@ def test_view_turns_a_finished_run_into_a_recording(tmp_path):
     assert {"shift", "date"} <= timelines
     assert rows["/series/grade"] == n_shifts and rows["/cave/drawpoints"] == n_shifts
     assert shifts["/series/dilution_pct"] == set(draw["shift"].astype(int))
+    assert "Boxes3D:half_sizes" in components["/cave/grid"]  # the grid's extent, from run.json
     events = pd.read_parquet(out / "events.parquet")
     assert rows.get("/events", 0) == len(events)
     # old runs without drawpoints.parquet still view, from the case run.json names

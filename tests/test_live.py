@@ -100,9 +100,15 @@ def test_view_turns_a_finished_run_into_a_recording(tmp_path):
     assert "Boxes3D:half_sizes" in components["/cave/grid"]  # the grid's extent, from run.json
     events = pd.read_parquet(out / "events.parquet")
     assert rows.get("/events", 0) == len(events)
-    # old runs without drawpoints.parquet still view, from the case run.json names
+    # old runs without drawpoints.parquet still view, from the case run.json names; without
+    # the Parquet tables, from events.mcap
     (out / "drawpoints.parquet").unlink()
     assert main(["view", str(out), "--save", str(tmp_path / "again.rrd")]) == 0
+    (out / "draw.parquet").unlink()
+    (out / "events.parquet").unlink()
+    assert main(["view", str(out), "--save", str(tmp_path / "mcap.rrd")]) == 0
+    _, _, _, from_mcap = read_rrd(tmp_path / "mcap.rrd")
+    assert from_mcap["/series/grade"] == n_shifts and from_mcap.get("/events", 0) == len(events)
 
 
 def test_bad_live_options_are_errors_and_keep_earlier_outputs(tmp_path, capsys):

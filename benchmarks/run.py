@@ -16,7 +16,7 @@ Keys (all measured in this invocation, on this machine):
 * ``scaling``: replay wall time as cells, drawpoints and tonnes drawn grow (three sizes each);
 * ``rerun_overhead_pct``: how much longer ``caveflow run --rerun-save FILE.rrd`` (default
   frame settings; the same logging as streaming to a viewer) takes than ``caveflow run``,
-  whole process, median of alternating repetitions, on the shipped cases and a generated
+  whole process, median of 5 alternating repetitions (``--reps``), on the shipped cases and a generated
   1/16 panel cave; the largest of them, and each case's replay-only figure too.
 
 Every group of figures carries ``cpu_steal_pct``: the share of the machine's CPU time the
@@ -248,13 +248,13 @@ def scaling(quick: bool) -> dict:
 
 # ---- live streaming to Rerun ---------------------------------------------------------------
 
-def rerun_overhead(tmp: Path, quick: bool) -> dict:
+def rerun_overhead(tmp: Path, quick: bool, reps: int | None = None) -> dict:
     """Whole-process wall time of `caveflow run` with and without `--rerun-save`, alternating."""
     cases = {"teniente_30x15": REPO / "schedules" / "teniente_30x15"}
     if not quick:
         cases["salvador_55"] = REPO / "schedules" / "salvador_55"
         cases["panel_1_16"] = panel_cave(tmp / "panel_rerun", n_drifts=5, per_drift=5, draw_mt=10.0)
-    reps = 1 if quick else 3
+    reps = reps or (1 if quick else 5)
     out: dict = {"reps": reps, "cases": {}}
     for name, folder in cases.items():
         plain, live, replay_plain, replay_live, logging = [], [], [], [], []
@@ -290,6 +290,8 @@ def main() -> None:
     ap.add_argument("--keep", type=Path, default=None, help="keep the generated cases in this folder")
     ap.add_argument("--only", choices=("startup", "kernel", "panel", "grid", "scaling", "rerun"), action="append",
                     help="measure only these groups (repeatable); default all")
+    ap.add_argument("--reps", type=int, default=None,
+                    help="alternating repetitions of each case in the rerun group (default 5; 1 with --quick)")
     a = ap.parse_args()
     want = set(a.only or ("startup", "kernel", "panel", "grid", "scaling", "rerun"))
     t0 = time.perf_counter()
@@ -314,7 +316,7 @@ def main() -> None:
         if "scaling" in want:
             out["scaling"] = measured(scaling, a.quick)
         if "rerun" in want:
-            out["rerun"] = measured(rerun_overhead, tmp, a.quick)
+            out["rerun"] = measured(rerun_overhead, tmp, a.quick, a.reps)
             out["rerun_overhead_pct"] = out["rerun"]["rerun_overhead_pct"]
     finally:
         if tmp_ctx:

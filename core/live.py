@@ -56,6 +56,7 @@ FRAMES = 400  # default: about this many frames per run, so a multi-year replay 
 MAX_POINTS = 20_000
 BUDGET = 0.02  # default: logging takes at most about this share of the engine thread's time
 SURFACE_SIDE = 120
+PENDING_MAX = 256  # shifts kept between folds of the series' last values
 
 
 def require_rerun():
@@ -259,6 +260,7 @@ class RerunSink:
         dps = case.drawpoints.set_index("id").loc[fp.ids]
         dp_xyz = np.stack([dps["x"], dps["y"], dps["z"]], 1).astype(np.float32)
         self.last = {m: np.full(fp.n, np.nan) for m, _ in METRICS}
+        self.pending: list[tuple[np.ndarray, ...]] = []
         lo = [geom.lower_edge(a) for a in range(3)]
         hi = [geom.upper_edge(a) for a in range(3)]
         nx, ny, _ = geom.shape
@@ -283,11 +285,11 @@ class RerunSink:
     @hookimpl
     def caveflow_shift_finished(self, run, tally) -> None:
         t0 = time.perf_counter()
-        drew = tally.tonnes > 0
-        for metric, _ in METRICS:
-            vals = getattr(tally, metric)
-            ok = np.isfinite(vals) & (drew | (metric == "pct_column"))
-            self.last[metric][ok] = vals[ok]
+        # the tally's arrays are the shift's own: kept, and folded into the last values at
+        # the next frame in one vectorised pass (per shift this costs an append)
+        self.pending.append((tally.tonnes, *(getattr(tally, m) for m, _ in METRICS)))
+        if len(self.pending) >= PENDING_MAX:
+            self._fold()
         self.since += 1
         self.seconds += time.perf_counter() - t0
         due = self.since >= self.step and (self.every is not None or t0 >= self.next_at)
@@ -303,6 +305,22 @@ class RerunSink:
         self.seconds += time.perf_counter() - t0
         # in run.json's timing_s: engine-thread time spent logging, the final flush included
         result.timing["rerun_logging"] = self.seconds
+
+    def _fold(self) -> None:
+        """Bring `last` (each drawpoint's value at its last shift drawn) up to date with the
+        shifts kept since the previous fold."""
+        if not self.pending:
+            return
+        drew = np.stack([p[0] for p in self.pending]) > 0
+        k = drew.shape[0]
+        for n, (metric, _) in enumerate(METRICS, 1):
+            v = np.stack([p[n] for p in self.pending])
+            ok = np.isfinite(v) & (drew | (metric == "pct_column"))
+            seen = ok.any(axis=0)
+            row = k - 1 - np.argmax(ok[::-1], axis=0)
+            cols = np.flatnonzero(seen)
+            self.last[metric][cols] = v[row[cols], cols]
+        self.pending.clear()
 
     def close(self) -> None:
         """Flush and close the stream's sinks (an .rrd file gets its footer): the owner of the
@@ -358,6 +376,7 @@ class RerunSink:
         self._time(shift)
         self.frames.append(int(shift))
         st.log("cave/drawpoints", rr.Points3D.from_fields(class_ids=np.asarray(status, np.uint16)))
+        self._fold()
         for metric, _ in METRICS:
             st.log(f"series/{metric}", rr.Scalars(self.last[metric]))
 

@@ -61,6 +61,26 @@ def test_a_recorded_run_has_the_cave_the_series_and_the_events_on_both_time_line
     assert "Mesh3D:triangle_indices" in components["/cave/surface"]
     assert "Mesh3D:vertex_positions" in components["/cave/surface"]
     assert len(RrdReader(rrd).blueprints()) == 1  # opens on the caveflow layout
+    # the series hold each drawpoint's value at its last shift drawn up to the frame
+    draw = pd.read_parquet(out / "draw.parquet")
+    drawn_rows = draw[draw["tonnes"] > 0].sort_values("shift")
+    ids = list(pd.read_parquet(out / "drawpoints.parquet")["id"])
+    checked = 0
+    for chunk in RrdReader(rrd).store().stream():
+        metric = chunk.entity_path.removeprefix("/series/")
+        if metric not in ("grade", "pct_column") or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch().to_pandas()
+        for frame, values in zip(batch["shift"], batch["Scalars:scalars"], strict=True):
+            if frame == first:  # the state before the first draw: nothing drawn yet
+                assert np.isnan(np.asarray(values, float)).all()
+                continue
+            upto = drawn_rows[drawn_rows["shift"] <= frame].groupby("drawpoint")[metric].last()
+            want = upto.reindex(ids)
+            want = (want.fillna(0.0) if metric == "pct_column" else want).to_numpy(float)  # 0 % until drawn
+            assert np.allclose(np.asarray(values, float), want, equal_nan=True), (metric, frame)
+            checked += 1
+    assert checked == 2 * (len(expected) - 1)
 
 
 def test_the_voxel_cloud_is_bounded_and_every_event_is_logged_at_its_shift(tmp_path):

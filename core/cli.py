@@ -107,14 +107,14 @@ def _rerun_sink(args: argparse.Namespace, name: str):
 def cmd_view(args: argparse.Namespace) -> int:
     from .live import open_stream, run_tables, view_run
 
-    draw, _, _, record = run_tables(args.out_dir)  # fails early, before a viewer opens
-    name = (record.get("config") or {}).get("name") or Path(args.out_dir).name
+    tables = run_tables(args.out_dir)  # read once, and before a viewer opens: bad input fails first
+    name = (tables.record.get("config") or {}).get("name") or Path(args.out_dir).name
     if args.save and Path(args.save).is_dir():
         raise CaseError(args.save, "--save names a folder; expected a file such as run.rrd")
     stream = open_stream(name, spawn=not (args.save or args.connect), save=args.save,
                          connect=args.connect)
     try:
-        n = view_run(args.out_dir, stream)
+        n = view_run(tables, stream)
     finally:
         stream.disconnect()
     where = args.save or args.connect or "the viewer"

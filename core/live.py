@@ -36,22 +36,22 @@ import time
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numba
 import numpy as np
 import pandas as pd
 
 from .errors import CaseError
+from .grid import GRANULAR
 from .hookspecs import hookimpl
 
-GRANULAR = 0
 STATUS_COLOURS = {  # matches engine.STATUS order
     "open": (46, 160, 67), "diluting": (230, 145, 20), "shut": (200, 40, 40), "hung_up": (140, 70, 200)}
 ORE_COLOURS = ((70, 130, 200), (60, 170, 170), (120, 110, 210), (90, 160, 110))
 DILUTION_COLOURS = ((205, 80, 50), (180, 120, 60), (220, 170, 60), (160, 70, 90))
 EVENT_LEVELS = {"shut_off": "WARN", "hang_up": "WARN", "not_drawn": "WARN", "dilution_entry": "INFO"}
-METRICS = (("grade", "grade"), ("dilution_pct", "dilution %"), ("pct_column", "% of column"))
+METRICS = {"grade": "Grade", "dilution_pct": "Dilution %", "pct_column": "% of column"}  # series: view title
 FRAMES = 400  # default: about this many frames per run, so a multi-year replay stays smooth
 MAX_POINTS = 20_000
 BUDGET = 0.02  # default: logging takes at most about this share of the engine thread's time
@@ -156,9 +156,7 @@ def blueprint():
         rrb.Horizontal(
             rrb.Spatial3DView(origin="/cave", name="Cave"),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="/series/grade", name="Grade"),
-                rrb.TimeSeriesView(origin="/series/dilution_pct", name="Dilution %"),
-                rrb.TimeSeriesView(origin="/series/pct_column", name="% of column"),
+                *(rrb.TimeSeriesView(origin=f"/series/{metric}", name=title) for metric, title in METRICS.items()),
                 rrb.TextLogView(origin="/events", name="Events"),
                 row_shares=[2, 2, 1, 2],
             ),
@@ -206,6 +204,18 @@ def application_name(name: str) -> str:
     return "caveflow-" + re.sub(r"[^A-Za-z0-9_-]+", "-", name).strip("-")
 
 
+def event_lines(drawpoints, kinds, values, details) -> tuple[list[str], list[str]]:
+    """The event log's text and level of each event (live and `view` alike)."""
+    text = [f"{d}: {k.replace('_', ' ')} ({float(v):.4g}) {t}" for d, k, v, t in
+            zip(drawpoints, kinds, values, details, strict=True)]
+    return text, [EVENT_LEVELS.get(k, "DEBUG") for k in kinds]
+
+
+def _log_grid_box(rr, st, lower, size, label: str) -> None:
+    """The block model's extent (m), a grey box, static."""
+    st.log("cave/grid", rr.Boxes3D(mins=[lower], sizes=[size], colors=[(150, 150, 150)], labels=[label]), static=True)
+
+
 def _dates(schedule: pd.DataFrame) -> dict[int, Any]:
     if "date" not in schedule:
         return {}
@@ -237,6 +247,7 @@ class RerunSink:
         self.budget = float(budget)
         self.frames: list[int] = []  # shifts logged as frames
         self.seconds = 0.0           # engine-thread time spent logging
+        self.failed = False          # the stream failed (a viewer went away): log no more flushes
 
     # -- hooks ------------------------------------------------------------------------------
     @hookimpl
@@ -259,10 +270,8 @@ class RerunSink:
         self.geom_cell = np.array(geom.cell_size, np.float64)
         dps = case.drawpoints.set_index("id").loc[fp.ids]
         dp_xyz = np.stack([dps["x"], dps["y"], dps["z"]], 1).astype(np.float32)
-        self.last = {m: np.full(fp.n, np.nan) for m, _ in METRICS}
+        self.last = {m: np.full(fp.n, np.nan) for m in METRICS}
         self.pending: list[tuple[np.ndarray, ...]] = []
-        lo = [geom.lower_edge(a) for a in range(3)]
-        hi = [geom.upper_edge(a) for a in range(3)]
         nx, ny, _ = geom.shape
         self.si = np.unique(np.linspace(0, nx - 1, min(nx, self.surface_side)).round().astype(np.int64))
         self.sj = np.unique(np.linspace(0, ny - 1, min(ny, self.surface_side)).round().astype(np.int64))
@@ -270,14 +279,14 @@ class RerunSink:
         self.sy = np.tile(geom.origin[1] + geom.cell_size[1] * self.sj, len(self.si)).astype(np.float32)
 
         st.log("cave", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        st.log("cave/grid", rr.Boxes3D(mins=[lo], sizes=[np.subtract(hi, lo)], colors=[(150, 150, 150)],
-                                       labels=[case.name]), static=True)
+        lower = [geom.lower_edge(a) for a in range(3)]
+        _log_grid_box(rr, st, lower, np.subtract([geom.upper_edge(a) for a in range(3)], lower), case.name)
         _log_drawpoints_static(rr, st, dp_xyz, fp.ids, np.maximum(fp.width / 2, 0.5 * min(geom.cell_size[:2])))
         # the surface's topology never changes: its triangles are static, each frame moves the vertices
         st.log("cave/surface", rr.Mesh3D.from_fields(triangle_indices=grid_mesh(len(self.si), len(self.sj))),
                static=True)
         st.log("cave/moved", rr.Points3D.from_fields(radii=np.float32(0.5 * min(geom.cell_size))), static=True)
-        for metric, _ in METRICS:
+        for metric in METRICS:
             st.log(f"series/{metric}", rr.SeriesLines(names=fp.ids, widths=1.0), static=True)
         self.seconds += time.perf_counter() - t0
         self._frame(run, int(shifts.min()) if len(shifts) else 0, np.zeros(fp.n, np.int64))
@@ -287,7 +296,7 @@ class RerunSink:
         t0 = time.perf_counter()
         # the tally's arrays are the shift's own: kept, and folded into the last values at
         # the next frame in one vectorised pass (per shift this costs an append)
-        self.pending.append((tally.tonnes, *(getattr(tally, m) for m, _ in METRICS)))
+        self.pending.append((tally.tonnes, *(getattr(tally, m) for m in METRICS)))
         if len(self.pending) >= PENDING_MAX:
             self._fold()
         self.since += 1
@@ -313,7 +322,7 @@ class RerunSink:
             return
         drew = np.stack([p[0] for p in self.pending]) > 0
         k = drew.shape[0]
-        for n, (metric, _) in enumerate(METRICS, 1):
+        for n, metric in enumerate(METRICS, 1):
             v = np.stack([p[n] for p in self.pending])
             ok = np.isfinite(v) & (drew | (metric == "pct_column"))
             seen = ok.any(axis=0)
@@ -331,7 +340,7 @@ class RerunSink:
     def _flush(self) -> None:
         """Flush the stream; a viewer that went away or never listened costs the live view,
         never the run: a warning, and the run's outputs are written as usual."""
-        if getattr(self, "failed", False):
+        if self.failed:
             return
         try:
             self.stream.flush()
@@ -358,8 +367,8 @@ class RerunSink:
         rr = self.rr
         ids = run.footprint.ids
         shifts = np.array([e[0] for e in new], np.int64)
-        text = [f"{ids[d]}: {kind.replace('_', ' ')} ({value:.4g}) {detail}" for _, d, kind, value, detail in new]
-        level = [EVENT_LEVELS.get(e[2], "DEBUG") for e in new]
+        text, level = event_lines([ids[e[1]] for e in new], [e[2] for e in new], [e[3] for e in new],
+                                  [e[4] for e in new])
         times = [rr.TimeColumn("shift", sequence=shifts)]
         if self.dates:
             dates = [self.dates.get(int(v)) for v in shifts]
@@ -377,7 +386,7 @@ class RerunSink:
         self.frames.append(int(shift))
         st.log("cave/drawpoints", rr.Points3D.from_fields(class_ids=np.asarray(status, np.uint16)))
         self._fold()
-        for metric, _ in METRICS:
+        for metric in METRICS:
             st.log(f"series/{metric}", rr.Scalars(self.last[metric]))
 
         stride = max(1, math.ceil(count_moved(grid.origin) / self.max_points))
@@ -429,7 +438,17 @@ def _mcap_tables(path: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     return pd.DataFrame(draw), pd.DataFrame(events)
 
 
-def run_tables(out_dir: str | Path) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame, dict]:
+class RunTables(NamedTuple):
+    """A finished run's outputs as `view` needs them."""
+
+    folder: Path
+    draw: pd.DataFrame
+    events: pd.DataFrame
+    drawpoints: pd.DataFrame
+    record: dict
+
+
+def run_tables(out_dir: str | Path) -> RunTables:
     """(draw, events, drawpoints, run record) of a finished run's output folder. The draw and
     event tables come from the Parquet files, else from `events.mcap`; drawpoint positions from
     `drawpoints.parquet`, else from the case named in `run.json`."""
@@ -460,20 +479,20 @@ def run_tables(out_dir: str | Path) -> tuple[pd.DataFrame, pd.DataFrame, pd.Data
             raise CaseError(out, "no drawpoints.parquet, and the case named in run.json "
                             f"({case_path or 'none'}) is not here: cannot place the drawpoints")
         dps = load_case(case_path).drawpoints
-    return draw, events, dps, record
+    return RunTables(out, draw, events, dps, record)
 
 
-def view_run(out_dir: str | Path, stream) -> dict[str, int]:
-    """Log a finished run's outputs to `stream` (columns at once: `send_columns`). Returns the
-    counts logged: shifts, drawpoints, events."""
+def view_run(tables: RunTables, stream) -> dict[str, int]:
+    """Log a finished run's outputs (`run_tables`) to `stream`, columns at once
+    (`send_columns`). Returns the counts logged: shifts, drawpoints, events."""
     rr = require_rerun()
-    draw, events, dps, record = run_tables(out_dir)
+    draw, events, dps, record = tables.draw, tables.events, tables.drawpoints, tables.record
     ids = list(dict.fromkeys(dps["id"].astype(str)))
     dps = dps.assign(id=dps["id"].astype(str)).set_index("id").loc[ids]
     draw = draw.assign(drawpoint=draw["drawpoint"].astype(str))
     unknown = sorted(set(draw["drawpoint"]) - set(ids))
     if unknown:
-        raise CaseError(Path(out_dir) / "draw.parquet", f"drawpoints not in the drawpoint table: {unknown[:5]}",
+        raise CaseError(tables.folder / "draw.parquet", f"drawpoints not in the drawpoint table: {unknown[:5]}",
                         column="drawpoint")
     shifts = np.sort(draw["shift"].unique()).astype(np.int64)
     pos = {d: i for i, d in enumerate(ids)}
@@ -485,43 +504,40 @@ def view_run(out_dir: str | Path, stream) -> dict[str, int]:
         if d.notna().all():
             times.append(rr.TimeColumn("date", timestamp=d.to_numpy().astype("datetime64[ns]")))
 
-    def matrix(values: np.ndarray, fill_forward: bool) -> np.ndarray:
+    def held(values: np.ndarray) -> np.ndarray:
+        """(shifts, drawpoints): each drawpoint's value at its rows, held until its next."""
         m = np.full((len(shifts), len(ids)), np.nan)
         m[row, col] = values
-        return pd.DataFrame(m).ffill().to_numpy() if fill_forward else m
+        return pd.DataFrame(m).ffill().to_numpy()
 
     st = stream
     st.log("cave", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     grid = record.get("grid") or {}
     if {"origin_m", "cell_size_m", "shape"} <= set(grid):  # the block model's extent, from run.json
-        size = np.multiply(grid["cell_size_m"], grid["shape"])
-        lo = np.subtract(grid["origin_m"], np.multiply(grid["cell_size_m"], 0.5))
-        st.log("cave/grid", rr.Boxes3D(mins=[lo], sizes=[size], colors=[(150, 150, 150)],
-                                       labels=[str((record.get("config") or {}).get("name", ""))]), static=True)
+        _log_grid_box(rr, st, np.subtract(grid["origin_m"], np.multiply(grid["cell_size_m"], 0.5)),
+                      np.multiply(grid["cell_size_m"], grid["shape"]), str((record.get("config") or {}).get("name", "")))
     width = dps["width"].to_numpy(np.float32) / 2 if "width" in dps else np.full(len(ids), 1.0, np.float32)
     _log_drawpoints_static(rr, st, dps[["x", "y", "z"]].to_numpy(np.float32), ids, width)
     codes = {s: i for i, s in enumerate(STATUS_COLOURS)}
-    status = np.full((len(shifts), len(ids)), np.nan)
-    status[row, col] = draw["status"].map(codes).to_numpy(float) if "status" in draw else 0
-    status = pd.DataFrame(status).ffill().fillna(0).to_numpy(np.uint16)
+    status = held(draw["status"].map(codes).to_numpy(float) if "status" in draw else np.zeros(len(draw)))
+    status = np.nan_to_num(status).astype(np.uint16)  # open until first drawn
     st.send_columns("cave/drawpoints", indexes=times,
                     columns=rr.Points3D.columns(class_ids=status.ravel()).partition([len(ids)] * len(shifts)))
-    for metric, _ in METRICS:
+    for metric in METRICS:
         if metric not in draw:
             continue
         values = draw[metric].to_numpy(float)
         if metric != "pct_column" and "tonnes" in draw:
             values = np.where(draw["tonnes"].to_numpy(float) > 0, values, np.nan)
-        m = matrix(values, fill_forward=True)
+        m = held(values)
         st.log(f"series/{metric}", rr.SeriesLines(names=ids, widths=1.0), static=True)
         st.send_columns(f"series/{metric}", indexes=times,
                         columns=rr.Scalars.columns(scalars=m.ravel()).partition([len(ids)] * len(shifts)))
     n_events = 0
     if len(events):
         ev = events.sort_values("shift", kind="stable")
-        text = [f"{d}: {k.replace('_', ' ')} ({v:.4g}) {t}" for d, k, v, t in
-                zip(ev["drawpoint"], ev["kind"], ev["value"].astype(float), ev.get("detail", ""), strict=True)]
-        level = [EVENT_LEVELS.get(k, "DEBUG") for k in ev["kind"]]
+        details = ev["detail"] if "detail" in ev else [""] * len(ev)
+        text, level = event_lines(ev["drawpoint"], ev["kind"], ev["value"], details)
         ev_times = [rr.TimeColumn("shift", sequence=ev["shift"].to_numpy(np.int64))]
         st.send_columns("events", indexes=ev_times, columns=rr.TextLog.columns(text=text, level=level))
         n_events = len(ev)

@@ -182,15 +182,14 @@ def write_charts(result: RunResult, tables: dict[str, pd.DataFrame], folder: Pat
         try:
             height = recovery_at_cutoff(tables["recovery_curve"], float(cutoff)).height_m
         except ValueError:
-            height = None
+            pass  # the run never drew below the cut-off: no mark
     save(recovery_chart(tables["recovery"], tables["recovery_curve"], height,
                         f"{name}: recovery curves (seed Fig. 8)"), folder / "recovery.png")
 
 
 def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None = None,
-                  plugin_problems: list[str] | None = None, *, charts: bool = True) -> Path:
-    """Write all outputs into `out_dir`, replacing earlier ones only once all are written
-    (`charts`: also the PNG charts)."""
+                  plugin_problems: list[str] | None = None) -> Path:
+    """Write all outputs into `out_dir`, replacing earlier ones only once all are written."""
     out = Path(out_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -204,8 +203,7 @@ def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None
         tables = mixing_and_recovery(result)
         for name, table in tables.items():
             write_parquet(table, None, tmp / f"{name}.parquet")
-        if charts:
-            write_charts(result, tables, tmp)
+        write_charts(result, tables, tmp)
         record = run_record(result, argv)
         record["recovery"] = achieved_recovery(result)
         record["plugin_problems"] = list(plugin_problems or [])

@@ -74,7 +74,8 @@ def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
 VALIDATION = "caveflow_validation"
 
 # the longest tests, started first so that with `pytest -n 2` (make test) one worker runs
-# them while the other runs everything else; in seconds as measured, longest first
+# them while the other runs everything else; longest first (254, 46, 15 and 13 s in the
+# --durations of one run)
 LONGEST = ("test_fast_confusion_one_blind_trial_per_class",
            "test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract",
            "test_committed_tables_and_recordings_are_what_the_script_makes",

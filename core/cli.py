@@ -92,20 +92,32 @@ def _rerun_sink(args: argparse.Namespace, name: str):
     """The Rerun observer asked for by --rerun / --rerun-save / --rerun-connect, else None."""
     if not (args.rerun or args.rerun_save or args.rerun_connect):
         return None
-    from .live import RerunSink, open_stream
+    from .live import RerunSink
+    from .rerun_log import FrameWriter, ProcessWriter, open_stream
 
     if args.rerun_every is not None and args.rerun_every < 1:
         raise CaseError("--rerun-every", f"{args.rerun_every}: expected a whole number of shifts >= 1")
     if args.rerun_points < 1:
         raise CaseError("--rerun-points", f"{args.rerun_points}: expected a whole number >= 1")
-    if args.rerun_save and Path(args.rerun_save).is_dir():
-        raise CaseError(args.rerun_save, "--rerun-save names a folder; expected a file such as run.rrd")
-    stream = open_stream(name, spawn=args.rerun, save=args.rerun_save, connect=args.rerun_connect)
-    return RerunSink(stream, every=args.rerun_every, max_points=args.rerun_points)
+    if args.rerun_save:
+        save = Path(args.rerun_save)
+        if save.is_dir():
+            raise CaseError(save, "--rerun-save names a folder; expected a file such as run.rrd")
+        try:  # a recording that cannot be written stops the run before it starts
+            save.parent.mkdir(parents=True, exist_ok=True)
+            save.touch()
+        except OSError as exc:
+            raise CaseError(save, f"--rerun-save: cannot write here ({exc.strerror or exc})") from exc
+    if args.rerun:  # a viewer to spawn: opened here, so a missing display or viewer stops the run first
+        writer = FrameWriter(open_stream(name, spawn=True, save=args.rerun_save, connect=args.rerun_connect))
+    else:  # the SDK is imported, and frames logged, by a child process on the other core
+        writer = ProcessWriter(name, save=args.rerun_save, connect=args.rerun_connect)
+    return RerunSink(writer, every=args.rerun_every, max_points=args.rerun_points)
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from .live import open_stream, run_tables, view_run
+    from .live import run_tables, view_run
+    from .rerun_log import open_stream
 
     tables = run_tables(args.out_dir)  # read once, and before a viewer opens: bad input fails first
     name = (tables.record.get("config") or {}).get("name") or Path(args.out_dir).name
@@ -170,6 +182,37 @@ def cmd_compare(args: argparse.Namespace) -> int:
     print_summary(c, case.name, sys.stdout)
     print(f"{args.realisations} realisations on {executor.name} in {time.perf_counter() - t:.1f} s; "
           f"outputs in {args.out}/: {', '.join(files)}")
+    return 0
+
+
+def cmd_strategies(args: argparse.Namespace) -> int:
+    from .case import load_case
+    from .strategies import read_study, run_study, summarise
+    from .strategies_report import print_summary, write_study
+
+    case = load_case(args.case, args.set)
+    study = read_study(args.strategies, case.config)
+    if args.realisations is not None:
+        if args.realisations < 2:
+            raise CaseError(args.strategies, f"--realisations {args.realisations}: expected 2 or more (the "
+                            "intervals need pairs)")
+        study.realisations = args.realisations
+    if args.set:  # the user's overrides apply under every strategy's
+        for s in study.strategies:
+            s.overrides = tuple(args.set) + s.overrides
+    seed = case.config["seed"] if args.seed is None else args.seed
+    t = time.perf_counter()
+    executor = _executor(args)
+    try:
+        runs = run_study(str(case.path), study, executor, independent=args.independent, seed=seed)
+    finally:
+        executor.close()
+    wall = time.perf_counter() - t
+    summary = summarise(runs, study)
+    files = write_study(summary, runs, study, case.name, Path(args.out), wall, args.independent)
+    print_summary(summary, study, sys.stdout)
+    print(f"{len(study.strategies)} strategies x {study.realisations} realisations on {executor.name} in "
+          f"{wall:.1f} s; outputs in {args.out}/: {', '.join(files)}")
     return 0
 
 
@@ -367,6 +410,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     many_args(p)
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("strategies", help="run shut-off and draw strategies side by side (common random numbers)")
+    case_args(p)
+    p.add_argument("--strategies", required=True, metavar="FILE.toml", help="the strategies to compare (see README)")
+    p.add_argument("--out", required=True, help="output folder (strategies.parquet, strategies.png, report.html)")
+    many_args(p)
+    p.add_argument("--independent", action="store_true",
+                   help="give each strategy seeds of its own instead of common random numbers (to measure them)")
+    p.set_defaults(func=cmd_strategies, realisations=None)
 
     p = sub.add_parser("calibrate", help="fit the base model's parameters to the recordings, judged on later shifts")
     case_args(p)

@@ -18,8 +18,10 @@ one):
   log at the shift it happened, whether or not that shift is a logged frame (sent in one
   batch with each frame).
 
-The grid is only read, between shifts, on the engine's thread. Rerun batches and writes on
-its own thread; `benchmarks/run.py --only rerun` measures what streaming costs a run.
+The grid is only read, between shifts, on the engine's thread: the sink takes each frame's
+arrays and hands them to a writer (`rerun_log`). With `--rerun-save` and `--rerun-connect`
+that is a child process which imports the SDK (~0.4 s of Python), opens the recording and
+logs, on the second core; `benchmarks/run.py --only rerun` measures what streaming costs.
 
 `view_run(out_dir, stream)` logs a finished run's outputs (draw and event tables, Parquet or
 MCAP) the same way, without the voxel cloud and surface (a run's outputs hold no grid state).
@@ -28,12 +30,7 @@ MCAP) the same way, without the voxel cloud and surface (a run's outputs hold no
 from __future__ import annotations
 
 import math
-import os
-import re
-import shutil
-import sys
 import time
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -45,27 +42,22 @@ import pandas as pd
 from .errors import CaseError
 from .grid import GRANULAR
 from .hookspecs import hookimpl
+from .rerun_log import (
+    METRICS,
+    STATUS_COLOURS,
+    event_lines,
+    log_drawpoints_static,
+    log_grid_box,
+    require_rerun,
+)
 
-STATUS_COLOURS = {  # matches engine.STATUS order
-    "open": (46, 160, 67), "diluting": (230, 145, 20), "shut": (200, 40, 40), "hung_up": (140, 70, 200)}
 ORE_COLOURS = ((70, 130, 200), (60, 170, 170), (120, 110, 210), (90, 160, 110))
 DILUTION_COLOURS = ((205, 80, 50), (180, 120, 60), (220, 170, 60), (160, 70, 90))
-EVENT_LEVELS = {"shut_off": "WARN", "hang_up": "WARN", "not_drawn": "WARN", "dilution_entry": "INFO"}
-METRICS = {"grade": "Grade", "dilution_pct": "Dilution %", "pct_column": "% of column"}  # series: view title
 FRAMES = 400  # default: about this many frames per run, so a multi-year replay stays smooth
 MAX_POINTS = 20_000
 BUDGET = 0.02  # default: logging takes at most about this share of the engine thread's time
 SURFACE_SIDE = 120
 PENDING_MAX = 256  # shifts kept between folds of the series' last values
-
-
-def require_rerun():
-    """The rerun module, or a CaseError (exit status 2) saying how to install it."""
-    try:
-        import rerun as rr
-    except ImportError as exc:  # pragma: no cover - the dev install has it
-        raise CaseError("rerun-sdk", "live streaming needs the Rerun SDK: pip install 'caveflow[rerun]'") from exc
-    return rr
 
 
 def default_every(n_shifts: int, frames: int = FRAMES) -> int:
@@ -141,81 +133,6 @@ def surface_tops(state, origin, ii, jj):
     return h, top
 
 
-def grid_mesh(n_i: int, n_j: int) -> np.ndarray:
-    """Triangle indices (two per cell) of a regular n_i x n_j vertex grid, row-major."""
-    a = (np.arange(n_i - 1)[:, None] * n_j + np.arange(n_j - 1)[None, :]).ravel()
-    return np.concatenate([np.stack([a, a + n_j, a + 1], 1), np.stack([a + 1, a + n_j, a + n_j + 1], 1)]).astype(np.uint32)
-
-
-def blueprint():
-    """The layout the viewer opens on: the cave in 3D on the left; grade, dilution and the
-    event log on the right."""
-    import rerun.blueprint as rrb
-
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(origin="/cave", name="Cave"),
-            rrb.Vertical(
-                *(rrb.TimeSeriesView(origin=f"/series/{metric}", name=title) for metric, title in METRICS.items()),
-                rrb.TextLogView(origin="/events", name="Events"),
-                row_shares=[2, 2, 1, 2],
-            ),
-            column_shares=[3, 2],
-        ),
-        rrb.TimePanel(state="collapsed"),
-        collapse_panels=False,
-    )
-
-
-def open_stream(application_id: str, *, spawn: bool = False, save: str | Path | None = None,
-                connect: str | None = None):
-    """A Rerun recording stream with its sink(s): a spawned viewer, an .rrd file, a running
-    viewer at a gRPC URL (rerun+http://host:9876/proxy). The blueprint goes with each."""
-    rr = require_rerun()
-    stream = rr.RecordingStream(application_name(application_id))
-    bp = blueprint()
-    if save is not None:
-        path = Path(save)
-        if path.parent and not path.parent.exists():
-            path.parent.mkdir(parents=True, exist_ok=True)
-        stream.save(path, default_blueprint=bp)
-    if connect is not None:
-        stream.connect_grpc(connect, default_blueprint=bp)
-    if spawn:
-        # the viewer binary comes with the SDK, beside this interpreter: found even when the
-        # environment is not activated (e.g. .venv/bin/caveflow run ... --rerun)
-        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            raise CaseError("--rerun", "no display to open the Rerun viewer on (neither DISPLAY nor "
-                            "WAYLAND_DISPLAY is set). Record headless with --rerun-save FILE.rrd, or stream to a "
-                            "viewer elsewhere with --rerun-connect URL")
-        here = str(Path(sys.executable).parent)
-        if shutil.which("rerun") is None and shutil.which("rerun", path=here):
-            os.environ["PATH"] = here + os.pathsep + os.environ.get("PATH", "")
-        try:
-            stream.spawn(default_blueprint=bp)
-        except Exception as exc:  # no viewer binary, no display
-            raise CaseError("--rerun", f"could not start the Rerun viewer: {exc}. Record headless "
-                            "with --rerun-save FILE.rrd and open it later with `rerun FILE.rrd`") from exc
-    return stream
-
-
-def application_name(name: str) -> str:
-    """`caveflow-<name>` with only letters, digits, '-' and '_' (what Rerun accepts as is)."""
-    return "caveflow-" + re.sub(r"[^A-Za-z0-9_-]+", "-", name).strip("-")
-
-
-def event_lines(drawpoints, kinds, values, details) -> tuple[list[str], list[str]]:
-    """The event log's text and level of each event (live and `view` alike)."""
-    text = [f"{d}: {k.replace('_', ' ')} ({float(v):.4g}) {t}" for d, k, v, t in
-            zip(drawpoints, kinds, values, details, strict=True)]
-    return text, [EVENT_LEVELS.get(k, "DEBUG") for k in kinds]
-
-
-def _log_grid_box(rr, st, lower, size, label: str) -> None:
-    """The block model's extent (m), a grey box, static."""
-    st.log("cave/grid", rr.Boxes3D(mins=[lower], sizes=[size], colors=[(150, 150, 150)], labels=[label]), static=True)
-
-
 def _dates(schedule: pd.DataFrame) -> dict[int, Any]:
     if "date" not in schedule:
         return {}
@@ -224,7 +141,10 @@ def _dates(schedule: pd.DataFrame) -> dict[int, Any]:
 
 
 class RerunSink:
-    """Observer plugin streaming a run to a Rerun `stream` (see the module docstring).
+    """Observer plugin streaming a run through a `writer` (see the module docstring): a
+    `rerun_log.FrameWriter` on a recording stream of this process, or a
+    `rerun_log.ProcessWriter` whose child process logs. The sink only takes each frame's
+    arrays from the grid, between shifts, on the engine's thread.
 
     Frames: with `every`, exactly every `every` shifts, plus the first and the last (what a
     test or a movie wants). By default (`every=None`) at most one frame each
@@ -235,31 +155,29 @@ class RerunSink:
     then depends on the machine's speed; the run's results never do.
     `max_points`: the voxel cloud's bound; `surface_side`: most surface vertices per axis."""
 
-    def __init__(self, stream, *, every: int | None = None, max_points: int = MAX_POINTS,
+    def __init__(self, writer, *, every: int | None = None, max_points: int = MAX_POINTS,
                  surface_side: int = SURFACE_SIDE, budget: float = BUDGET) -> None:
         if every is not None and every < 1:
             raise ValueError("every must be >= 1")
-        self.rr = require_rerun()
-        self.stream = stream
+        self.writer = writer
         self.every = every
         self.max_points = int(max_points)
         self.surface_side = int(surface_side)
         self.budget = float(budget)
         self.frames: list[int] = []  # shifts logged as frames
         self.seconds = 0.0           # engine-thread time spent logging
-        self.failed = False          # the stream failed (a viewer went away): log no more flushes
+        self.closed = False
 
     # -- hooks ------------------------------------------------------------------------------
     @hookimpl
     def caveflow_run_started(self, run) -> None:
         t0 = time.perf_counter()
-        rr, st = self.rr, self.stream
         case, grid, fp = run.case, run.grid, run.footprint
         geom = grid.geometry
         shifts = case.schedule["shift"].to_numpy()
         self.last_shift = int(shifts.max()) if len(shifts) else 0
         self.step = self.every or default_every(int(len(np.unique(shifts))))
-        self.dates = _dates(case.schedule)
+        self.ids = list(fp.ids)
         self.n_events = 0
         self.since = 0
         self.next_at = 0.0
@@ -275,19 +193,13 @@ class RerunSink:
         nx, ny, _ = geom.shape
         self.si = np.unique(np.linspace(0, nx - 1, min(nx, self.surface_side)).round().astype(np.int64))
         self.sj = np.unique(np.linspace(0, ny - 1, min(ny, self.surface_side)).round().astype(np.int64))
-        self.sx = np.repeat(geom.origin[0] + geom.cell_size[0] * self.si, len(self.sj)).astype(np.float32)
-        self.sy = np.tile(geom.origin[1] + geom.cell_size[1] * self.sj, len(self.si)).astype(np.float32)
-
-        st.log("cave", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        sx = np.repeat(geom.origin[0] + geom.cell_size[0] * self.si, len(self.sj)).astype(np.float32)
+        sy = np.tile(geom.origin[1] + geom.cell_size[1] * self.sj, len(self.si)).astype(np.float32)
         lower = [geom.lower_edge(a) for a in range(3)]
-        _log_grid_box(rr, st, lower, np.subtract([geom.upper_edge(a) for a in range(3)], lower), case.name)
-        _log_drawpoints_static(rr, st, dp_xyz, fp.ids, np.maximum(fp.width / 2, 0.5 * min(geom.cell_size[:2])))
-        # the surface's topology never changes: its triangles are static, each frame moves the vertices
-        st.log("cave/surface", rr.Mesh3D.from_fields(triangle_indices=grid_mesh(len(self.si), len(self.sj))),
-               static=True)
-        st.log("cave/moved", rr.Points3D.from_fields(radii=np.float32(0.5 * min(geom.cell_size))), static=True)
-        for metric in METRICS:
-            st.log(f"series/{metric}", rr.SeriesLines(names=fp.ids, widths=1.0), static=True)
+        size = np.subtract([geom.upper_edge(a) for a in range(3)], lower).tolist()
+        radii = np.maximum(fp.width / 2, 0.5 * min(geom.cell_size[:2])).astype(np.float32)
+        self.writer.start(case.name, self.ids, _dates(case.schedule), lower, size, dp_xyz, radii,
+                          0.5 * min(geom.cell_size), (len(self.si), len(self.sj)), sx, sy)
         self.seconds += time.perf_counter() - t0
         self._frame(run, int(shifts.min()) if len(shifts) else 0, np.zeros(fp.n, np.int64))
 
@@ -310,9 +222,9 @@ class RerunSink:
     def caveflow_run_finished(self, run, result) -> None:
         t0 = time.perf_counter()
         self._events(run)
-        self._flush()
+        self.writer.flush()
         self.seconds += time.perf_counter() - t0
-        # in run.json's timing_s: engine-thread time spent logging, the final flush included
+        # in run.json's timing_s: engine-thread time spent logging
         result.timing["rerun_logging"] = self.seconds
 
     def _fold(self) -> None:
@@ -332,88 +244,47 @@ class RerunSink:
         self.pending.clear()
 
     def close(self) -> None:
-        """Flush and close the stream's sinks (an .rrd file gets its footer): the owner of the
-        stream calls this once the run is over."""
-        self._flush()
-        self.stream.disconnect()
+        """Finish the recording (an .rrd file gets its footer; a child process is waited
+        for): the owner of the sink calls this once the run is over, or has failed."""
+        if not self.closed:
+            self.closed = True
+            self.writer.close()
 
-    def _flush(self) -> None:
-        """Flush the stream; a viewer that went away or never listened costs the live view,
-        never the run: a warning, and the run's outputs are written as usual."""
-        if self.failed:
-            return
-        try:
-            self.stream.flush()
-        except RuntimeError as exc:
-            self.failed = True
-            warnings.warn(f"rerun: the live stream failed ({exc}); the run goes on and writes its outputs",
-                          stacklevel=2)
-
-    # -- logging ----------------------------------------------------------------------------
-    def _time(self, shift: int) -> None:
-        self.stream.set_time("shift", sequence=int(shift))
-        date = self.dates.get(int(shift))
-        if date is not None:
-            self.stream.set_time("date", timestamp=date)
-
+    # -- taking frames ----------------------------------------------------------------------
     def _events(self, run) -> None:
-        """Send the events since the last call in one batch (`send_columns`), each at its own
-        shift: a case with tens of thousands of hang-ups would spend seconds logging them one
-        by one."""
+        """Hand the events since the last call to the writer, in one batch."""
         new = run.events[self.n_events:]
         self.n_events = len(run.events)
         if not new:
             return
-        rr = self.rr
-        ids = run.footprint.ids
-        shifts = np.array([e[0] for e in new], np.int64)
-        text, level = event_lines([ids[e[1]] for e in new], [e[2] for e in new], [e[3] for e in new],
+        text, level = event_lines([self.ids[e[1]] for e in new], [e[2] for e in new], [e[3] for e in new],
                                   [e[4] for e in new])
-        times = [rr.TimeColumn("shift", sequence=shifts)]
-        if self.dates:
-            dates = [self.dates.get(int(v)) for v in shifts]
-            if all(d is not None for d in dates):
-                times.append(rr.TimeColumn("date", timestamp=np.array(dates, "datetime64[ns]")))
-        self.stream.send_columns("events", indexes=times, columns=rr.TextLog.columns(text=text, level=level))
+        self.writer.events(np.array([e[0] for e in new], np.int64), text, level)
 
     def _frame(self, run, shift: int, status: np.ndarray) -> None:
+        """The frame at `shift`: copies of the drawpoints' status and series, the voxel
+        cloud's sample and the surface (nothing of the grid itself is kept)."""
         t0 = time.perf_counter()
-        rr, st = self.rr, self.stream
         grid = run.grid
         geom = grid.geometry
-        self._events(run)
-        self._time(shift)
         self.frames.append(int(shift))
-        st.log("cave/drawpoints", rr.Points3D.from_fields(class_ids=np.asarray(status, np.uint16)))
+        self._events(run)
         self._fold()
-        for metric in METRICS:
-            st.log(f"series/{metric}", rr.Scalars(self.last[metric]))
-
         stride = max(1, math.ceil(count_moved(grid.origin) / self.max_points))
         m = moved_sample(grid.origin, grid.insitu_material, stride, self.geom_origin, self.geom_cell,
                          self.xyz, self.mat)
-        st.log("cave/moved", rr.Points3D.from_fields(positions=self.xyz[:m], colors=self.colours[self.mat[:m]]))
-
         h, top = surface_tops(grid.state, grid.origin, self.si, self.sj)
         zs = (geom.lower_edge(2) + geom.cell_size[2] * h.ravel()).astype(np.float32)
         top = top.ravel()
-        colour = self.colours[grid.insitu_material[np.maximum(top, 0)]]
-        colour[top < 0] = 90
-        st.log("cave/surface", rr.Mesh3D.from_fields(vertex_positions=np.stack([self.sx, self.sy, zs], 1),
-                                                     vertex_colors=colour))
+        surface_colour = self.colours[grid.insitu_material[np.maximum(top, 0)]]
+        surface_colour[top < 0] = 90
+        self.writer.frame(int(shift), np.array(status, np.uint16),
+                          {metric: v.copy() for metric, v in self.last.items()},
+                          self.xyz[:m].copy(), self.colours[self.mat[:m]], zs, surface_colour)
         cost = time.perf_counter() - t0
         self.seconds += cost
         if len(self.frames) > 1:  # the first frame loads the compiled helpers: not a frame's cost
             self.next_at = time.perf_counter() + cost / self.budget
-
-
-def _log_drawpoints_static(rr, st, xyz: np.ndarray, ids: Sequence[str], radii: np.ndarray) -> None:
-    """The drawpoints' positions, labels and the status legend (static: only status changes)."""
-    st.log("cave/drawpoints", rr.AnnotationContext(
-        [(code, name.replace("_", " "), colour) for code, (name, colour) in enumerate(STATUS_COLOURS.items())]),
-        static=True)
-    st.log("cave/drawpoints", rr.Points3D(np.asarray(xyz, np.float32), radii=np.asarray(radii, np.float32),
-                                          labels=list(ids)), static=True)
 
 
 def _read_table(out: Path, name: str) -> pd.DataFrame | None:
@@ -514,10 +385,10 @@ def view_run(tables: RunTables, stream) -> dict[str, int]:
     st.log("cave", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     grid = record.get("grid") or {}
     if {"origin_m", "cell_size_m", "shape"} <= set(grid):  # the block model's extent, from run.json
-        _log_grid_box(rr, st, np.subtract(grid["origin_m"], np.multiply(grid["cell_size_m"], 0.5)),
+        log_grid_box(rr, st, np.subtract(grid["origin_m"], np.multiply(grid["cell_size_m"], 0.5)),
                       np.multiply(grid["cell_size_m"], grid["shape"]), str((record.get("config") or {}).get("name", "")))
     width = dps["width"].to_numpy(np.float32) / 2 if "width" in dps else np.full(len(ids), 1.0, np.float32)
-    _log_drawpoints_static(rr, st, dps[["x", "y", "z"]].to_numpy(np.float32), ids, width)
+    log_drawpoints_static(rr, st, dps[["x", "y", "z"]].to_numpy(np.float32), ids, width)
     codes = {s: i for i, s in enumerate(STATUS_COLOURS)}
     status = held(draw["status"].map(codes).to_numpy(float) if "status" in draw else np.zeros(len(draw)))
     status = np.nan_to_num(status).astype(np.uint16)  # open until first drawn

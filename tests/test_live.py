@@ -15,7 +15,8 @@ rerun = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
 from caveflow.core.cli import main  # noqa: E402
-from caveflow.core.live import default_every, grid_mesh, material_colours  # noqa: E402
+from caveflow.core.live import default_every, material_colours  # noqa: E402
+from caveflow.core.rerun_log import grid_mesh  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 CASE = REPO / "schedules" / "teniente_30x15"
@@ -138,6 +139,10 @@ def test_bad_live_options_are_errors_and_keep_earlier_outputs(tmp_path, capsys):
     assert main(["run", str(CASE), "--out", str(out), "--quiet", "--rerun-save", str(tmp_path / "x.rrd"),
                  "--rerun-every", "0"]) == 2
     assert "--rerun-every" in capsys.readouterr().err
+    blocked = tmp_path / "a_file"
+    blocked.write_text("")
+    assert main(["run", str(CASE), "--out", str(out), "--quiet", "--rerun-save", str(blocked / "x.rrd")]) == 2
+    assert "--rerun-save: cannot write here" in capsys.readouterr().err
     assert main(["view", str(tmp_path / "nowhere"), "--save", str(tmp_path / "v.rrd")]) == 2
     assert "no such run folder" in capsys.readouterr().err
     assert (out / "draw.parquet").read_bytes() == before

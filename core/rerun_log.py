@@ -1,0 +1,289 @@
+"""Writing caveflow's frames to a Rerun recording (rerun-sdk 0.41), in this process or in a
+child process.
+
+`FrameWriter` logs what `live.RerunSink` takes from a run (a start, frames, event batches:
+numpy arrays and lists, see its methods) to an open recording stream. `ProcessWriter` sends
+the same calls to `python -m caveflow.core.rerun_log`, a child process that imports the SDK,
+opens the recording and logs them there. Importing rerun is ~0.4 s of Python and logging a
+frame a few milliseconds; on the second core they cost the replay nothing (`benchmarks/run.py
+--only rerun`). This module imports only numpy and the standard library, so the child starts
+without pandas or numba; rerun is imported when a stream is opened.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import queue
+import re
+import shutil
+import subprocess
+import sys
+import threading
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CaseError
+
+STATUS_COLOURS = {  # matches engine.STATUS order
+    "open": (46, 160, 67), "diluting": (230, 145, 20), "shut": (200, 40, 40), "hung_up": (140, 70, 200)}
+EVENT_LEVELS = {"shut_off": "WARN", "hang_up": "WARN", "not_drawn": "WARN", "dilution_entry": "INFO"}
+METRICS = {"grade": "Grade", "dilution_pct": "Dilution %", "pct_column": "% of column"}  # series: view title
+
+
+def require_rerun():
+    """The rerun module, or a CaseError (exit status 2) saying how to install it."""
+    try:
+        import rerun as rr
+    except ImportError as exc:  # pragma: no cover - the dev install has it
+        raise CaseError("rerun-sdk", "live streaming needs the Rerun SDK: pip install 'caveflow[rerun]'") from exc
+    return rr
+
+
+def grid_mesh(n_i: int, n_j: int) -> np.ndarray:
+    """Triangle indices (two per cell) of a regular n_i x n_j vertex grid, row-major."""
+    a = (np.arange(n_i - 1)[:, None] * n_j + np.arange(n_j - 1)[None, :]).ravel()
+    return np.concatenate([np.stack([a, a + n_j, a + 1], 1), np.stack([a + 1, a + n_j, a + n_j + 1], 1)]).astype(np.uint32)
+
+
+def blueprint():
+    """The layout the viewer opens on: the cave in 3D on the left; grade, dilution and the
+    event log on the right."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="/cave", name="Cave"),
+            rrb.Vertical(
+                *(rrb.TimeSeriesView(origin=f"/series/{metric}", name=title) for metric, title in METRICS.items()),
+                rrb.TextLogView(origin="/events", name="Events"),
+                row_shares=[2, 2, 1, 2],
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(state="collapsed"),
+        collapse_panels=False,
+    )
+
+
+def open_stream(application_id: str, *, spawn: bool = False, save: str | Path | None = None,
+                connect: str | None = None):
+    """A Rerun recording stream with its sink(s): a spawned viewer, an .rrd file, a running
+    viewer at a gRPC URL (rerun+http://host:9876/proxy). The blueprint goes with each."""
+    rr = require_rerun()
+    stream = rr.RecordingStream(application_name(application_id))
+    bp = blueprint()
+    if save is not None:
+        path = Path(save)
+        if path.parent and not path.parent.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+        stream.save(path, default_blueprint=bp)
+    if connect is not None:
+        stream.connect_grpc(connect, default_blueprint=bp)
+    if spawn:
+        # the viewer binary comes with the SDK, beside this interpreter: found even when the
+        # environment is not activated (e.g. .venv/bin/caveflow run ... --rerun)
+        require_display()
+        here = str(Path(sys.executable).parent)
+        if shutil.which("rerun") is None and shutil.which("rerun", path=here):
+            os.environ["PATH"] = here + os.pathsep + os.environ.get("PATH", "")
+        try:
+            stream.spawn(default_blueprint=bp)
+        except Exception as exc:  # no viewer binary, no display
+            raise CaseError("--rerun", f"could not start the Rerun viewer: {exc}. Record headless "
+                            "with --rerun-save FILE.rrd and open it later with `rerun FILE.rrd`") from exc
+    return stream
+
+
+def require_display() -> None:
+    """A CaseError (exit status 2) when there is no display to spawn the viewer on."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise CaseError("--rerun", "no display to open the Rerun viewer on (neither DISPLAY nor "
+                        "WAYLAND_DISPLAY is set). Record headless with --rerun-save FILE.rrd, or stream to a "
+                        "viewer elsewhere with --rerun-connect URL")
+
+
+def application_name(name: str) -> str:
+    """`caveflow-<name>` with only letters, digits, '-' and '_' (what Rerun accepts as is)."""
+    return "caveflow-" + re.sub(r"[^A-Za-z0-9_-]+", "-", name).strip("-")
+
+
+def event_lines(drawpoints, kinds, values, details) -> tuple[list[str], list[str]]:
+    """The event log's text and level of each event (live and `view` alike)."""
+    text = [f"{d}: {k.replace('_', ' ')} ({float(v):.4g}) {t}" for d, k, v, t in
+            zip(drawpoints, kinds, values, details, strict=True)]
+    return text, [EVENT_LEVELS.get(k, "DEBUG") for k in kinds]
+
+
+def log_grid_box(rr, st, lower, size, label: str) -> None:
+    """The block model's extent (m), a grey box, static."""
+    st.log("cave/grid", rr.Boxes3D(mins=[lower], sizes=[size], colors=[(150, 150, 150)], labels=[label]), static=True)
+
+
+def log_drawpoints_static(rr, st, xyz: np.ndarray, ids: Sequence[str], radii: np.ndarray) -> None:
+    """The drawpoints' positions, labels and the status legend (static: only status changes)."""
+    st.log("cave/drawpoints", rr.AnnotationContext(
+        [(code, name.replace("_", " "), colour) for code, (name, colour) in enumerate(STATUS_COLOURS.items())]),
+        static=True)
+    st.log("cave/drawpoints", rr.Points3D(np.asarray(xyz, np.float32), radii=np.asarray(radii, np.float32),
+                                          labels=list(ids)), static=True)
+
+
+class FrameWriter:
+    """Logs a sink's start, frames and events to an open recording `stream`. A stream that
+    fails (a viewer went away, nothing listens at the URL) costs the live view, never the
+    run: one warning, and nothing more is logged."""
+
+    def __init__(self, stream) -> None:
+        self.rr = require_rerun()
+        self.stream = stream
+        self.failed = False
+        self.dates: dict = {}
+
+    def start(self, name: str, ids: list[str], dates: dict, lower, size, dp_xyz: np.ndarray, radii: np.ndarray,
+              voxel_radius: float, surface_ij: tuple[int, int], sx: np.ndarray, sy: np.ndarray) -> None:
+        """The static part: axes, the grid's box (m), drawpoint positions (m), labels and
+        legend, the surface's triangles (`surface_ij` vertices a side), the voxel radius (m)
+        and the series' names. `dates`: shift -> datetime64 of the `date` time line."""
+        rr, st = self.rr, self.stream
+        self.dates, self.sx, self.sy = dates, sx, sy
+        st.log("cave", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        log_grid_box(rr, st, lower, size, name)
+        log_drawpoints_static(rr, st, dp_xyz, ids, radii)
+        # the surface's topology never changes: its triangles are static, each frame moves the vertices
+        st.log("cave/surface", rr.Mesh3D.from_fields(triangle_indices=grid_mesh(*surface_ij)), static=True)
+        st.log("cave/moved", rr.Points3D.from_fields(radii=np.float32(voxel_radius)), static=True)
+        for metric in METRICS:
+            st.log(f"series/{metric}", rr.SeriesLines(names=list(ids), widths=1.0), static=True)
+
+    def frame(self, shift: int, status: np.ndarray, last: dict[str, np.ndarray], xyz: np.ndarray,
+              colours: np.ndarray, zs: np.ndarray, surface_colour: np.ndarray) -> None:
+        """One frame at `shift`: drawpoint status codes, each series' last values, the moved
+        cells' centres (m) and colours, the surface heights (m) and colours."""
+        rr, st = self.rr, self.stream
+        st.set_time("shift", sequence=int(shift))
+        date = self.dates.get(int(shift))
+        if date is not None:
+            st.set_time("date", timestamp=date)
+        st.log("cave/drawpoints", rr.Points3D.from_fields(class_ids=status))
+        for metric in METRICS:
+            st.log(f"series/{metric}", rr.Scalars(last[metric]))
+        st.log("cave/moved", rr.Points3D.from_fields(positions=xyz, colors=colours))
+        st.log("cave/surface", rr.Mesh3D.from_fields(vertex_positions=np.stack([self.sx, self.sy, zs], 1),
+                                                     vertex_colors=surface_colour))
+
+    def events(self, shifts: np.ndarray, text: list[str], level: list[str]) -> None:
+        """Events in one batch (`send_columns`), each at its own shift (and date): a case with
+        tens of thousands of hang-ups would spend seconds logging them one by one."""
+        rr = self.rr
+        times = [rr.TimeColumn("shift", sequence=np.asarray(shifts, np.int64))]
+        if self.dates:
+            dates = [self.dates.get(int(v)) for v in shifts]
+            if all(d is not None for d in dates):
+                times.append(rr.TimeColumn("date", timestamp=np.array(dates, "datetime64[ns]")))
+        self.stream.send_columns("events", indexes=times, columns=rr.TextLog.columns(text=text, level=level))
+
+    def flush(self) -> None:
+        if self.failed:
+            return
+        try:
+            self.stream.flush()
+        except RuntimeError as exc:
+            self.failed = True
+            warnings.warn(f"rerun: the live stream failed ({exc}); the run goes on and writes its outputs",
+                          stacklevel=2)
+
+    def close(self) -> None:
+        """Flush, and close the stream's sinks (an .rrd file gets its footer)."""
+        self.flush()
+        self.stream.disconnect()
+
+
+class ProcessWriter:
+    """A `FrameWriter` in a child process (`python -m caveflow.core.rerun_log`), for
+    `--rerun-save` and `--rerun-connect`: the child imports the SDK and logs while the engine
+    runs here. Calls are queued and sent (pickled) by a thread of this process, so a frame
+    costs the engine thread only the time to take its arrays. A child that fails warns, and
+    the run goes on; `close()` waits for the child to finish the recording."""
+
+    def __init__(self, application_id: str, *, save: str | Path | None = None, connect: str | None = None) -> None:
+        argv = [sys.executable, "-m", "caveflow.core.rerun_log", application_id]
+        if save is not None:
+            argv += ["--save", str(save)]
+        if connect is not None:
+            argv += ["--connect", connect]
+        self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE)
+        self.calls: queue.SimpleQueue = queue.SimpleQueue()
+        self.broken = False
+        self.pump = threading.Thread(target=self._pump, name="caveflow-rerun-pipe", daemon=True)
+        self.pump.start()
+
+    def _pump(self) -> None:
+        pipe = self.proc.stdin
+        while (call := self.calls.get()) is not None:
+            if self.broken:
+                continue
+            try:
+                pickle.dump(call, pipe, protocol=pickle.HIGHEST_PROTOCOL)
+            except (BrokenPipeError, OSError):
+                self.broken = True  # the child is gone; close() says why
+        try:
+            pipe.close()
+        except (BrokenPipeError, OSError):
+            self.broken = True
+
+    def start(self, *args) -> None:
+        self.calls.put(("start", args))
+
+    def frame(self, *args) -> None:
+        self.calls.put(("frame", args))
+
+    def events(self, *args) -> None:
+        self.calls.put(("events", args))
+
+    def flush(self) -> None:
+        """Nothing to do here: the child flushes when the run is over."""
+
+    def close(self) -> None:
+        self.calls.put(None)
+        self.pump.join()
+        code = self.proc.wait()
+        if code != 0 or self.broken:
+            warnings.warn(f"rerun: the recording process ended with status {code}; the run's outputs are "
+                          "written as usual, the recording may be incomplete", stacklevel=2)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The child of `ProcessWriter`: open the recording, then log the pickled calls read from
+    stdin until it closes."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m caveflow.core.rerun_log")
+    ap.add_argument("application_id")
+    ap.add_argument("--save", default=None)
+    ap.add_argument("--connect", default=None)
+    args = ap.parse_args(argv)
+    try:
+        writer = FrameWriter(open_stream(args.application_id, save=args.save, connect=args.connect))
+    except Exception as exc:  # the parent warns; the run goes on
+        print(f"caveflow rerun: could not open the recording: {exc}", file=sys.stderr)
+        return 1
+    source = sys.stdin.buffer
+    try:
+        while True:
+            try:
+                name, call_args = pickle.load(source)
+            except EOFError:
+                break
+            if not writer.failed:
+                getattr(writer, name)(*call_args)
+    finally:
+        writer.close()
+    return 1 if writer.failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -16,7 +16,12 @@ The keys of `case.toml` (all optional except `[tables]`)::
     [flow]        n (exponent of the climb weights), drawpoint_width (m), influence_radius (m)
     [shifts]      hours (length of a shift, for time stamps when the schedule has no date)
     [dilution_entry]  threshold_pct, window_shifts
-    [shut_off]    cutoff_grade, dilution_limit_pct, max_pct_column, window_shifts, min_pct_column
+    [shut_off]    cutoff_grade, dilution_limit_pct, max_pct_column, window_shifts, min_pct_column,
+                  economic (true: shut when the shift's value is negative), tolerance_shifts
+    [economics]   metal_price ($/t of metal), metallurgical_recovery (0-1), cost_per_t ($/t drawn),
+                  metal_per_grade_unit (t of metal per t of rock per unit of grade: 0.01 for %)
+    [draw_control] mode = "scheduled" | "even" | "target", max_rate_factor, height_tolerance_m,
+                  target_t_per_shift, neighbour_radius_m   (see draw_control)
     [rules.NAME]  enabled = true/false, and the rule's parameters
 """
 
@@ -56,7 +61,11 @@ DEFAULTS: dict[str, Any] = {
     "shifts": {"hours": 8.0},
     "dilution_entry": {"threshold_pct": 10.0, "window_shifts": 1},
     "shut_off": {"cutoff_grade": None, "dilution_limit_pct": None, "max_pct_column": None,
-                 "window_shifts": 1, "min_pct_column": 0.0},
+                 "window_shifts": 1, "min_pct_column": 0.0, "economic": False, "tolerance_shifts": 1},
+    "economics": {"metal_price": 8000.0, "metallurgical_recovery": 0.85, "cost_per_t": 25.0,
+                  "metal_per_grade_unit": 0.01},
+    "draw_control": {"mode": "scheduled", "max_rate_factor": 2.0, "height_tolerance_m": 2.0,
+                     "target_t_per_shift": None, "neighbour_radius_m": None},
     "rules": {},
 }
 REQUIRED_TABLES = ("block_model", "drawpoints", "schedule")
@@ -112,7 +121,8 @@ def _merge(path: Path, given: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def apply_overrides(path: Path, raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """Apply `section.key=value` overrides (TOML values) from the command line to the raw TOML."""
+    """Apply `section.key=value` overrides (TOML values; `none` unsets an optional key) from the
+    command line to the raw TOML."""
     raw = copy.deepcopy(raw)
     for item in overrides:
         key, sep, value = item.partition("=")
@@ -121,7 +131,7 @@ def apply_overrides(path: Path, raw: dict[str, Any], overrides: list[str]) -> di
         try:
             parsed = tomllib.loads(f"v = {value.strip()}")["v"]
         except tomllib.TOMLDecodeError:
-            parsed = value.strip()
+            parsed = None if value.strip() == "none" else value.strip()  # none: unset an optional key
         node = raw
         parts = key.strip().split(".")
         for p in parts[:-1]:
@@ -165,6 +175,22 @@ def resolve_config(path: Path, raw: Mapping[str, Any]) -> dict[str, Any]:
     number("shut_off", "max_pct_column", 0, None, optional=True)
     number("shut_off", "window_shifts", 1, 1e6, integer=True)
     number("shut_off", "min_pct_column", 0, None)
+    number("shut_off", "tolerance_shifts", 1, 1e6, integer=True)
+    if not isinstance(config["shut_off"]["economic"], bool):
+        raise CaseError(path, f"shut_off.economic must be true or false, got {config['shut_off']['economic']!r}",
+                        column="shut_off.economic")
+    number("economics", "metal_price", 0, None)
+    number("economics", "metallurgical_recovery", 0, 1)
+    number("economics", "cost_per_t", 0, None)
+    number("economics", "metal_per_grade_unit", 0, None)
+    modes = ("scheduled", "even", "target")
+    if config["draw_control"]["mode"] not in modes:
+        raise CaseError(path, f"draw_control.mode = {config['draw_control']['mode']!r}; expected one of {list(modes)}",
+                        column="draw_control.mode")
+    number("draw_control", "max_rate_factor", 1, 1e3)
+    number("draw_control", "height_tolerance_m", 0.01, 1e4)
+    number("draw_control", "target_t_per_shift", 0, None, optional=True)
+    number("draw_control", "neighbour_radius_m", 0.01, 1e5, optional=True)
     cs = config["grid"]["cell_size"]
     if cs is not None and (not isinstance(cs, list) or len(cs) != 3
                            or not all(isinstance(c, int | float) and c > 0 for c in cs)):

@@ -112,3 +112,69 @@ def ped_design_chart(by_spacing: Mapping[float, float], by_height: Mapping[float
     fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+def ped_spacing_chart(layouts: pd.DataFrame, title: str = "PED against layout (seed Fig. 6)"):
+    """Mean interior PED (% of column) against drawpoint spacing, one line per drift spacing,
+    bars +/- one standard deviation over the realisations; and against ore column height
+    when `layouts` has more than one (columns dc_m, de_m, ore_column_m, ped_pct, ped_std)."""
+    heights = sorted(layouts["ore_column_m"].unique())
+    main_h = layouts["ore_column_m"].mode().iloc[0]
+    fig = figure(7.6 if len(heights) > 1 else 4.0, 3.0)
+    ax = fig.add_subplot(1, 2 if len(heights) > 1 else 1, 1)
+    at = layouts[layouts["ore_column_m"] == main_h]
+    cmap = plt_cmap("viridis")
+    dcs = sorted(at["dc_m"].unique())
+    for n, (dc, g) in enumerate(at.groupby("dc_m")):
+        g = g.sort_values("de_m")
+        ax.errorbar(g["de_m"], g["ped_pct"], yerr=g["ped_std"], fmt="o-", ms=3.5, lw=1, capsize=2,
+                    color=cmap(0.85 * n / max(len(dcs) - 1, 1)), label=f"drifts {dc:g} m apart")
+    ax.set(xlabel="drawpoint spacing along the drift (m)", ylabel="mean interior PED (% of column)",
+           title=f"{main_h:g} m ore column")
+    ax.legend(fontsize=6, frameon=False)
+    if len(heights) > 1:
+        ax2 = fig.add_subplot(1, 2, 2)
+        dc, de = layouts.groupby(["dc_m", "de_m"])["ore_column_m"].nunique().idxmax()  # the swept layout
+        by_h = layouts[(layouts["dc_m"] == dc) & (layouts["de_m"] == de)].sort_values("ore_column_m")
+        ax2.errorbar(by_h["ore_column_m"], by_h["ped_pct"], yerr=by_h["ped_std"], fmt="o-", ms=3.5, lw=1,
+                     capsize=2, color=SIMULATED)
+        ax2.set(xlabel="ore column height (m)", ylabel="mean interior PED (% of column)",
+                title=f"{by_h['dc_m'].iloc[0]:g} x {by_h['de_m'].iloc[0]:g} m layout")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def recovery_cutoff_chart(curves: Mapping[str, pd.DataFrame], layouts: pd.DataFrame, cutoff_grade: float):
+    """Per layout: total metal recovery (%) against extracted height (m), the point where the
+    drawn grade falls below `cutoff_grade` marked (left); metal recovery at the cut-off by
+    layout (right)."""
+    fig = figure(7.6, 3.2)
+    ax = fig.add_subplot(1, 2, 1)
+    cmap = plt_cmap("viridis")
+    names = list(curves)
+    for n, name in enumerate(names):
+        c = curves[name]
+        colour = cmap(0.9 * n / max(len(names) - 1, 1))
+        ax.plot(c["extracted_height_m"], c["metal_recovery_pct"], lw=0.9, color=colour, label=name)
+        row = layouts.set_index("layout").loc[name]
+        if np.isfinite(row["height_at_cutoff_m"]):
+            ax.plot(row["height_at_cutoff_m"], row["metal_recovery_at_cutoff_pct"], "o", ms=3.5, color=colour)
+    ax.set(xlabel="extracted height (m)", ylabel="metal recovered (%)", ylim=(0, 105),
+           title=f"recovery curves; dots: drawn grade below {cutoff_grade:g}")
+    ax.legend(fontsize=5, frameon=False, loc="lower right")
+    ax2 = fig.add_subplot(1, 2, 2)
+    ordered = layouts.sort_values(["ore_column_m", "dc_m", "de_m"])
+    ax2.barh(range(len(ordered)), ordered["metal_recovery_at_cutoff_pct"], color=SIMULATED)
+    ax2.set_yticks(range(len(ordered)), [f"{r.dc_m:g} x {r.de_m:g} m, {r.ore_column_m:g} m" for r in
+                                         ordered.itertuples()], fontsize=6)
+    ax2.set(xlabel=f"metal recovery at cut-off {cutoff_grade:g} (%)", xlim=(0, 100))
+    fig.tight_layout()
+    return fig
+
+
+def plt_cmap(name: str):
+    import matplotlib
+
+    return matplotlib.colormaps[name]
+

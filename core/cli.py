@@ -190,6 +190,7 @@ def cmd_strategies(args: argparse.Namespace) -> int:
     from .strategies import read_study, run_study, summarise
     from .strategies_report import print_summary, write_study
 
+    out = _out_folder(args.out)
     case = load_case(args.case, args.set)
     study = read_study(args.strategies, case.config)
     if args.realisations is not None:
@@ -209,10 +210,65 @@ def cmd_strategies(args: argparse.Namespace) -> int:
         executor.close()
     wall = time.perf_counter() - t
     summary = summarise(runs, study)
-    files = write_study(summary, runs, study, case.name, Path(args.out), wall, args.independent)
+    files = write_study(summary, runs, study, case.name, out, wall, args.independent)
     print_summary(summary, study, sys.stdout)
     print(f"{len(study.strategies)} strategies x {study.realisations} realisations on {executor.name} in "
           f"{wall:.1f} s; outputs in {args.out}/: {', '.join(files)}")
+    return 0
+
+
+def _out_folder(path: str) -> Path:
+    """--out as a folder to write into: checked before any work is done."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise CaseError(out, "--out names a file; expected a folder for the outputs")
+    return out
+
+
+def _numbers(text: str, option: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        values = []
+    if not values or any(not v > 0 for v in values):
+        raise CaseError(option, f"{text!r}: expected positive numbers separated by commas, e.g. 26,30,34")
+    return values
+
+
+def cmd_design(args: argparse.Namespace) -> int:
+    from .design import Layout, layouts, run_design, summary
+    from .design_report import print_summary, write_design
+
+    out = _out_folder(args.out)
+    dc = _numbers(args.drift_spacing, "--drift-spacing")
+    de = _numbers(args.drawpoint_spacing, "--drawpoint-spacing")
+    heights = _numbers(args.ore_column, "--ore-column")
+    cell = _numbers(args.cell, "--cell")
+    if len(cell) == 1:
+        cell = cell * 2 + [cell[0] / 2]
+    if len(cell) != 3:
+        raise CaseError("--cell", f"{args.cell!r}: expected one size (m) or three, dx,dy,dz")
+    if min(de + dc) < 2 * max(cell[:2]) or min(de + dc) < args.width:
+        raise CaseError("--drawpoint-spacing", "spacings must be at least two cells and one opening wide")
+    if args.realisations < 1:
+        raise CaseError("--realisations", f"{args.realisations}: expected a whole number >= 1")
+    base = Layout(dc[len(dc) // 2], de[len(de) // 2], heights[0])
+    sweep = layouts(dc, de, heights, base)
+    t = time.perf_counter()
+    executor = _executor(args)
+    try:
+        runs, curves = run_design(out, sweep, args.realisations, args.cutoff, executor,
+                                  seed=args.seed if args.seed is not None else 2009, cell=tuple(cell),
+                                  n_drifts=args.drifts, per_drift=args.per_drift, width=args.width,
+                                  draw_pct=args.draw_pct)
+    finally:
+        executor.close()
+    wall = time.perf_counter() - t
+    table = summary(runs)
+    files = write_design(runs, table, curves, args.cutoff, out, wall, executor.name)
+    print_summary(table, sys.stdout)
+    print(f"{len(sweep)} layouts x {args.realisations} realisations on {executor.name} in {wall:.1f} s; "
+          f"outputs in {args.out}/: {', '.join(files)} (the layouts' cases in layouts/)")
     return 0
 
 
@@ -419,6 +475,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--independent", action="store_true",
                    help="give each strategy seeds of its own instead of common random numbers (to measure them)")
     p.set_defaults(func=cmd_strategies, realisations=None)
+
+    p = sub.add_parser("design", help="sweep drift spacing, drawpoint spacing and ore column height; draw the "
+                       "seed's PED-vs-spacing and recovery-at-cut-off charts")
+    p.add_argument("--out", required=True, help="output folder (design.parquet, ped_spacing.png, report.html, layouts/)")
+    p.add_argument("--drift-spacing", default="26,30,34", metavar="M,M,...", help="production drift spacings (m)")
+    p.add_argument("--drawpoint-spacing", default="13,15,17", metavar="M,M,...",
+                   help="drawpoint spacings along the drifts (m)")
+    p.add_argument("--ore-column", default="150", metavar="M,M,...",
+                   help="ore column heights (m); the first is the spacing sweep's, the others are run at the "
+                        "middle spacing")
+    p.add_argument("--cutoff", type=float, default=0.6, help="cut-off grade read off the recovery curves (ore 1.0)")
+    p.add_argument("--cell", default="2.5,2.5,1.25", help="cell size (m): dx,dy,dz, or one size for dx = dy = 2 dz")
+    p.add_argument("--drifts", type=int, default=4, help="production drifts in the unit (default 4)")
+    p.add_argument("--per-drift", type=int, default=4, help="drawpoints per drift (default 4)")
+    p.add_argument("--width", type=float, default=5.0, help="drawpoint opening width (m)")
+    p.add_argument("--draw-pct", type=float, default=130.0, help="draw each drawpoint to this %% of its ore column")
+    many_args(p)
+    p.set_defaults(func=cmd_design, realisations=4)
 
     p = sub.add_parser("calibrate", help="fit the base model's parameters to the recordings, judged on later shifts")
     case_args(p)

@@ -31,9 +31,10 @@ from tqdm import tqdm
 
 from .case import Case
 from .draw import ShiftDrawer
+from .draw_control import DrawControl
 from .errors import CaseError, PluginError
 from .flow_probabilities import climb_probabilities
-from .footprint import Footprint, build_footprint, ore_columns
+from .footprint import Footprint, build_footprint, ore_columns, tonnes_per_metre
 from .grid import GridState
 from .kernel_builder import load_kernel
 from .registry import Registry, load_registry
@@ -240,6 +241,10 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     entered = np.zeros(n_dp, bool)
     not_drawn_after_shut = np.zeros(n_dp)
     window = DrawRules(config, n_dp)
+    even = config["draw_control"]["mode"] == "even"  # only even draw needs extracted heights
+    dp_xy = case.drawpoints.set_index("id").loc[fp.ids]
+    control = DrawControl(config["draw_control"], dp_xy["x"].to_numpy(float), dp_xy["y"].to_numpy(float),
+                          tonnes_per_metre(grid, fp.influence, fp.level) if even else np.ones(n_dp))
     # looked up per drawn cell, never copied whole: a mine's grid has hundreds of millions
     mass, grade, material = grid.insitu_mass, grid.insitu_grade, grid.insitu_material
     ore_col = np.where(fp.ore_column_t > 0, fp.ore_column_t, np.nan)
@@ -261,8 +266,10 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         scheduled[sched_dp[a:b]] = sched_t[a:b]
         listed[sched_dp[a:b]] = True
         shut = status == SHUT
-        not_drawn_after_shut[shut] += scheduled[shut]
-        owed[~shut] += scheduled[~shut]
+        if not control.redistributes:
+            not_drawn_after_shut[shut] += scheduled[shut]
+        asked = control.request(scheduled, listed, ~shut, cum)  # draw control (as scheduled by default)
+        owed[~shut] += asked[~shut]
         want = np.where(~shut & (owed > 0), np.floor(owed / fp.nominal_cell_t + 0.5), 0)
         rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, STREAM_ORDER, shift])))
         order = interleave(want.astype(np.int64), rng)

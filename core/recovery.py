@@ -171,8 +171,9 @@ def recovery_at_cutoff(curve: pd.DataFrame, cutoff_grade: float | None = None, *
 
 def achieved_recovery(result: RunResult) -> dict[str, float]:
     """What a run (with its own shut-off rules) recovered: % of the in-situ ore tonnes and metal
-    of the drawpoints' columns, mean dilution of the last shift before each shut-off, and mean
-    extracted height at shut-off (m)."""
+    of the drawpoints' columns; at shut-off, the mean over the shut drawpoints of the dilution
+    the rule saw (over each one's last `shut_off.window_shifts` shifts of draw: one shift of a
+    cellular automaton is a handful of cells) and of the extracted height (m)."""
     ctx = result.context
     grid = ctx.grid
     o = result.extraction["origin"].to_numpy(np.int64)
@@ -184,13 +185,20 @@ def achieved_recovery(result: RunResult) -> dict[str, float]:
     shut = ev[ev["kind"] == "shut_off"]
     fp = ctx.footprint
     t_per_m = pd.Series(tonnes_per_metre(grid, fp.influence, fp.level), index=fp.ids)
-    # each drawpoint's row of the shift it shut in: what it had drawn then, and that shift's dilution
+    # each drawpoint's row of the shift it shut in: what it had drawn then
     at_shut = result.draw.merge(shut[["drawpoint", "shift"]], on=["drawpoint", "shift"])
     heights = (at_shut["cum_tonnes"] / t_per_m.reindex(at_shut["drawpoint"]).to_numpy()).tolist()
+    # the dilution the shut-off rule saw: over the drawpoint's last `window_shifts` shifts of draw
+    w = int(ctx.config["shut_off"]["window_shifts"])
+    drawn = result.draw[result.draw["tonnes"] > 0].merge(shut[["drawpoint", "shift"]].rename(columns={"shift": "at"}),
+                                                         on="drawpoint")
+    last = drawn[drawn["shift"] <= drawn["at"]].sort_values("shift").groupby("drawpoint").tail(w)
+    dil = (last["tonnes"] * last["dilution_pct"]).groupby(last["drawpoint"]).sum() / \
+        last.groupby("drawpoint")["tonnes"].sum()
     return {
         "ore_recovery_pct": 100 * drawn_ore_t / float(insitu["insitu_ore_t"]),
         "metal_recovery_pct": 100 * drawn_metal / float(insitu["insitu_metal"]),
-        "dilution_at_shutoff_pct": float(at_shut["dilution_pct"].mean()) if len(at_shut) else float("nan"),
+        "dilution_at_shutoff_pct": float(dil.mean()) if len(dil) else float("nan"),
         "height_at_shutoff_m": float(np.mean(heights)) if heights else float("nan"),
         "drawpoints_shut": int(len(shut)),
     }

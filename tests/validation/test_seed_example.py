@@ -26,7 +26,7 @@ def test_recovery_at_the_seeds_cutoff(how, record):
         height, recovery = r.height_m, r.metal_recovery_pct
     else:
         a = achieved_recovery(simulate(load_case(SHIPPED)))
-        measured = (f"shut at {a['height_at_shutoff_m']:.0f} m, last-shift dilution "
+        measured = (f"shut at {a['height_at_shutoff_m']:.0f} m, dilution over the rule's window "
                     f"{a['dilution_at_shutoff_pct']:.0f} %, recovery {a['metal_recovery_pct']:.1f} %")
         height, recovery = a["height_at_shutoff_m"], a["metal_recovery_pct"]
     record(f"seed worked example ({how})", measured, "40 % dilution at about 70 m, 74 % recovery",

@@ -1,0 +1,59 @@
+"""`caveflow design` on a tiny production level: every layout's case is written and run,
+PED falls as drawpoint spacing grows (seed Fig. 6), and the charts and tables are there."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+
+from caveflow.core.case import load_case
+from caveflow.core.cli import main
+from caveflow.core.design import Layout, layout_case, layouts
+
+
+def test_a_layout_case_is_a_normal_case_with_concurrent_draw(tmp_path):
+    folder = layout_case(tmp_path / "lay", Layout(8.0, 6.0, 10.0), cell=(1.0, 1.0, 0.5), n_drifts=3, per_drift=3,
+                         width=2.0, waste_m=4.0, rate_t=12.0, draw_pct=100.0)
+    case = load_case(folder)
+    assert case.geometry.shape == (24, 18, 28)
+    assert len(case.drawpoints) == 9 and set(case.drawpoints["x"]) == {4.0, 12.0, 20.0}
+    sched = case.schedule
+    assert sched.groupby("shift")["drawpoint"].nunique().eq(9).all()  # concurrent draw
+    assert sched.groupby("drawpoint")["tonnes"].sum().iloc[0] >= 8 * 6 * 10 * 2.0  # 100 % of the ore column
+    assert pd.read_csv(folder / "interior.csv")["id"].tolist() == ["D11"]
+    assert case.config["shut_off"]["cutoff_grade"] is None  # the cut-off is read off the curves
+
+
+def test_the_sweep_is_every_spacing_at_the_first_height_and_every_height_at_the_middle_spacing():
+    sweep = layouts([26, 30], [13, 15], [150, 100], Layout(30, 15, 150))
+    assert len(sweep) == 5 and Layout(30, 15, 100) in sweep and Layout(26, 13, 100) not in sweep
+
+
+def test_design_sweep_writes_the_seeds_charts_and_ped_falls_with_spacing(tmp_path, capsys):
+    out = tmp_path / "design"
+    assert main(["design", "--out", str(out), "--drift-spacing", "6", "--drawpoint-spacing", "4,8",
+                 "--ore-column", "12,8", "--cell", "1", "--drifts", "3", "--per-drift", "3", "--width", "2",
+                 "--realisations", "2", "--workers", "1", "--draw-pct", "160"]) == 0
+    assert "layouts x 2 realisations" in capsys.readouterr().out
+    for f in ("design.parquet", "design_runs.parquet", "design_curves.parquet", "design.json", "ped_spacing.png",
+              "recovery_at_cutoff.png", "report.html"):
+        assert (out / f).is_file(), f
+    table = pd.read_parquet(out / "design.parquet").set_index("layout")
+    assert len(table) == 3 and (table["realisations"] == 2).all()
+    assert table.loc["dc6_de4_h12", "ped_pct"] > table.loc["dc6_de8_h12", "ped_pct"]  # seed Fig. 6
+    assert np.isfinite(table["metal_recovery_at_cutoff_pct"]).all()
+    assert (table["metal_recovery_at_cutoff_pct"].between(1, 100)).all()
+    assert len(pd.read_parquet(out / "design_runs.parquet")) == 6
+    assert "Spearman" in json.loads((out / "design.json").read_text())["trend"]
+    assert (out / "layouts" / "dc6_de8_h12" / "case.toml").is_file()
+
+
+def test_bad_design_options_are_errors(tmp_path, capsys):
+    assert main(["design", "--out", str(tmp_path / "d"), "--drawpoint-spacing", "4,x"]) == 2
+    assert "--drawpoint-spacing" in capsys.readouterr().err
+    f = tmp_path / "file"
+    f.write_text("keep")
+    assert main(["design", "--out", str(f)]) == 2
+    assert "--out names a file" in capsys.readouterr().err and f.read_text() == "keep"

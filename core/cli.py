@@ -250,6 +250,12 @@ def cmd_design(args: argparse.Namespace) -> int:
         raise CaseError("--cell", f"{args.cell!r}: expected one size (m) or three, dx,dy,dz")
     if min(de + dc) < 2 * max(cell[:2]) or min(de + dc) < args.width:
         raise CaseError("--drawpoint-spacing", "spacings must be at least two cells and one opening wide")
+    for option, values, size in (("--drift-spacing", dc, cell[0]), ("--drawpoint-spacing", de, cell[1])):
+        odd = [v for v in values if abs(v / size - round(v / size)) > 1e-6]
+        if odd:  # drawpoints off the cell grid are unevenly spaced: their PED would be the grid's
+            raise CaseError(option, f"{', '.join(f'{v:g}' for v in odd)} m is not a whole number of {size:g} m "
+                            "cells: the drawpoints would be unevenly spaced. Use multiples of the cell size, or "
+                            "a --cell that divides them")
     if args.realisations < 1:
         raise CaseError("--realisations", f"{args.realisations}: expected a whole number >= 1")
     base = Layout(dc[len(dc) // 2], de[len(de) // 2], heights[0])
@@ -479,8 +485,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("design", help="sweep drift spacing, drawpoint spacing and ore column height; draw the "
                        "seed's PED-vs-spacing and recovery-at-cut-off charts")
     p.add_argument("--out", required=True, help="output folder (design.parquet, ped_spacing.png, report.html, layouts/)")
-    p.add_argument("--drift-spacing", default="26,30,34", metavar="M,M,...", help="production drift spacings (m)")
-    p.add_argument("--drawpoint-spacing", default="13,15,17", metavar="M,M,...",
+    p.add_argument("--drift-spacing", default="25,30,35", metavar="M,M,...",
+                   help="production drift spacings (m), whole numbers of cells")
+    p.add_argument("--drawpoint-spacing", default="12.5,15,17.5", metavar="M,M,...",
                    help="drawpoint spacings along the drifts (m)")
     p.add_argument("--ore-column", default="150", metavar="M,M,...",
                    help="ore column heights (m); the first is the spacing sweep's, the others are run at the "

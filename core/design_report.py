@@ -30,7 +30,8 @@ def trend(layouts: pd.DataFrame) -> str:
     for col, what in (("de_m", "drawpoint spacing"), ("dc_m", "drift spacing")):
         if at[col].nunique() > 1:
             rho = spearmanr(at[col], at["ped_pct"]).statistic
-            parts.append(f"with {what} Spearman {rho:+.2f} ({'falls' if rho < 0 else 'does not fall'} as it grows)")
+            how = "falls as it grows" if rho <= -0.5 else "rises as it grows" if rho >= 0.5 else "no clear trend"
+            parts.append(f"with {what} Spearman {rho:+.2f} ({how})")
     return f"PED at {main_h:g} m of ore column: " + "; ".join(parts) + "." if parts else ""
 
 

@@ -53,6 +53,8 @@ def test_design_sweep_writes_the_seeds_charts_and_ped_falls_with_spacing(tmp_pat
 def test_bad_design_options_are_errors(tmp_path, capsys):
     assert main(["design", "--out", str(tmp_path / "d"), "--drawpoint-spacing", "4,x"]) == 2
     assert "--drawpoint-spacing" in capsys.readouterr().err
+    assert main(["design", "--out", str(tmp_path / "d"), "--drawpoint-spacing", "13"]) == 2
+    assert "not a whole number of 2.5 m cells" in capsys.readouterr().err
     f = tmp_path / "file"
     f.write_text("keep")
     assert main(["design", "--out", str(f)]) == 2

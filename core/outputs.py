@@ -20,6 +20,7 @@ import platform
 import shutil
 import sys
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from mcap.writer import Writer
 
@@ -86,6 +88,67 @@ def _json_lines(df: pd.DataFrame) -> list[str]:
     return df.to_json(orient="records", lines=True, double_precision=10).rstrip("\n").split("\n")
 
 
+ROWS_PER_BATCH = 500_000  # rows formatted at once (Arrow strings have 32-bit offsets)
+_CONTROL = r"[\x00-\x1f]"
+
+
+def _json_objects(table: pa.Table) -> tuple[np.ndarray, bytes] | None:
+    """Every row of `table` as a JSON object followed by a comma, in one buffer: (offsets of
+    the rows, bytes). Arrow's kernels format the numbers (the shortest text that reads back
+    to the same double); NaN, infinities and nulls become null. None when a string holds a
+    control character (the caller falls back to pandas' writer, which escapes them)."""
+    parts: list[Any] = []
+    for n, name in enumerate(table.column_names):
+        a = table.column(name)
+        parts.append(pa.scalar(("{" if n == 0 else ",") + json.dumps(name) + ":"))
+        if pa.types.is_floating(a.type):
+            filled = pc.fill_null(a, float("nan"))
+            text = pc.if_else(pc.is_finite(filled), pc.cast(filled, pa.string()), pa.scalar("null"))
+        elif pa.types.is_integer(a.type):
+            text = pc.cast(a, pa.string())
+        else:
+            a = pc.cast(a, pa.string())
+            if pc.any(pc.match_substring_regex(a, _CONTROL)).as_py():
+                return None
+            escaped = pc.replace_substring(pc.replace_substring(a, "\\", "\\\\"), '"', '\\"')
+            text = pc.binary_join_element_wise(pa.scalar('"'), escaped, pa.scalar('"'), pa.scalar(""))
+        parts.append(pc.if_else(pc.is_null(a), pa.scalar("null"), text) if a.null_count else text)
+    parts.append(pa.scalar("},"))
+    rows = pc.binary_join_element_wise(*parts, pa.scalar("")).combine_chunks()
+    if isinstance(rows, pa.ChunkedArray):
+        rows = rows.chunk(0) if rows.num_chunks else pa.array([], pa.string())
+    offsets = np.frombuffer(rows.buffers()[1], np.int32)[rows.offset:rows.offset + len(rows) + 1]
+    data = rows.buffers()[2]
+    return offsets.astype(np.int64), (data.to_pybytes() if data is not None else b"")
+
+
+def _draw_messages(draw: pd.DataFrame) -> list[tuple[int, bytes]]:
+    """(shift, message) per shift of the shift-sorted draw table: `{"shift": S, "records": [...]}`."""
+    shifts = draw["shift"].to_numpy()
+    if not len(shifts):
+        return []
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(shifts)) + 1])
+    ends = np.append(starts[1:], len(shifts))
+    out: list[tuple[int, bytes]] = []
+    g = 0
+    while g < len(starts):  # whole shifts, about ROWS_PER_BATCH rows at a time
+        last = max(g, int(np.searchsorted(ends, starts[g] + ROWS_PER_BATCH, side="right")) - 1)
+        a0, b0 = int(starts[g]), int(ends[last])
+        formatted = _json_objects(_arrow(draw.iloc[a0:b0], DRAW_SCHEMA))
+        if formatted is None:
+            lines = _json_lines(draw.iloc[a0:b0])
+            for a, b in zip(starts[g:last + 1], ends[g:last + 1], strict=True):
+                out.append((int(shifts[a]), f'{{"shift":{int(shifts[a])},"records":[{",".join(lines[a - a0:b - a0])}]}}'
+                            .encode()))
+        else:
+            offsets, data = formatted
+            for a, b in zip(starts[g:last + 1], ends[g:last + 1], strict=True):
+                body = data[offsets[a - a0]:offsets[b - a0] - 1]  # without the last comma
+                out.append((int(shifts[a]), b'{"shift":%d,"records":[%s]}' % (int(shifts[a]), body)))
+        g = last + 1
+    return out
+
+
 def write_mcap(result: RunResult, path: Path) -> None:
     """Draw records batched one message per shift on ``/draw`` (schema `caveflow.DrawShift`:
     the shift and its `records`, each a `caveflow.DrawRecord`), events one message each on
@@ -110,16 +173,10 @@ def write_mcap(result: RunResult, path: Path) -> None:
         ev_ch = {k: w.register_channel(f"/events/{k}", "json", event_schema) for k in kinds}
         messages: list[tuple[int, int, int, bytes]] = []
         order = np.argsort(draw["shift"].to_numpy(), kind="stable")
-        draw = draw.iloc[order]
-        lines = _json_lines(draw)
-        shifts = draw["shift"].to_numpy()
-        if len(shifts):
-            starts = np.concatenate([[0], np.flatnonzero(np.diff(shifts)) + 1])
-            ends = np.append(starts[1:], len(shifts))
-            times = _log_times(result, shifts[starts])
-            for a, b, t in zip(starts, ends, times, strict=True):
-                body = f'{{"shift":{int(shifts[a])},"records":[{",".join(lines[a:b])}]}}'
-                messages.append((int(t), 0, draw_ch, body.encode()))
+        per_shift = _draw_messages(draw.iloc[order])
+        times = _log_times(result, np.array([s for s, _ in per_shift], np.int64))
+        for (_, body), t in zip(per_shift, times, strict=True):
+            messages.append((int(t), 0, draw_ch, body))
         ev_times = _log_times(result, events["shift"].to_numpy())
         for kind, line, t in zip(events["kind"], _json_lines(events), ev_times, strict=True):
             messages.append((int(t), 1, ev_ch[kind], line.encode()))
@@ -196,16 +253,21 @@ def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None
     try:
         # the schedule's date of each shift goes along when it has one (`caveflow view`'s date time line)
         draw_schema = DRAW_SCHEMA.append(pa.field("date", pa.timestamp("us"))) if "date" in result.draw else DRAW_SCHEMA
-        write_parquet(result.draw, draw_schema, tmp / "draw.parquet")
-        write_parquet(result.events, EVENT_SCHEMA, tmp / "events.parquet")
-        write_mcap(result, tmp / "events.mcap")
-        write_parquet(drawpoint_table(result), None, tmp / "drawpoints.parquet")
-        tables = mixing_and_recovery(result)
-        for name, table in tables.items():
-            write_parquet(table, None, tmp / f"{name}.parquet")
-        write_charts(result, tables, tmp)
-        record = run_record(result, argv)
-        record["recovery"] = achieved_recovery(result)
+        # the MCAP file on a second thread: its formatting (Arrow kernels) and compression
+        # (zstd) run without the GIL, beside the tables and charts below (a 160 Mt run's
+        # outputs took 17 s one after the other)
+        with ThreadPoolExecutor(1) as pool:
+            mcap = pool.submit(write_mcap, result, tmp / "events.mcap")
+            write_parquet(result.draw, draw_schema, tmp / "draw.parquet")
+            write_parquet(result.events, EVENT_SCHEMA, tmp / "events.parquet")
+            write_parquet(drawpoint_table(result), None, tmp / "drawpoints.parquet")
+            tables = mixing_and_recovery(result)
+            for name, table in tables.items():
+                write_parquet(table, None, tmp / f"{name}.parquet")
+            write_charts(result, tables, tmp)
+            record = run_record(result, argv)
+            record["recovery"] = achieved_recovery(result)
+            mcap.result()
         record["plugin_problems"] = list(plugin_problems or [])
         (tmp / "run.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
         out.mkdir(parents=True, exist_ok=True)

@@ -88,7 +88,9 @@ def test_mcap_is_readable_by_standard_tools(run_dir):
     assert sum(v for k, v in counts.items() if k.startswith("/events/")) == len(ev)
     assert set(DRAW_COLUMNS) <= set(records[0])
     got = pd.DataFrame(records)
-    assert got["tonnes"].sum() == pytest.approx(draw["tonnes"].sum())
+    # the same records, value for value: numbers are written so that they read back exactly
+    want = draw[list(got.columns)].sort_values("shift", kind="stable").reset_index(drop=True)
+    pd.testing.assert_frame_equal(got.astype(want.dtypes.to_dict()), want, check_exact=True)
     assert got["grade"].isna().sum() == draw["grade"].isna().sum()  # NaN is written as null
     shift_props = json.loads(schemas["caveflow.DrawShift"].data)["properties"]
     assert shift_props["records"]["items"]["title"] == "DrawRecord"
@@ -133,3 +135,24 @@ def test_summary_prints_drawpoints_that_never_dilute_or_shut(tmp_path):
     line = next(row for row in res.stdout.splitlines() if row.strip().startswith("DP1"))
     assert line.split()[4:7] == ["-", "-", "-"]  # no PED, no PED shift, no shut-off
     assert "shut off: 0 of 2 drawpoints" in res.stdout
+
+
+def test_mcap_draw_messages_escape_ids_write_null_and_batch_whole_shifts(monkeypatch):
+    from caveflow.core import outputs
+
+    draw = pd.DataFrame({"shift": [0, 0, 1, 2, 2, 2], "drawpoint": ['a"b', "c\\d", "é", "x", "y", "z"],
+                         "tonnes": [1.5, 0.1 + 0.2, 3.0, float("nan"), float("inf"), 1e-300],
+                         "grade": [0.6, None, 1.0, 2.0, 3.0, 4.0], "dilution_pct": 0.0, "cum_tonnes": 1.0,
+                         "pct_column": 2.0, "status": ["open", "shut", None, "open", "open", "open"],
+                         "scheduled_tonnes": 1.0})
+    for batch in (outputs.ROWS_PER_BATCH, 2):  # whole shifts per batch, however small the batch
+        monkeypatch.setattr(outputs, "ROWS_PER_BATCH", batch)
+        msgs = outputs._draw_messages(draw)
+        assert [s for s, _ in msgs] == [0, 1, 2]
+        recs = [r for _, m in msgs for r in json.loads(m)["records"]]
+        assert [r["drawpoint"] for r in recs] == list(draw["drawpoint"])
+        assert recs[1]["tonnes"] == 0.1 + 0.2 and recs[5]["tonnes"] == 1e-300  # exact
+        assert recs[3]["tonnes"] is None and recs[4]["tonnes"] is None  # NaN, inf: null
+        assert recs[1]["grade"] is None and recs[2]["status"] is None
+    odd = draw.assign(drawpoint=["a\tb", "c", "d", "x", "y", "z"])  # a control character: pandas' writer
+    assert [r["drawpoint"] for _, m in outputs._draw_messages(odd) for r in json.loads(m)["records"]][0] == "a\tb"

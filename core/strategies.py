@@ -150,7 +150,7 @@ def read_study(path: str | Path, case_config: dict) -> Study:
         over += [f"shut_off.{k}={_value(v)}" for k, v in shut.items() if k not in SHUT_OFF_RULES]
         draw = {"mode": "scheduled", **draw}
         over += [f"draw_control.{k}={_value(v)}" for k, v in draw.items()]
-        described = ", ".join(f"{k} {v}" for k, v in shut.items()) or "no shut-off"
+        described = ", ".join(f"{k} {_value(v)}" for k, v in shut.items()) or "no shut-off"
         strategies.append(Strategy(name, tuple(over) + econ_overrides, f"{described}; draw {draw['mode']}"))
     reference = raw.get("reference", strategies[0].name)
     if reference not in {s.name for s in strategies}:

@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -90,12 +91,16 @@ def measured(fn, *args) -> dict:
 def run_child(argv: list[str]) -> dict:
     """`caveflow ARGV` in a fresh Python process: its exit status, wall time and peak memory."""
     t = time.perf_counter()
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     res = subprocess.run([sys.executable, "-c", CHILD.format(argv=argv)], capture_output=True, text=True)
     wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)  # the run and its own children (rerun_log)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     if res.returncode != 0:
         raise RuntimeError(f"caveflow {' '.join(argv)} failed:\n{res.stderr[-2000:]}")
     out = json.loads(res.stdout.strip().splitlines()[-1])
     out["process_wall_s"] = wall  # interpreter start-up included
+    out["process_cpu_s"] = cpu
     return out
 
 
@@ -257,7 +262,7 @@ def rerun_overhead(tmp: Path, quick: bool, reps: int | None = None) -> dict:
     reps = reps or (1 if quick else 5)
     out: dict = {"reps": reps, "cases": {}}
     for name, folder in cases.items():
-        plain, live, replay_plain, replay_live, logging = [], [], [], [], []
+        plain, live, replay_plain, replay_live, logging, cpu_plain, cpu_live = [], [], [], [], [], [], []
         run_child(["run", str(folder), "--out", str(tmp / "warm"), "--quiet", "--shifts", "2",
                    "--rerun-save", str(tmp / "warm.rrd")])  # compile caches warm
         for _ in range(reps):
@@ -269,6 +274,7 @@ def rerun_overhead(tmp: Path, quick: bool, reps: int | None = None) -> dict:
                 r = run_child(argv)
                 rec = json.loads((o / "run.json").read_text())
                 (live if streamed else plain).append(r["process_wall_s"])
+                (cpu_live if streamed else cpu_plain).append(r["process_cpu_s"])
                 (replay_live if streamed else replay_plain).append(rec["wall_time_s"])
                 if streamed:
                     logging.append(rec["timing_s"].get("rerun_logging", float("nan")))
@@ -278,6 +284,9 @@ def rerun_overhead(tmp: Path, quick: bool, reps: int | None = None) -> dict:
         out["cases"][name] = {"wall_s": med["plain"], "wall_with_rerun_s": med["live"],
                               "overhead_pct": 100 * (med["live"] / med["plain"] - 1),
                               "replay_overhead_pct": 100 * (med["replay_live"] / med["replay_plain"] - 1),
+                              "cpu_s": float(np.median(cpu_plain)), "cpu_with_rerun_s": float(np.median(cpu_live)),
+                              "cpu_overhead_pct": 100 * (np.median(cpu_live) / np.median(cpu_plain) - 1),
+                              "paired_overhead_pct": float(np.median(100 * (np.array(live) / np.array(plain) - 1))),
                               "rrd_mb": size / 1e6,
                               "logging_s": float(np.median(logging))}
     out["rerun_overhead_pct"] = max(c["overhead_pct"] for c in out["cases"].values())

@@ -236,7 +236,7 @@ def _numbers(text: str, option: str) -> list[float]:
 
 
 def cmd_design(args: argparse.Namespace) -> int:
-    from .design import Layout, layouts, run_design, summary
+    from .design import Layout, run_design, summary, sweep
     from .design_report import print_summary, write_design
 
     out = _out_folder(args.out)
@@ -259,11 +259,11 @@ def cmd_design(args: argparse.Namespace) -> int:
     if args.realisations < 1:
         raise CaseError("--realisations", f"{args.realisations}: expected a whole number >= 1")
     base = Layout(dc[len(dc) // 2], de[len(de) // 2], heights[0])
-    sweep = layouts(dc, de, heights, base)
+    layouts = sweep(dc, de, heights, base)
     t = time.perf_counter()
     executor = _executor(args)
     try:
-        runs, curves = run_design(out, sweep, args.realisations, args.cutoff, executor,
+        runs, curves = run_design(out, layouts, args.realisations, args.cutoff, executor,
                                   seed=args.seed if args.seed is not None else 2009, cell=tuple(cell),
                                   n_drifts=args.drifts, per_drift=args.per_drift, width=args.width,
                                   draw_pct=args.draw_pct)
@@ -273,7 +273,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     table = summary(runs)
     files = write_design(runs, table, curves, args.cutoff, out, wall, executor.name)
     print_summary(table, sys.stdout)
-    print(f"{len(sweep)} layouts x {args.realisations} realisations on {executor.name} in {wall:.1f} s; "
+    print(f"{len(layouts)} layouts x {args.realisations} realisations on {executor.name} in {wall:.1f} s; "
           f"outputs in {args.out}/: {', '.join(files)} (the layouts' cases in layouts/)")
     return 0
 

@@ -56,6 +56,7 @@ class RunTask:
     overrides: tuple[str, ...] = ()
     shifts: int | None = None
     recovery: bool = False  # also return what the run recovered (`recovery.achieved_recovery`)
+    curve: bool = False     # also return its recovery curve (`recovery.mixing_and_recovery`)
 
 
 @dataclass
@@ -63,8 +64,8 @@ class TaskResult:
     """What a task gives back: per drawpoint per shift drawn (`TASK_COLUMNS`), and the
     dilution-entry events (`shift`, `drawpoint`, `value` = % of column). With
     `task.recovery`: `recovery` (`recovery.achieved_recovery`: % of in-situ ore and metal
-    recovered, dilution and height at shut-off), `shutoffs` (the shut-off events) and `curve`
-    (the recovery curve by extracted height)."""
+    recovered, dilution and height at shut-off) and `shutoffs` (the shut-off events); with
+    `task.curve`: `curve` (the recovery curve by extracted height)."""
 
     task: RunTask
     draw: pd.DataFrame
@@ -72,7 +73,7 @@ class TaskResult:
     wall_s: float = 0.0
     recovery: dict[str, float] | None = None
     shutoffs: pd.DataFrame | None = None
-    curve: pd.DataFrame | None = None  # with `task.recovery`: the recovery curve (recovery_curve.parquet)
+    curve: pd.DataFrame | None = None  # with `task.curve`: the recovery curve (recovery_curve.parquet)
 
 
 @functools.lru_cache(maxsize=4)
@@ -99,11 +100,14 @@ def run_task(task: RunTask) -> TaskResult:
     entries = ev.loc[ev["kind"] == "dilution_entry", ["shift", "drawpoint", "value"]].reset_index(drop=True)
     out = TaskResult(task, draw.reset_index(drop=True), entries, result.wall_s)
     if task.recovery:
-        from .recovery import achieved_recovery, mixing_and_recovery
+        from .recovery import achieved_recovery
 
         out.recovery = achieved_recovery(result)
-        out.curve = mixing_and_recovery(result)["recovery_curve"]
         out.shutoffs = ev.loc[ev["kind"] == "shut_off", ["shift", "drawpoint", "value"]].reset_index(drop=True)
+    if task.curve:
+        from .recovery import mixing_and_recovery
+
+        out.curve = mixing_and_recovery(result)["recovery_curve"]
     return out
 
 

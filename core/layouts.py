@@ -5,8 +5,9 @@ large physical model of Castro et al. 2007).
 
 `layout_case` writes a case like the seed's design study: a rectangular array of drawpoints
 spaced `spacing_x` by `spacing_y` metres, uniform ore of grade 1 up to a contact, zero-grade
-waste above, broken density 2 t/m3, 1 m cells, and an even schedule (every drawpoint drawn
-the same tonnes every shift) until each has been asked for `draw_pct` % of its ore column.
+waste above, broken density 2 t/m3, 1 m cells by default, and an even schedule (every
+drawpoint drawn the same tonnes every shift) until each has been asked for `draw_pct` % of its
+ore column. `design` builds its layouts with it.
 """
 
 from __future__ import annotations
@@ -21,23 +22,41 @@ DENSITY = 2.0
 SURFACE = "[rules.surface_flow]\nrepose_angle = 45.0"
 
 
-def _case_head(name: str, seed: int | None = None) -> str:
-    """The start of a generated case.toml: name, seed, waste as dilution, the CSV tables, density."""
+def _case_head(name: str, seed: int | None = None, ext: str = "csv") -> str:
+    """The start of a generated case.toml: name, seed, waste as dilution, the tables (block
+    model and schedule as `ext`: csv or parquet), density."""
     seed_line = "" if seed is None else f"seed = {seed}\n"
     return (f'name = "{name}"\n{seed_line}dilution_materials = ["waste"]\n[tables]\n'
-            'block_model = "block_model.csv"\ndrawpoints = "drawpoints.csv"\nschedule = "schedule.csv"\n'
+            f'block_model = "block_model.{ext}"\ndrawpoints = "drawpoints.csv"\nschedule = "schedule.{ext}"\n'
             f"[grid]\ndefault_density = {DENSITY}\n")
 
 
-def layout_case(folder: Path, *, nx_dp: int = 4, ny_dp: int = 3, spacing_x: int = 6, spacing_y: int = 6,
-                contact_m: int = 20, column_m: int = 30, width: float = 2.0, tonnes_per_shift: float = 12.0,
-                draw_pct: float = 150.0, rules: str = "", seed: int = 11) -> Path:
+def _write(df: pd.DataFrame, path: Path) -> None:
+    if path.suffix == ".parquet":
+        df.to_parquet(path, index=False)
+    else:
+        df.to_csv(path, index=False)
+
+
+def layout_case(folder: Path, *, nx_dp: int = 4, ny_dp: int = 3, spacing_x: float = 6, spacing_y: float = 6,
+                contact_m: float = 20, column_m: float = 30, width: float = 2.0, tonnes_per_shift: float = 12.0,
+                draw_pct: float = 150.0, rules: str = "", seed: int = 11,
+                cell: tuple[float, float, float] = (1.0, 1.0, 1.0), entry_window: int = 3, ext: str = "csv",
+                header: str = "") -> Path:
+    """`nx_dp` x `ny_dp` drawpoints `width` m wide, `spacing_x` by `spacing_y` m apart, on cells
+    of `cell` (m); ore up to `contact_m`, waste to `column_m`; every drawpoint drawn
+    `tonnes_per_shift` every shift from the first (concurrent draw) until asked for `draw_pct`
+    % of its ore column. Surface flow at 45 degrees unless `rules` sets it; no shut-off.
+    `entry_window`: shifts of the dilution-entry window; `ext`: csv or parquet for the block
+    model and schedule; `header`: a comment line for case.toml."""
     folder.mkdir(parents=True, exist_ok=True)
-    nx, ny, nz = nx_dp * spacing_x, ny_dp * spacing_y, column_m
-    X, Y, Z = np.meshgrid(0.5 + np.arange(nx), 0.5 + np.arange(ny), 0.5 + np.arange(nz), indexing="ij")
+    dx, dy, dz = cell
+    nx, ny, nz = round(nx_dp * spacing_x / dx), round(ny_dp * spacing_y / dy), round(column_m / dz)
+    X, Y, Z = np.meshgrid(dx / 2 + dx * np.arange(nx), dy / 2 + dy * np.arange(ny), dz / 2 + dz * np.arange(nz),
+                          indexing="ij")
     ore = Z.ravel() < contact_m
-    pd.DataFrame({"x": X.ravel(), "y": Y.ravel(), "z": Z.ravel(), "grade": np.where(ore, 1.0, 0.0),
-                  "material": np.where(ore, "ore", "waste")}).to_csv(folder / "block_model.csv", index=False)
+    _write(pd.DataFrame({"x": X.ravel(), "y": Y.ravel(), "z": Z.ravel(), "grade": np.where(ore, 1.0, 0.0),
+                         "material": np.where(ore, "ore", "waste")}), folder / f"block_model.{ext}")
     rows = []
     for a in range(nx_dp):
         for b in range(ny_dp):
@@ -47,12 +66,11 @@ def layout_case(folder: Path, *, nx_dp: int = 4, ny_dp: int = 3, spacing_x: int 
     dps.to_csv(folder / "drawpoints.csv", index=False)
     column_t = spacing_x * spacing_y * contact_m * DENSITY
     shifts = int(np.ceil(draw_pct / 100 * column_t / tonnes_per_shift))
-    sched = pd.DataFrame([(s, d, tonnes_per_shift) for s in range(shifts) for d in dps["id"]],
-                         columns=["shift", "drawpoint", "tonnes"])
-    sched.to_csv(folder / "schedule.csv", index=False)
-    (folder / "case.toml").write_text(_case_head(folder.name, seed) + f"""[dilution_entry]
+    _write(pd.DataFrame({"shift": np.repeat(np.arange(shifts), len(dps)), "drawpoint": np.tile(dps["id"], shifts),
+                         "tonnes": float(tonnes_per_shift)}), folder / f"schedule.{ext}")
+    (folder / "case.toml").write_text(header + _case_head(folder.name, seed, ext) + f"""[dilution_entry]
 threshold_pct = 10.0
-window_shifts = 3
+window_shifts = {entry_window}
 {"" if "rules.surface_flow" in rules else SURFACE}
 {rules}
 """)

@@ -10,7 +10,7 @@ import pandas as pd
 
 from caveflow.core.case import load_case
 from caveflow.core.cli import main
-from caveflow.core.design import Layout, layout_case, layouts
+from caveflow.core.design import Layout, interior, layout_case, sweep
 
 
 def test_a_layout_case_is_a_normal_case_with_concurrent_draw(tmp_path):
@@ -22,13 +22,13 @@ def test_a_layout_case_is_a_normal_case_with_concurrent_draw(tmp_path):
     sched = case.schedule
     assert sched.groupby("shift")["drawpoint"].nunique().eq(9).all()  # concurrent draw
     assert sched.groupby("drawpoint")["tonnes"].sum().iloc[0] >= 8 * 6 * 10 * 2.0  # 100 % of the ore column
-    assert pd.read_csv(folder / "interior.csv")["id"].tolist() == ["D11"]
+    assert interior(case.drawpoints) == ["D11"]
     assert case.config["shut_off"]["cutoff_grade"] is None  # the cut-off is read off the curves
 
 
 def test_the_sweep_is_every_spacing_at_the_first_height_and_every_height_at_the_middle_spacing():
-    sweep = layouts([26, 30], [13, 15], [150, 100], Layout(30, 15, 150))
-    assert len(sweep) == 5 and Layout(30, 15, 100) in sweep and Layout(26, 13, 100) not in sweep
+    s = sweep([26, 30], [13, 15], [150, 100], Layout(30, 15, 150))
+    assert len(s) == 5 and Layout(30, 15, 100) in s and Layout(26, 13, 100) not in s
 
 
 def test_design_sweep_writes_the_seeds_charts_and_ped_falls_with_spacing(tmp_path, capsys):

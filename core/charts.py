@@ -123,7 +123,9 @@ def ped_spacing_chart(layouts: pd.DataFrame, title: str = "PED against layout (s
     fig = figure(7.6 if len(heights) > 1 else 4.0, 3.0)
     ax = fig.add_subplot(1, 2 if len(heights) > 1 else 1, 1)
     at = layouts[layouts["ore_column_m"] == main_h]
-    cmap = plt_cmap("viridis")
+    import matplotlib
+
+    cmap = matplotlib.colormaps[SLICE_COLOURS]
     dcs = sorted(at["dc_m"].unique())
     for n, (dc, g) in enumerate(at.groupby("dc_m")):
         g = g.sort_values("de_m")
@@ -151,7 +153,9 @@ def recovery_cutoff_chart(curves: Mapping[str, pd.DataFrame], layouts: pd.DataFr
     layout (right)."""
     fig = figure(7.6, 3.2)
     ax = fig.add_subplot(1, 2, 1)
-    cmap = plt_cmap("viridis")
+    import matplotlib
+
+    cmap = matplotlib.colormaps[SLICE_COLOURS]
     names = list(curves)
     for n, name in enumerate(names):
         c = curves[name]
@@ -171,10 +175,4 @@ def recovery_cutoff_chart(curves: Mapping[str, pd.DataFrame], layouts: pd.DataFr
     ax2.set(xlabel=f"metal recovery at cut-off {cutoff_grade:g} (%)", xlim=(0, 100))
     fig.tight_layout()
     return fig
-
-
-def plt_cmap(name: str):
-    import matplotlib
-
-    return matplotlib.colormaps[name]
 

@@ -42,15 +42,15 @@ def write_design(runs: pd.DataFrame, layouts: pd.DataFrame, curves: dict[str, pd
     layouts.to_parquet(out / "design.parquet", index=False)
     pd.concat([c.assign(layout=name) for name, c in curves.items()], ignore_index=True) \
         .to_parquet(out / "design_curves.parquet", index=False)
-    save(ped_spacing_chart(layouts), out / "ped_spacing.png")
-    save(recovery_cutoff_chart(curves, layouts, cutoff_grade), out / "recovery_at_cutoff.png")
+    ped_png = save(ped_spacing_chart(layouts), out / "ped_spacing.png")
+    recovery_png = save(recovery_cutoff_chart(curves, layouts, cutoff_grade), out / "recovery_at_cutoff.png")
     table = layouts[list(COLUMNS)].rename(columns=COLUMNS)
     intro = (f"<p class='note'>{len(layouts)} layouts x {int(layouts['realisations'].iloc[0])} realisations on "
              f"{executor_name} in {wall_s:.0f} s; concurrent draw, no shut-off, cut-off {cutoff_grade:g} read off "
              f"the recovery curves as in the seed. PED: mean over the interior drawpoints.</p><p>{trend(layouts)}</p>")
     sections = [("Layouts", report.table_html(table)),
-                ("PED against spacing (seed Fig. 6)", report.png(ped_spacing_chart(layouts))),
-                ("Recovery at cut-off", report.png(recovery_cutoff_chart(curves, layouts, cutoff_grade)))]
+                ("PED against spacing (seed Fig. 6)", report.png_file(ped_png)),
+                ("Recovery at cut-off", report.png_file(recovery_png))]
     (out / "report.html").write_text(report.page("Production-level design: PED and recovery by layout",
                                                  sections, intro))
     (out / "design.json").write_text(json.dumps({

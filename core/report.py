@@ -40,7 +40,17 @@ def png(fig) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", bbox_inches="tight")
     plt.close(fig)
-    return f'<img alt="plot" src="data:image/png;base64,{base64.b64encode(buf.getvalue()).decode()}">'
+    return _img(buf.getvalue())
+
+
+def _img(data: bytes) -> str:
+    return f'<img alt="plot" src="data:image/png;base64,{base64.b64encode(data).decode()}">'
+
+
+def png_file(path) -> str:
+    """An <img> holding a PNG already written (a chart saved beside the report), base64."""
+    with open(path, "rb") as fh:
+        return _img(fh.read())
 
 
 def table_html(df: pd.DataFrame, digits: int = 2) -> str:

@@ -109,9 +109,7 @@ def write_study(summary: pd.DataFrame, runs: pd.DataFrame, study: Study, case_na
     out.mkdir(parents=True, exist_ok=True)
     summary.to_parquet(out / "strategies.parquet", index=False)
     runs.to_parquet(out / "strategy_runs.parquet", index=False)
-    fig = chart(summary, study)
-    save(fig, out / "strategies.png")
-    fig_html = report.png(chart(summary, study))
+    fig_html = report.png_file(save(chart(summary, study), out / "strategies.png"))  # drawn once
     (out / "report.html").write_text(html_page(summary, runs, study, case_name, fig_html))
     record = {"case": case_name, "reference": study.reference, "realisations": study.realisations,
               "common_random_numbers": not independent, "economics": study.economics, "wall_s": wall_s,

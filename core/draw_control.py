@@ -33,17 +33,22 @@ from scipy.spatial import cKDTree
 MODES = ("scheduled", "even", "target")
 
 
-def neighbours(x: np.ndarray, y: np.ndarray, radius_m: float | None) -> list[np.ndarray]:
-    """Per drawpoint, the indices of the others within `radius_m` (m) in plan; by default
-    1.5 x the smallest spacing between two drawpoints (the ring of adjacent ones)."""
+def neighbours(x: np.ndarray, y: np.ndarray, radius_m: float | None):
+    """Which drawpoints are neighbours: a sparse n x n 0/1 matrix (scipy CSR), 1 where two are
+    within `radius_m` (m) in plan; by default 1.5 x the smallest spacing between two drawpoints
+    (the ring of adjacent ones)."""
+    from scipy.sparse import csr_matrix
+
     xy = np.stack([x, y], 1)
+    n = len(xy)
     tree = cKDTree(xy)
-    if radius_m is None:
-        if len(xy) < 2:
-            return [np.zeros(0, np.int64) for _ in range(len(xy))]
+    if radius_m is None and n >= 2:
         d, _ = tree.query(xy, k=2)
         radius_m = 1.5 * float(d[:, 1].min())
-    return [np.array([j for j in tree.query_ball_point(p, radius_m) if j != i], np.int64) for i, p in enumerate(xy)]
+    pairs = tree.query_pairs(radius_m, output_type="ndarray") if n >= 2 else np.zeros((0, 2), np.int64)
+    rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    return csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
 
 
 class DrawControl:
@@ -61,7 +66,7 @@ class DrawControl:
         self.target = config["target_t_per_shift"]
         self.t_per_m = np.where(t_per_m > 0, t_per_m, np.inf)
         self.nb = neighbours(np.asarray(x, float), np.asarray(y, float), config["neighbour_radius_m"]) \
-            if self.mode == "even" else []
+            if self.mode == "even" else None
 
     @property
     def redistributes(self) -> bool:
@@ -78,18 +83,15 @@ class DrawControl:
         return self._target(scheduled, listed, is_open, cum_tonnes)
 
     def _even(self, scheduled, worked, is_open, cum_tonnes) -> np.ndarray:
-        out = np.zeros_like(scheduled)
         total = scheduled[worked].sum()
         if total <= 0:
-            return out
+            return np.zeros_like(scheduled)
         h = cum_tonnes / self.t_per_m
-        started = is_open & (cum_tonnes > 0)
-        share = np.zeros_like(scheduled)
-        for d in np.flatnonzero(worked):
-            nb = self.nb[d]
-            nb = nb[started[nb]] if len(nb) else nb
-            lead = h[d] - h[nb].mean() if len(nb) else 0.0
-            share[d] = scheduled[d] * np.clip(1.0 - lead / self.tolerance, 0.0, self.factor)
+        started = (is_open & (cum_tonnes > 0)).astype(float)
+        n_nb = self.nb @ started  # open neighbours that have drawn, and the mean of their heights
+        mean_nb = np.divide(self.nb @ (h * started), n_nb, out=h.copy(), where=n_nb > 0)
+        lead = h - mean_nb  # 0 where a drawpoint has no such neighbour
+        share = np.where(worked, scheduled * np.clip(1.0 - lead / self.tolerance, 0.0, self.factor), 0.0)
         if share.sum() <= 0:  # every worked drawpoint is ahead: draw them as scheduled
             share = np.where(worked, scheduled, 0.0)
         out = share * (total / share.sum())

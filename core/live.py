@@ -116,29 +116,6 @@ def moved_sample(origin, material, stride, origin_m, cell_m, xyz, mat):
     return m
 
 
-def _in_situ(origin, chunk: int = 1 << 22) -> bool:
-    """Whether every cell still holds its own in-situ rock (origin[f] == f), in numpy, a slab
-    of `chunk` cells at a time (no grid-sized temporary)."""
-    flat = origin.reshape(-1)
-    for a in range(0, flat.shape[0], chunk):
-        b = min(a + chunk, flat.shape[0])
-        if np.any(flat[a:b] != np.arange(a, b, dtype=flat.dtype)):
-            return False
-    return True
-
-
-def surface_tops_numpy(state, origin, ii, jj):
-    """`surface_tops` in numpy (for one frame where numba's start-up would cost more)."""
-    g = state[np.ix_(ii, jj)] == GRANULAR
-    nz = state.shape[2]
-    has = g.any(axis=2)
-    k = nz - 1 - np.argmax(g[..., ::-1], axis=2)
-    h = np.where(has, k + 1, 0).astype(np.int64)
-    top = np.where(has, origin[np.ix_(ii, jj)][np.arange(len(ii))[:, None], np.arange(len(jj))[None, :], k],
-                   -1).astype(np.int64)
-    return h, top
-
-
 @numba.njit(cache=True, nogil=True)
 def surface_tops(state, origin, ii, jj):
     """Pile height (cells: 1 + index of the highest granular cell, 0 if none) and the in-situ
@@ -290,21 +267,13 @@ class RerunSink:
         t0 = time.perf_counter()
         grid = run.grid
         geom = grid.geometry
-        first = not self.frames
         self.frames.append(int(shift))
         self._events(run)
         self._fold()
-        if first and _in_situ(grid.origin):
-            # before the first draw nothing has moved, and numpy gives the surface: the first
-            # compiled call of a process costs 0.3-0.6 s of numba's start-up, which the engine's
-            # walk would then pay in a run without Rerun, not the frame
-            m = 0
-            h, top = surface_tops_numpy(grid.state, grid.origin, self.si, self.sj)
-        else:
-            stride = max(1, math.ceil(count_moved(grid.origin) / self.max_points))
-            m = moved_sample(grid.origin, grid.insitu_material, stride, self.geom_origin, self.geom_cell,
-                             self.xyz, self.mat)
-            h, top = surface_tops(grid.state, grid.origin, self.si, self.sj)
+        stride = max(1, math.ceil(count_moved(grid.origin) / self.max_points))
+        m = moved_sample(grid.origin, grid.insitu_material, stride, self.geom_origin, self.geom_cell,
+                         self.xyz, self.mat)
+        h, top = surface_tops(grid.state, grid.origin, self.si, self.sj)
         zs = (geom.lower_edge(2) + geom.cell_size[2] * h.ravel()).astype(np.float32)
         top = top.ravel()
         surface_colour = self.colours[grid.insitu_material[np.maximum(top, 0)]]

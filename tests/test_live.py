@@ -15,7 +15,7 @@ rerun = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
 from caveflow.core.cli import main  # noqa: E402
-from caveflow.core.live import default_every, material_colours, surface_tops, surface_tops_numpy  # noqa: E402
+from caveflow.core.live import default_every, material_colours  # noqa: E402
 from caveflow.core.rerun_log import grid_mesh  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -165,13 +165,3 @@ def test_helpers():
     c = material_colours(["ore", "waste", "limonite"], ["waste", "limonite"])
     assert len({tuple(v) for v in c}) == 3 and c[1][0] > c[1][2]  # dilution warm
     assert np.issubdtype(c.dtype, np.uint8)
-
-
-def test_the_first_frames_numpy_surface_is_the_compiled_one():
-    rng = np.random.default_rng(3)
-    state = rng.choice(np.array([0, 1, 2], np.int8), size=(9, 7, 11), p=[0.6, 0.2, 0.2])
-    state[0, 0, :] = 1  # a column with no rock
-    origin = rng.integers(0, 500, size=state.shape).astype(np.int32)
-    ii, jj = np.array([0, 2, 5, 8]), np.array([0, 3, 6])
-    for a, b in zip(surface_tops(state, origin, ii, jj), surface_tops_numpy(state, origin, ii, jj), strict=True):
-        assert np.array_equal(a, b)

@@ -114,9 +114,7 @@ def _json_objects(table: pa.Table) -> tuple[np.ndarray, bytes] | None:
             text = pc.binary_join_element_wise(pa.scalar('"'), escaped, pa.scalar('"'), pa.scalar(""))
         parts.append(pc.if_else(pc.is_null(a), pa.scalar("null"), text) if a.null_count else text)
     parts.append(pa.scalar("},"))
-    rows = pc.binary_join_element_wise(*parts, pa.scalar("")).combine_chunks()
-    if isinstance(rows, pa.ChunkedArray):
-        rows = rows.chunk(0) if rows.num_chunks else pa.array([], pa.string())
+    rows = pc.binary_join_element_wise(*parts, pa.scalar("")).combine_chunks()  # one StringArray
     offsets = np.frombuffer(rows.buffers()[1], np.int32)[rows.offset:rows.offset + len(rows) + 1]
     data = rows.buffers()[2]
     return offsets.astype(np.int64), (data.to_pybytes() if data is not None else b"")

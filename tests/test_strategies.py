@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats
 
 from caveflow.core.case import load_case
 from caveflow.core.cli import main
@@ -127,8 +128,15 @@ def test_strategies_side_by_side_with_common_random_numbers(tmp_path, capsys):
     same = summary.loc[("same rule, other name", "value_musd")]
     assert same["diff_to_reference"] == 0 and same["var_paired"] == 0 and same["var_independent"] > 0
     assert not same["significant"]
+    # drawing on to break-even (0.5) recovers more than shutting at 0.9, beyond the noise; the
+    # interval is the Student t one over the paired realisations, recomputed here
     econ = summary.loc[("economic, even", "metal_recovery_pct")]
-    assert econ["ci95_low"] <= econ["diff_to_reference"] <= econ["ci95_high"]
+    pairs = runs.pivot(index="realisation", columns="strategy", values="metal_recovery_pct")
+    diff = pairs["economic, even"] - pairs["cut-off 0.9"]
+    half = stats.t.ppf(0.975, len(diff) - 1) * diff.std(ddof=1) / np.sqrt(len(diff))
+    assert econ["diff_to_reference"] == pytest.approx(diff.mean())
+    assert econ["ci95_low"] == pytest.approx(diff.mean() - half) and econ["ci95_high"] == pytest.approx(diff.mean() + half)
+    assert econ["ci95_low"] > 0 and econ["significant"]
     assert 0 < summary.loc[("cut-off 0.9", "metal_recovery_pct")]["mean"] <= 100
     record = json.loads((out / "strategies.json").read_text())
     assert record["common_random_numbers"] and record["reference"] == "cut-off 0.9"

@@ -22,6 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
+import numba
 import numpy as np
 
 from .footprint import Footprint
@@ -147,6 +148,7 @@ class ShiftDrawer:
         self.seconds = {"bands": 0.0, "parked": 0.0, "serial": 0.0, "rule_wakes": 0.0}
         workers = min(len(self.regions), threads or os.cpu_count() or 1)
         self.pool = ThreadPoolExecutor(workers) if len(self.regions) > 1 and workers > 1 else None
+        self.band_seconds = np.zeros(len(self.regions))  # each band's wall time last shift (s)
 
     def _draw_region(self, region: Region, order: np.ndarray, owed: np.ndarray, draw_count: np.ndarray,
                      releases: np.ndarray, blocked: np.ndarray) -> tuple[list, list, int, list]:
@@ -170,6 +172,12 @@ class ShiftDrawer:
                 return logs_dp, logs_origin, steps, parked
             order = np.zeros(0, np.int64)  # the interleaved part is done; finish the top-ups
 
+    def _timed_region(self, b: int, region: Region, *args: Any) -> tuple[list, list, int, list]:
+        t0 = time.perf_counter()
+        out = self._draw_region(region, *args)
+        self.band_seconds[b] = time.perf_counter() - t0
+        return out
+
     def draw(self, order: np.ndarray, owed: np.ndarray, draw_count: np.ndarray, releases: np.ndarray,
              blocked: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
         """Draw a shift's `order` (drawpoint indices) and top-ups; return (dp log, origin log, steps)."""
@@ -177,8 +185,12 @@ class ShiftDrawer:
         t0 = time.perf_counter()
         jobs = [(r, order[r.mine[order] == 1] if len(self.regions) > 1 else order) for r in self.regions]
         if self.pool is not None:
-            results = list(self.pool.map(lambda job: self._draw_region(job[0], job[1], owed, draw_count,
-                                                                       releases, blocked), jobs))
+            # longest first (by each band's time last shift), so no thread is left with a long
+            # band at the end while the other waits; the results are taken in band order
+            first = np.argsort(-self.band_seconds, kind="stable")
+            futures = {b: self.pool.submit(self._timed_region, b, jobs[b][0], jobs[b][1], owed, draw_count,
+                                           releases, blocked) for b in first}
+            results = [futures[b].result() for b in range(len(jobs))]
         else:
             results = [self._draw_region(r, o, owed, draw_count, releases, blocked) for r, o in jobs]
         logs_dp = [a for res in results for a in res[0]]
@@ -231,39 +243,40 @@ class ShiftDrawer:
     def _finish_parked(self, batches: list[tuple]) -> int:
         """Finish the walks the bands parked: first in the shifted bands, at the same time (each
         walk to the band holding the column of its parked void), then what parks again, in
-        order, on one thread. Always the same order, whatever the number of threads."""
-        steps = 0
-        if self.shifted and batches:
-            per_band: list[list[tuple]] = [[] for _ in self.shifted]
-            left: list[tuple] = []
-            for entries, meta, n in batches:
-                top = entries[meta[0:3 * n:3] + meta[1:3 * n:3] - 1] >> 1
-                col = top // self.column_cells
-                placed = np.zeros(n, bool)
-                for b, (lo, hi) in enumerate(self.shifted):
-                    here = np.flatnonzero((col >= lo) & (col <= hi))
-                    placed[here] = True
-                    if len(here):
-                        per_band[b].append(((entries, meta, n), here.astype(np.int64)))
-                if not placed.all():
-                    left.append(((entries, meta, n), np.flatnonzero(~placed).astype(np.int64)))
+        order, on one thread. Always the same order, whatever the number of threads: the
+        bands' batches are joined end to end, and each band finishes its walks in that order."""
+        if not batches:
+            return 0
+        entries, meta, n = _join_parked(batches)
+        if not self.shifted:
+            st, re = self._resume((entries, meta, n), np.arange(n, dtype=np.int64), -FAR, FAR)
+            assert re is None
+            return st
+        top = entries[meta[0:3 * n:3] + meta[1:3 * n:3] - 1] >> 1
+        col = top // self.column_cells
+        # the shifted band whose columns lo..hi hold each walk's column, or -1 for none
+        band = np.full(n, -1, np.int64)
+        for b, (lo, hi) in enumerate(self.shifted):
+            band[(col >= lo) & (col <= hi)] = b
+        joined = (entries, meta, n)
+        per_band = [np.flatnonzero(band == b).astype(np.int64) for b in range(len(self.shifted))]
 
-            def band(b: int) -> tuple[int, list[tuple]]:
-                lo, hi = self.shifted[b]
-                st, again = 0, []
-                for batch, walks in per_band[b]:
-                    s_, re = self._resume(batch, walks, lo, hi)
-                    st += s_
-                    if re is not None:
-                        again.append((re, np.arange(re[2], dtype=np.int64)))
-                return st, again
+        def finish(b: int) -> tuple[int, tuple | None]:
+            lo, hi = self.shifted[b]
+            return self._resume(joined, per_band[b], lo, hi) if len(per_band[b]) else (0, None)
 
-            idx = range(len(self.shifted))
-            done = list(self.pool.map(band, idx)) if self.pool is not None else [band(b) for b in idx]
-            steps += sum(d[0] for d in done)
-            serial = left + [item for d in done for item in d[1]]
+        busy = [b for b in np.argsort([-len(w) for w in per_band], kind="stable") if len(per_band[b])]
+        if self.pool is not None:
+            futures = {b: self.pool.submit(finish, b) for b in busy}  # the most walks first
+            done = [futures[b].result() if b in futures else (0, None) for b in range(len(per_band))]
         else:
-            serial = [(batch, np.arange(batch[2], dtype=np.int64)) for batch in batches]
+            done = [finish(b) for b in range(len(per_band))]
+        steps = sum(d[0] for d in done)
+        serial = []
+        left = np.flatnonzero(band < 0).astype(np.int64)
+        if len(left):
+            serial.append((joined, left))
+        serial += [(re, np.arange(re[2], dtype=np.int64)) for _, re in done if re is not None]
         for batch, walks in serial:
             st, re = self._resume(batch, walks, -FAR, FAR)
             assert re is None
@@ -275,3 +288,39 @@ class ShiftDrawer:
         self.counts.refresh()
         if self.pool is not None:
             self.pool.shutdown()
+
+
+def _join_parked(batches: list[tuple]) -> tuple[np.ndarray, np.ndarray, int]:
+    """The parked walks of several batches (entries, meta, count; `kernel_template._park`'s
+    layout) as one batch, in batch order."""
+    if len(batches) == 1:
+        return batches[0]
+    return _join(tuple(b[0] for b in batches), tuple(b[1] for b in batches),
+                 np.array([b[2] for b in batches], np.int64))
+
+
+@numba.njit(cache=True, nogil=True)
+def _join(entries, metas, counts):
+    """`_join_parked` compiled (numpy's concatenations cost 80 us a shift in calls)."""
+    n = 0
+    total = 0  # entries in use: a batch's walks lie end to end from 0
+    for b in range(len(entries)):
+        n += counts[b]
+        if counts[b]:
+            total += metas[b][3 * (counts[b] - 1)] + metas[b][3 * (counts[b] - 1) + 1]
+    joined = np.empty(total, np.int64)
+    meta = np.empty(3 * n, np.int64)
+    base = 0
+    w = 0
+    for b in range(len(entries)):
+        if counts[b] == 0:
+            continue
+        used = metas[b][3 * (counts[b] - 1)] + metas[b][3 * (counts[b] - 1) + 1]
+        joined[base:base + used] = entries[b][:used]
+        for t in range(counts[b]):
+            meta[3 * w] = metas[b][3 * t] + base
+            meta[3 * w + 1] = metas[b][3 * t + 1]
+            meta[3 * w + 2] = metas[b][3 * t + 2]
+            w += 1
+        base += used
+    return joined, meta, n

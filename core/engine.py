@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import numba
 import numpy as np
 import pandas as pd
 from tqdm import tqdm
@@ -151,15 +152,53 @@ def instantiate_rules(case: Case, registry: Registry) -> list[RuleSet]:
 def interleave(counts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Drawpoint indices in draw order for one shift (see step 3 of the module docstring)."""
     counts = np.asarray(counts, np.int64)
-    total = int(counts.sum())
-    if total == 0:
+    if int(counts.sum()) == 0:
         return np.zeros(0, np.int64)
-    idx = np.repeat(np.arange(len(counts)), counts)
-    starts = np.cumsum(counts) - counts
-    within = np.arange(total) - np.repeat(starts, counts)
-    phase = rng.random(len(counts))
-    times = (within + phase[idx]) / counts[idx]
-    return idx[np.argsort(times, kind="stable")]
+    return _merge_by_time(counts, rng.random(len(counts)))
+
+
+@numba.njit(cache=True)
+def _merge_by_time(counts, phase):
+    """Draw d's m-th cell at time (m + phase[d]) / counts[d] in [0, 1), all ordered by time,
+    ties by drawpoint index: the stable sort by time, made as a bucket sort (bucket
+    floor(t * total), monotone in t, so equal times share a bucket; then insertion sort in
+    each bucket, which keeps ties in drawpoint order). Linear time: numpy's stable argsort
+    of a shift's ~1,400 times took 84 us of the 170 us the numpy version took."""
+    total = 0
+    for d in range(counts.shape[0]):
+        total += counts[d]
+    times = np.empty(total)
+    bucket = np.empty(total, np.int64)
+    start = np.zeros(total + 1, np.int64)
+    a = 0
+    for d in range(counts.shape[0]):
+        for m in range(counts[d]):
+            t = (m + phase[d]) / counts[d]
+            times[a] = t
+            b = min(int(t * total), total - 1)
+            bucket[a] = b
+            start[b + 1] += 1
+            a += 1
+    for b in range(total):
+        start[b + 1] += start[b]
+    fill = start[:total].copy()
+    out = np.empty(total, np.int64)
+    t_out = np.empty(total)
+    a = 0
+    for d in range(counts.shape[0]):  # in (drawpoint, m) order: stable within each bucket
+        for m in range(counts[d]):
+            b = bucket[a]
+            q = fill[b]
+            fill[b] = q + 1
+            t = times[a]
+            while q > start[b] and t_out[q - 1] > t:  # strictly later only: ties keep their order
+                out[q] = out[q - 1]
+                t_out[q] = t_out[q - 1]
+                q -= 1
+            out[q] = d
+            t_out[q] = t
+            a += 1
+    return out
 
 
 def _call(rule: RuleSet, hook: str, *args: Any, timing: dict[str, float] | None = None) -> None:
@@ -225,10 +264,14 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     timing: dict[str, float] = {"setup": time.perf_counter() - t0, "void_walk": 0.0}
 
     n_dp = fp.n
-    dp_index = {d: i for i, d in enumerate(fp.ids)}
     sched = case.schedule
     shifts = sched["shift"].to_numpy()
-    sched_dp = sched["drawpoint"].map(dp_index).to_numpy(np.int64)
+    # a hash look-up per row (Series.map over a dict took 1.2 s on a 1.9-million-row schedule)
+    sched_dp = pd.Index(fp.ids).get_indexer(sched["drawpoint"]).astype(np.int64)
+    if (sched_dp < 0).any():  # load_case checks this; kept so a bad index can never be drawn
+        row = int(np.flatnonzero(sched_dp < 0)[0])
+        raise CaseError(case.path, f"unknown drawpoint {sched['drawpoint'].iloc[row]!r}", row=row + 1,
+                        column="drawpoint")
     sched_t = sched["tonnes"].to_numpy(float)
     bounds = np.flatnonzero(np.diff(shifts)) + 1
     starts = np.concatenate([[0], bounds])

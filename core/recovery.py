@@ -45,12 +45,17 @@ def _drawn(result: RunResult, slice_m: float) -> pd.DataFrame:
     dp = ext["dp"].to_numpy(np.int64)
     o = ext["origin"].to_numpy(np.int64)
     m = grid.insitu_mass[o].astype(np.float64)
-    order = np.argsort(dp, kind="stable")  # extraction order within each drawpoint is kept
+    # extraction order within each drawpoint is kept; as 16-bit keys numpy's stable sort is a
+    # radix sort (7.4 million cells: 0.12 s instead of 0.7 s), the same permutation
+    keys = dp.astype(np.int16) if len(ctx.footprint.ids) <= np.iinfo(np.int16).max else dp
+    order = np.argsort(keys, kind="stable")
     cum = np.empty(len(dp))
     cum[order] = pd.Series(m[order]).groupby(dp[order]).cumsum().to_numpy()
     height = np.divide(cum, t_per_m[dp], out=np.zeros(len(dp)), where=t_per_m[dp] > 0)
     k_above = o % nz - level[dp]
-    is_dil = np.isin(grid.insitu_material[o], ctx.dilution_codes)
+    dilution_code = np.zeros(len(grid.materials), bool)
+    dilution_code[ctx.dilution_codes] = True
+    is_dil = dilution_code[grid.insitu_material[o]]
     return pd.DataFrame({"dp": dp, "height_m": height, "slice": np.floor(k_above * dz / slice_m).astype(np.int64),
                          "mass_t": m, "metal": m * grid.insitu_grade[o], "dilution_t": m * is_dil,
                          "ore_t": m * ~is_dil})

@@ -162,6 +162,15 @@ def _wake(sflat, queued, stack, sp, nx, ny, nz, i, j, k, ni, nj, void_count, thr
     return sp
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _rock_above_voids(sflat, f, end):
+    """Is there rock at the top of the run of voids that starts at flat index f (f < end, the
+    column's end)? Then the cell below f is not its column's top."""
+    while f < end and sflat[f] == VOID:
+        f += 1
+    return f < end and sflat[f] == GRANULAR
+
+
 # layout of the walk's tables (`walk_tables`): int64 `tab` and float64 `ftab`
 T_OFF9 = 0      # flat offsets of the nine cells above a cell, by move c (di = c // 3 - 1, dj = c % 3 - 1)
 T_LAT9 = 9      # flat offsets of the 3 x 3 cells round a cell at its own level
@@ -486,10 +495,15 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
                 # that exception every vertical step of every void in the mass marked its
                 # column (g, now void, is above f), and surface flow re-measured half the
                 # footprint every shift
+                # Above a cell, a run of voids topped by rock shows the cell was not the top:
+                # that column's top did not move (5 of 6 marks on a panel cave with arching
+                # were such columns, and each cost surface flow a measurement)
                 if k + 2 >= nz or sflat[g + 1] != GRANULAR:
-                    touched[g // nz] = 1
+                    if not _rock_above_voids(sflat, g + 1, (g // nz) * nz + nz):
+                        touched[g // nz] = 1
                 if c != 4 and sflat[f + 1] != GRANULAR:
-                    touched[f // nz] = 1
+                    if not _rock_above_voids(sflat, f + 1, (f // nz) * nz + nz):
+                        touched[f // nz] = 1
             pi = i + c // 3 - 1
             pj = j + c % 3 - 1
             if wakes:

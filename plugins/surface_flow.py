@@ -99,7 +99,8 @@ class SurfaceWork:
 @numba.njit(cache=True)
 def _prepare(state, h, touched, full, seed, shift, queue, active, inq, rng):
     """Measure the pile heights (all, or those of the touched columns), flag the columns that
-    may be unstable (a touched column and its four neighbours), and shuffle the visiting order."""
+    may be unstable (all, or each touched column whose height changed and its four
+    neighbours), and shuffle the visiting order."""
     nx, ny, nz = state.shape
     n = nx * ny
     if full:
@@ -112,7 +113,13 @@ def _prepare(state, h, touched, full, seed, shift, queue, active, inq, rng):
             if touched[c] == 1:
                 i = c // ny
                 j = c % ny
-                h[i, j] = _column_top(flat, words, c * nz, nz)
+                top = _column_top(flat, words, c * nz, nz)
+                if top == h[i, j]:
+                    continue  # the walk's mark was cautious: this top did not move, and the
+                    # surface was stable when the last shift's relaxation ended, so the column
+                    # and its neighbours stay so unless a neighbour's top moved (about 5 of 6
+                    # marked columns on a panel cave: visiting them cost half the relaxation)
+                h[i, j] = top
                 active[c] = 1
                 if i > 0:
                     active[c - ny] = 1
@@ -239,7 +246,7 @@ def relax_surface(state, origin, limit_x, limit_y, seed, shift, h, touched, full
     `h` holds the pile heights, kept here between calls: with `full` every column is measured
     again, otherwise only the columns whose top the walk may have changed (`touched`, one per
     column; the others' tops did not move). The columns are taken in the same random order
-    either way, and a column round which nothing changed is skipped on the first pass (it is
+    either way, and a column round which no height changed is skipped on the first pass (it is
     stable, so visiting it would do nothing); a column next to a slide is queued again: the
     result does not depend on which columns were measured, only the time does.
     `void_count` (one per cell, or one element for none) is kept right for every cell moved

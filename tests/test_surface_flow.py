@@ -138,3 +138,39 @@ def test_walk_marks_every_column_whose_top_it_moves(tmp_path, monkeypatch):
     assert marked.draw.equals(every.draw)
     assert np.array_equal(marked.context.grid.state, every.context.grid.state)
     assert np.array_equal(marked.context.grid.origin, every.context.grid.origin)
+
+
+def test_kept_heights_stay_exact_with_stalled_voids_under_the_surface(tmp_path, monkeypatch):
+    """With arching, voids stall in the mass and under the surface; the walk then marks a
+    column only where the rock it moves may be the column's top (a run of voids topped by rock
+    shows it is not). After every shift's relaxation the heights surface flow keeps must be
+    every column's true pile height, and the run must equal one that measures every column.
+    (Checked: skipping the mark under any run of voids fails it; threshold 3 stalls too few.)"""
+    from caveflow.plugins.surface_flow import SurfaceFlow, pile_heights
+
+    folder = write_case(tmp_path / "stalls", nx=16, ny=12, nz=30, contact_k=16,
+                        surface_k=lambda i, j: 24 if i < 8 else 30,
+                        drawpoints=((4.0, 4.0), (11.0, 6.0), (6.0, 9.0)), tonnes=[8.0, 5.0, 6.0],
+                        shifts=70, rules=f"[rules.surface_flow]\nrepose_angle = {REPOSE}\n"
+                                         "[rules.arching]\nenabled = true\nthreshold = 5\n")
+    relax = SurfaceFlow.after_shift
+    checked = []
+
+    def checking(self, run, shift):
+        relax(self, run, shift)
+        assert np.array_equal(self.heights, pile_heights(run.grid.state)), f"shift {shift}"
+        checked.append(int((run.grid.state == 1).sum()))  # stalled voids left after the shift
+
+    monkeypatch.setattr(SurfaceFlow, "after_shift", checking)
+    marked = simulate(load_case(folder))
+    assert len(checked) == 70 and max(checked) > 0  # voids did stall
+
+    def measure_all(self, run, shift):
+        self.full_next = True
+        relax(self, run, shift)
+
+    monkeypatch.setattr(SurfaceFlow, "after_shift", measure_all)
+    every = simulate(load_case(folder))
+    assert marked.context.rule("surface_flow").moved == every.context.rule("surface_flow").moved > 0
+    assert marked.draw.equals(every.draw)
+    assert np.array_equal(marked.context.grid.state, every.context.grid.state)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -143,10 +143,6 @@ class ShiftDrawer:
         # composed gates may read any cell: they keep the walk on one thread
         self.regions, self.serial = plan_regions(nx, fp.openings, ny, nz, allowed=not has_gates)
         self.shifted = shifted_bands(nx, len(self.regions)) if len(self.regions) > 1 else []
-        # the bands whose cells each shifted band's walks may touch (columns lo - 2 .. hi + 2,
-        # and one more each side: the wake queue packs 8 cells to a byte)
-        self.shifted_needs = [{r for r, reg in enumerate(self.regions)
-                               if reg.lo - 3 <= hi + 3 and lo - 3 <= reg.hi + 3} for lo, hi in self.shifted]
         self.column_cells = ny * nz
         # wall time (s) in the bands, finishing parked walks, and drawing drawpoints on cuts
         self.seconds = {"bands": 0.0, "parked": 0.0, "serial": 0.0, "rule_wakes": 0.0}
@@ -189,14 +185,19 @@ class ShiftDrawer:
         t0 = time.perf_counter()
         jobs = [(r, order[r.mine[order] == 1] if len(self.regions) > 1 else order) for r in self.regions]
         if self.pool is not None:
-            results, steps, t1 = self._bands_and_parked(jobs, owed, draw_count, releases, blocked)
+            # longest first (by each band's time last shift), so no thread is left with a long
+            # band at the end while the other waits; the results are taken in band order
+            first = np.argsort(-self.band_seconds, kind="stable")
+            futures = {b: self.pool.submit(self._timed_region, b, jobs[b][0], jobs[b][1], owed, draw_count,
+                                           releases, blocked) for b in first}
+            results = [futures[b].result() for b in range(len(jobs))]
         else:
             results = [self._draw_region(r, o, owed, draw_count, releases, blocked) for r, o in jobs]
-            t1 = time.perf_counter()
-            steps = self._finish_parked([batch for res in results for batch in res[3]])
         logs_dp = [a for res in results for a in res[0]]
         logs_origin = [a for res in results for a in res[1]]
-        steps += sum(res[2] for res in results)
+        steps = sum(res[2] for res in results)
+        t1 = time.perf_counter()
+        steps += self._finish_parked([batch for res in results for batch in res[3]])
         t2 = time.perf_counter()
         self.seconds["bands"] += t1 - t0
         self.seconds["parked"] += t2 - t1
@@ -238,72 +239,6 @@ class ShiftDrawer:
                                                 self.queued, entries, meta, walks, self.counts.counts,
                                                 self.threshold, self.touched, lo, hi)
         return st, ((e, m, n) if n else None)
-
-    def _bands_and_parked(self, jobs: list[tuple], owed: np.ndarray, draw_count: np.ndarray,
-                          releases: np.ndarray, blocked: np.ndarray) -> tuple[list, int, float]:
-        """The bands on the threads, longest first (by each band's time last shift); each
-        shifted band's parked walks start as soon as the bands whose cells it may touch are
-        done, so they fill the time a thread would wait for the last band. They are the walks
-        `_finish_parked` gives that band, in the same order, on cells no running band touches:
-        the result is the same. Returns (the bands' results in band order, the parked walks'
-        steps, the time the last band ended)."""
-        futures = {}
-        for b in np.argsort(-self.band_seconds, kind="stable"):
-            futures[self.pool.submit(self._timed_region, b, jobs[b][0], jobs[b][1], owed, draw_count,
-                                     releases, blocked)] = ("band", int(b))
-        results: list = [None] * len(jobs)
-        finished: set[int] = set()
-        waiting = dict(enumerate(self.shifted_needs))
-        resumed: list = [(0, None)] * len(self.shifted)
-        pending = set(futures)
-        t_bands = 0.0
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in done:
-                kind, b = futures[f]
-                if kind == "band":
-                    results[b] = f.result()
-                    finished.add(b)
-                else:
-                    resumed[b] = f.result()
-            if len(finished) == len(jobs) and not t_bands:
-                t_bands = time.perf_counter()
-            for sb in [sb for sb, need in waiting.items() if need <= finished]:
-                del waiting[sb]
-                batches = [batch for r in sorted(self.shifted_needs[sb]) for batch in results[r][3]]
-                if not batches:
-                    continue
-                joined = _join_parked(batches)
-                walks = np.flatnonzero(self._shifted_band_of(joined) == sb).astype(np.int64)
-                if len(walks):
-                    lo, hi = self.shifted[sb]
-                    f = self.pool.submit(self._resume, joined, walks, lo, hi)
-                    futures[f] = ("parked", sb)
-                    pending.add(f)
-        steps = sum(st for st, _ in resumed)
-        # then on one thread, in order: the walks in no shifted band, and those parked again
-        serial = []
-        every = [batch for res in results for batch in res[3]]
-        if every:
-            joined = _join_parked(every)
-            left = np.flatnonzero(self._shifted_band_of(joined) < 0).astype(np.int64)
-            if len(left):
-                serial.append((joined, left))
-        serial += [(re, np.arange(re[2], dtype=np.int64)) for _, re in resumed if re is not None]
-        for batch, walks in serial:
-            st, re = self._resume(batch, walks, -FAR, FAR)
-            assert re is None
-            steps += st
-        return results, steps, t_bands
-
-    def _shifted_band_of(self, batch: tuple) -> np.ndarray:
-        """For each parked walk of `batch`, the shifted band holding its void's column, or -1."""
-        entries, meta, n = batch
-        col = (entries[meta[0:3 * n:3] + meta[1:3 * n:3] - 1] >> 1) // self.column_cells
-        band = np.full(n, -1, np.int64)
-        for b, (lo, hi) in enumerate(self.shifted):
-            band[(col >= lo) & (col <= hi)] = b
-        return band
 
     def _finish_parked(self, batches: list[tuple]) -> int:
         """Finish the walks the bands parked: first in the shifted bands, at the same time (each

@@ -13,8 +13,7 @@ import time
 import warnings
 from pathlib import Path
 
-from .errors import EXIT_BAD_INPUT, CaseError, PluginError
-from .executor import SchedulerError
+from .errors import EXIT_BAD_INPUT, CaseError, PluginError, SchedulerError
 
 EXIT_PLUGIN = 3
 
@@ -53,6 +52,26 @@ def _print_summary(result, stream=sys.stdout) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    # the Rerun logging process starts first: its import and set-up run while the case loads
+    early = _early_rerun_writer(args)
+    try:
+        return _run(args, early)
+    finally:
+        if early is not None and not early.opened:
+            early.cancel()
+
+
+def _early_rerun_writer(args: argparse.Namespace):
+    """The child logging process of --rerun-save / --rerun-connect, started before anything
+    is read (`rerun_log.ProcessWriter`), or None."""
+    if args.rerun or not (args.rerun_save or args.rerun_connect):
+        return None
+    from .rerun_log import ProcessWriter
+
+    return ProcessWriter()
+
+
+def _run(args: argparse.Namespace, early) -> int:
     from .case import load_case
     from .engine import simulate
     from .outputs import write_outputs
@@ -68,16 +87,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CaseError(out, "--out names a file; expected a folder for the run's outputs")
     registry = load_registry()
-    sink = _rerun_sink(args, case.name)
+    sink = _rerun_sink(args, case.name, early)
     if sink is not None:
         registry.register(sink, name="caveflow-rerun")
     progress = False if args.quiet else None
     try:
         result = simulate(case, seed=args.seed, registry=registry, progress=progress)
+        if sink is not None:
+            sink.finish()  # a logging process ends the recording while the outputs are written
+        out = write_outputs(result, args.out, sys.argv, registry.problems)
     finally:
         if sink is not None:
             sink.close()  # the recording is complete (footer written) even if the run failed
-    out = write_outputs(result, args.out, sys.argv, registry.problems)
     if not args.quiet:
         _print_summary(result)
         print(f"outputs in {out}/: draw.parquet, events.parquet, events.mcap, run.json, drawpoints.parquet, "
@@ -88,8 +109,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _rerun_sink(args: argparse.Namespace, name: str):
-    """The Rerun observer asked for by --rerun / --rerun-save / --rerun-connect, else None."""
+def _rerun_sink(args: argparse.Namespace, name: str, early=None):
+    """The Rerun observer asked for by --rerun / --rerun-save / --rerun-connect, else None;
+    `early`: the logging process already started (`_early_rerun_writer`)."""
     if not (args.rerun or args.rerun_save or args.rerun_connect):
         return None
     from .live import RerunSink
@@ -111,7 +133,8 @@ def _rerun_sink(args: argparse.Namespace, name: str):
     if args.rerun:  # a viewer to spawn: opened here, so a missing display or viewer stops the run first
         writer = FrameWriter(open_stream(name, spawn=True, save=args.rerun_save, connect=args.rerun_connect))
     else:  # the SDK is imported, and frames logged, by a child process on the other core
-        writer = ProcessWriter(name, save=args.rerun_save, connect=args.rerun_connect)
+        writer = early if early is not None else ProcessWriter()
+        writer.open(name, save=args.rerun_save, connect=args.rerun_connect)
     return RerunSink(writer, every=args.rerun_every, max_points=args.rerun_points)
 
 

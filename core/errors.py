@@ -57,3 +57,7 @@ class CaseError(ValueError):
 
 class PluginError(RuntimeError):
     """A rule set failed while a run was in progress; the run stops and names the rule."""
+
+
+class SchedulerError(Exception):
+    """The Dask scheduler named on the command line cannot be reached (exit status 2)."""

@@ -32,6 +32,8 @@ from typing import Any, Protocol
 import numpy as np
 import pandas as pd
 
+from .errors import SchedulerError  # noqa: F401  (raised here, caught by the command line)
+
 # the per-shift columns a task returns (the contract's draw table, trimmed)
 TASK_COLUMNS = ["shift", "drawpoint", "tonnes", "grade", "dilution_pct", "pct_column"]
 
@@ -112,10 +114,6 @@ def run_task(task: RunTask) -> TaskResult:
 
 
 CONNECT_TIMEOUT_S = 10
-
-
-class SchedulerError(Exception):
-    """The Dask scheduler named on the command line cannot be reached (exit status 2)."""
 
 
 class Executor(Protocol):

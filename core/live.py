@@ -243,6 +243,13 @@ class RerunSink:
             self.last[metric][cols] = v[row[cols], cols]
         self.pending.clear()
 
+    def finish(self) -> None:
+        """The run is over: a child logging process may end the recording now, while its
+        owner writes the outputs; `close` then waits for it."""
+        finish = getattr(self.writer, "finish", None)
+        if finish is not None and not self.closed:
+            finish()
+
     def close(self) -> None:
         """Finish the recording (an .rrd file gets its footer; a child process is waited
         for): the owner of the sink calls this once the run is over, or has failed."""

@@ -4,10 +4,11 @@ child process.
 `FrameWriter` logs what `live.RerunSink` takes from a run (a start, frames, event batches:
 numpy arrays and lists, see its methods) to an open recording stream. `ProcessWriter` sends
 the same calls to `python -m caveflow.core.rerun_log`, a child process that imports the SDK,
-opens the recording and logs them there. Importing rerun is ~0.4 s of Python and logging a
-frame a few milliseconds; on the second core they cost the replay nothing (`benchmarks/run.py
---only rerun`). This module imports only numpy and the standard library, so the child starts
-without pandas or numba; rerun is imported when a stream is opened.
+opens the recording and logs them there. Importing rerun and its set-up on the first log
+call cost ~1.3 s of CPU once per process; the child is started before the case is read, so
+that runs beside reading the case instead of beside the walk (`benchmarks/run.py --only
+rerun`). This module imports only numpy and the standard library, so the child starts
+without pandas or numba; rerun is imported when a stream is opened or warmed up.
 """
 
 from __future__ import annotations
@@ -205,19 +206,20 @@ class FrameWriter:
 class ProcessWriter:
     """A `FrameWriter` in a child process (`python -m caveflow.core.rerun_log`), for
     `--rerun-save` and `--rerun-connect`: the child imports the SDK and logs while the engine
-    runs here. Calls are queued and sent (pickled) by a thread of this process, so a frame
-    costs the engine thread only the time to take its arrays. A child that fails warns, and
-    the run goes on; `close()` waits for the child to finish the recording."""
+    runs here. It is started before the case is read: importing the SDK and Rerun's set-up on
+    its first log call (1.3 s of CPU, paid once per process: `warm_up`) then run while this
+    process reads the case and loads its kernel, on one core of two, instead of beside the
+    walk. `open` names the recording once the case is known; calls are queued and sent
+    (pickled) by a thread of this process, so a frame costs the engine thread only the time
+    to take its arrays. A child that fails warns, and the run goes on; `close()` waits for
+    the child to finish the recording, `cancel()` stops a child that was never opened."""
 
-    def __init__(self, application_id: str, *, save: str | Path | None = None, connect: str | None = None) -> None:
-        argv = [sys.executable, "-m", "caveflow.core.rerun_log", application_id]
-        if save is not None:
-            argv += ["--save", str(save)]
-        if connect is not None:
-            argv += ["--connect", connect]
-        self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE)
+    def __init__(self) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "caveflow.core.rerun_log"], stdin=subprocess.PIPE)
         self.calls: queue.SimpleQueue = queue.SimpleQueue()
         self.broken = False
+        self.opened = False
+        self.finished = False
         self.pump = threading.Thread(target=self._pump, name="caveflow-rerun-pipe", daemon=True)
         self.pump.start()
 
@@ -235,6 +237,11 @@ class ProcessWriter:
         except (BrokenPipeError, OSError):
             self.broken = True
 
+    def open(self, application_id: str, *, save: str | Path | None = None, connect: str | None = None) -> None:
+        """Open the recording (see `open_stream`) in the child."""
+        self.opened = True
+        self.calls.put(("open", (application_id, None if save is None else str(save), connect)))
+
     def start(self, *args) -> None:
         self.calls.put(("start", args))
 
@@ -247,31 +254,72 @@ class ProcessWriter:
     def flush(self) -> None:
         """Nothing to do here: the child flushes when the run is over."""
 
+    def finish(self) -> None:
+        """No more calls: the child ends the recording (its footer) while this process goes on."""
+        if not self.finished:
+            self.finished = True
+            self.calls.put(None)
+
     def close(self) -> None:
-        self.calls.put(None)
+        """Finish, and wait for the child to have written the whole recording."""
+        self.finish()
         self.pump.join()
         code = self.proc.wait()
         if code != 0 or self.broken:
             warnings.warn(f"rerun: the recording process ended with status {code}; the run's outputs are "
                           "written as usual, the recording may be incomplete", stacklevel=2)
 
+    def cancel(self) -> None:
+        """The run stopped before a recording was opened: stop the child, which has written nothing."""
+        self.finish()
+        self.proc.kill()
+        self.proc.wait()
+        self.pump.join()
+
+
+def warm_up() -> None:
+    """Import the SDK and pay Rerun's one-off set-up (0.3 s on the first log call of a
+    process, whatever the stream) on a throw-away in-memory stream."""
+    rr = require_rerun()
+    import rerun.blueprint  # noqa: F401  (the blueprint is sent when the recording opens)
+
+    st = rr.RecordingStream("caveflow-warm-up")
+    memory = st.memory_recording()
+    xyz, rgb = np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8)
+    st.set_time("shift", sequence=0)
+    st.log("p", rr.Points3D.from_fields(positions=xyz, colors=rgb, class_ids=np.zeros(1, np.uint16)))
+    st.log("s", rr.Scalars(np.zeros(1)))
+    st.log("m", rr.Mesh3D.from_fields(vertex_positions=xyz, vertex_colors=rgb))
+    st.send_columns("e", indexes=[rr.TimeColumn("shift", sequence=np.zeros(1, np.int64))],
+                    columns=rr.TextLog.columns(text=["warm-up"], level=["INFO"]))
+    st.flush()
+    memory.drain_as_bytes()  # dropped undrained, the sink warns on stderr
+    st.disconnect()
+
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """The child of `ProcessWriter`: open the recording, then log the pickled calls read from
-    stdin until it closes."""
+    """The child of `ProcessWriter`: warm up, wait for the recording's name, open it, then log
+    the pickled calls read from stdin until it closes. Closed before it was opened (the run
+    stopped on bad input), it writes nothing and exits 0."""
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m caveflow.core.rerun_log")
-    ap.add_argument("application_id")
-    ap.add_argument("--save", default=None)
-    ap.add_argument("--connect", default=None)
-    args = ap.parse_args(argv)
+    argparse.ArgumentParser(prog="python -m caveflow.core.rerun_log",
+                            description="caveflow's Rerun logging process; reads pickled calls on stdin").parse_args(argv)
+    source = sys.stdin.buffer
     try:
-        writer = FrameWriter(open_stream(args.application_id, save=args.save, connect=args.connect))
+        warm_up()
+    except Exception as exc:  # open_stream reports it below, where the parent hears of it
+        print(f"caveflow rerun: warm-up failed: {exc}", file=sys.stderr)
+    try:
+        name, (application_id, save, connect) = pickle.load(source)
+    except EOFError:
+        return 0
+    assert name == "open", name
+    try:
+        writer = FrameWriter(open_stream(application_id, save=save, connect=connect))
     except Exception as exc:  # the parent warns; the run goes on
         print(f"caveflow rerun: could not open the recording: {exc}", file=sys.stderr)
         return 1
-    source = sys.stdin.buffer
     try:
         while True:
             try:

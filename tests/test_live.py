@@ -139,6 +139,12 @@ def test_bad_live_options_are_errors_and_keep_earlier_outputs(tmp_path, capsys):
     assert main(["run", str(CASE), "--out", str(out), "--quiet", "--rerun-save", str(tmp_path / "x.rrd"),
                  "--rerun-every", "0"]) == 2
     assert "--rerun-every" in capsys.readouterr().err
+    # the logging process starts before the case is read; stopped on bad input, it writes nothing
+    assert not (tmp_path / "x.rrd").exists()
+    assert main(["run", str(tmp_path / "no_case"), "--out", str(out), "--quiet", "--rerun-save",
+                 str(tmp_path / "y.rrd")]) == 2
+    assert "no case here" in capsys.readouterr().err
+    assert not (tmp_path / "y.rrd").exists()
     blocked = tmp_path / "a_file"
     blocked.write_text("")
     assert main(["run", str(CASE), "--out", str(out), "--quiet", "--rerun-save", str(blocked / "x.rrd")]) == 2

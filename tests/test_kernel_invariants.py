@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from caveflow.core.case import load_case
-from caveflow.core.engine import interleave, simulate
+from caveflow.core.engine import _merge_by_time, interleave, simulate
 from caveflow.core.grid import GRANULAR
 from conftest import write_case
 
@@ -111,3 +111,24 @@ def test_grid_fields_are_declared_and_density_is_recovered(tmp_path):
     assert set(FIELDS) == {"state", "origin", "insitu_material", "insitu_grade", "insitu_mass"}
     assert g.insitu_density == pytest.approx(2.4)
     assert g.insitu_mass == pytest.approx(2.4 * 1.0 * 1.0 * 0.5)
+
+
+def test_interleave_is_the_stable_sort_by_draw_time():
+    """The compiled bucket sort gives exactly numpy's stable sort of the draw times
+    (m + phase_d) / n_d, ties (equal phases, equal counts) in drawpoint order."""
+    def by_numpy(counts, phase):
+        idx = np.repeat(np.arange(len(counts)), counts)
+        within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+        return idx[np.argsort((within + phase[idx]) / counts[idx], kind="stable")]
+
+    r = np.random.default_rng(7)
+    for t in range(300):
+        counts = r.integers(0, r.integers(1, 30), r.integers(1, 400))
+        if t % 5 == 0:
+            counts[:] = 3  # many equal times
+        if counts.sum() == 0:
+            continue
+        phase = r.random(len(counts)) if t % 7 else np.zeros(len(counts))
+        assert np.array_equal(interleave(counts, np.random.default_rng(t)),
+                              by_numpy(counts, np.random.default_rng(t).random(len(counts))))
+        assert np.array_equal(_merge_by_time(counts, phase), by_numpy(counts, phase))

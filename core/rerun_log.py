@@ -306,6 +306,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     argparse.ArgumentParser(prog="python -m caveflow.core.rerun_log",
                             description="caveflow's Rerun logging process; reads pickled calls on stdin").parse_args(argv)
     source = sys.stdin.buffer
+    if hasattr(os, "nice"):
+        # below the engine: where both want the CPU, the replay comes first; the frames wait
+        # in the pipe, and the recording is finished while the outputs are written
+        os.nice(10)
     try:
         warm_up()
     except Exception as exc:  # open_stream reports it below, where the parent hears of it

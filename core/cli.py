@@ -109,13 +109,13 @@ def _run(args: argparse.Namespace, early) -> int:
     return 0
 
 
-def _rerun_sink(args: argparse.Namespace, name: str, early=None):
+def _rerun_sink(args: argparse.Namespace, name: str, early):
     """The Rerun observer asked for by --rerun / --rerun-save / --rerun-connect, else None;
-    `early`: the logging process already started (`_early_rerun_writer`)."""
+    `early`: the logging process `_early_rerun_writer` started for the last two."""
     if not (args.rerun or args.rerun_save or args.rerun_connect):
         return None
     from .live import RerunSink
-    from .rerun_log import FrameWriter, ProcessWriter, open_stream
+    from .rerun_log import FrameWriter, open_stream
 
     if args.rerun_every is not None and args.rerun_every < 1:
         raise CaseError("--rerun-every", f"{args.rerun_every}: expected a whole number of shifts >= 1")
@@ -133,7 +133,7 @@ def _rerun_sink(args: argparse.Namespace, name: str, early=None):
     if args.rerun:  # a viewer to spawn: opened here, so a missing display or viewer stops the run first
         writer = FrameWriter(open_stream(name, spawn=True, save=args.rerun_save, connect=args.rerun_connect))
     else:  # the SDK is imported, and frames logged, by a child process on the other core
-        writer = early if early is not None else ProcessWriter()
+        writer = early
         writer.open(name, save=args.rerun_save, connect=args.rerun_connect)
     return RerunSink(writer, every=args.rerun_every, max_points=args.rerun_points)
 

@@ -247,9 +247,10 @@ class ShiftDrawer:
         bands' batches are joined end to end, and each band finishes its walks in that order."""
         if not batches:
             return 0
-        entries, meta, n = _join_parked(batches)
+        joined = _join_parked(batches)
+        entries, meta, n = joined
         if not self.shifted:
-            st, re = self._resume((entries, meta, n), np.arange(n, dtype=np.int64), -FAR, FAR)
+            st, re = self._resume(joined, np.arange(n, dtype=np.int64), -FAR, FAR)
             assert re is None
             return st
         top = entries[meta[0:3 * n:3] + meta[1:3 * n:3] - 1] >> 1
@@ -258,7 +259,6 @@ class ShiftDrawer:
         band = np.full(n, -1, np.int64)
         for b, (lo, hi) in enumerate(self.shifted):
             band[(col >= lo) & (col <= hi)] = b
-        joined = (entries, meta, n)
         per_band = [np.flatnonzero(band == b).astype(np.int64) for b in range(len(self.shifted))]
 
         def finish(b: int) -> tuple[int, tuple | None]:
@@ -302,25 +302,20 @@ def _join_parked(batches: list[tuple]) -> tuple[np.ndarray, np.ndarray, int]:
 @numba.njit(cache=True, nogil=True)
 def _join(entries, metas, counts):
     """`_join_parked` compiled (numpy's concatenations cost 80 us a shift in calls)."""
-    n = 0
-    total = 0  # entries in use: a batch's walks lie end to end from 0
+    used = np.zeros(len(entries), np.int64)  # entries in use: a batch's walks lie end to end from 0
     for b in range(len(entries)):
-        n += counts[b]
         if counts[b]:
-            total += metas[b][3 * (counts[b] - 1)] + metas[b][3 * (counts[b] - 1) + 1]
-    joined = np.empty(total, np.int64)
-    meta = np.empty(3 * n, np.int64)
+            used[b] = metas[b][3 * (counts[b] - 1)] + metas[b][3 * (counts[b] - 1) + 1]
+    joined = np.empty(used.sum(), np.int64)
+    meta = np.empty(3 * counts.sum(), np.int64)
     base = 0
     w = 0
     for b in range(len(entries)):
-        if counts[b] == 0:
-            continue
-        used = metas[b][3 * (counts[b] - 1)] + metas[b][3 * (counts[b] - 1) + 1]
-        joined[base:base + used] = entries[b][:used]
+        joined[base:base + used[b]] = entries[b][:used[b]]
         for t in range(counts[b]):
             meta[3 * w] = metas[b][3 * t] + base
             meta[3 * w + 1] = metas[b][3 * t + 1]
             meta[3 * w + 2] = metas[b][3 * t + 2]
             w += 1
-        base += used
-    return joined, meta, n
+        base += used[b]
+    return joined, meta, counts.sum()

@@ -95,6 +95,12 @@ class RunContext:
     def rule(self, name: str) -> RuleSet | None:
         return next((r for r in self.rules if r.name == name), None)
 
+    def dilution_by_code(self) -> np.ndarray:
+        """True for each material code (`grid.materials` order) that counts as dilution."""
+        out = np.zeros(len(self.grid.materials), bool)
+        out[self.dilution_codes] = True
+        return out
+
 
 @dataclass
 class ShiftTally:
@@ -228,11 +234,10 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     rewrites_insitu = any(set(r.writes) & {"insitu_material", "insitu_grade", "insitu_mass"} for r in rules)
     grid = GridState.from_block_model(case.block_model, copy_insitu=rewrites_insitu)
     dilution_codes = np.array([grid.material_code(m) for m in config["dilution_materials"]], np.int64)
-    is_dilution = np.zeros(len(grid.materials), bool)
-    is_dilution[dilution_codes] = True
     fp = build_footprint(case, grid, dilution_codes)
     ctx = RunContext(case, config, grid, fp, seed, rules, dilution_codes, cum_tonnes=np.zeros(fp.n),
                      touched_columns=np.zeros(grid.geometry.shape[0] * grid.geometry.shape[1], np.uint8))
+    is_dilution = ctx.dilution_by_code()
 
     gates = [r for r in rules if r.kernel_gate]
     kernel = load_kernel([r.kernel_gate for r in gates], [r.gate_releasable for r in gates])
@@ -270,8 +275,8 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     sched_dp = pd.Index(fp.ids).get_indexer(sched["drawpoint"]).astype(np.int64)
     if (sched_dp < 0).any():  # load_case checks this; kept so a bad index can never be drawn
         row = int(np.flatnonzero(sched_dp < 0)[0])
-        raise CaseError(case.path, f"unknown drawpoint {sched['drawpoint'].iloc[row]!r}", row=row + 1,
-                        column="drawpoint")
+        raise CaseError(case.folder / config["tables"]["schedule"], f"unknown drawpoint "
+                        f"{sched['drawpoint'].iloc[row]!r}", row=row + 1, column="drawpoint")
     sched_t = sched["tonnes"].to_numpy(float)
     bounds = np.flatnonzero(np.diff(shifts)) + 1
     starts = np.concatenate([[0], bounds])

@@ -164,8 +164,9 @@ def _wake(sflat, queued, stack, sp, nx, ny, nz, i, j, k, ni, nj, void_count, thr
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _rock_above_voids(sflat, f, end):
-    """Is there rock at the top of the run of voids that starts at flat index f (f < end, the
-    column's end)? Then the cell below f is not its column's top."""
+    """Is there rock at f, or at the top of the run of voids that starts at flat index f
+    (`end`: one past the column's last cell; f == end: nothing above)? Then the cell below f
+    is not its column's top."""
     while f < end and sflat[f] == VOID:
         f += 1
     return f < end and sflat[f] == GRANULAR
@@ -488,22 +489,18 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
             oflat[g] = -1
             steps += 1
             if marks:
-                # a pile top can change only where the rock moved was a column's top (g) or
-                # landed above a column's top (f); cells above both exist (k + 1 < nz). A climb
-                # straight up (c == 4, g = f + 1) only swaps rock and void inside one column:
-                # its top moves only if g was the top, which the first test marks. Without
-                # that exception every vertical step of every void in the mass marked its
-                # column (g, now void, is above f), and surface flow re-measured half the
-                # footprint every shift
-                # Above a cell, a run of voids topped by rock shows the cell was not the top:
-                # that column's top did not move (5 of 6 marks on a panel cave with arching
-                # were such columns, and each cost surface flow a measurement)
-                if k + 2 >= nz or sflat[g + 1] != GRANULAR:
-                    if not _rock_above_voids(sflat, g + 1, (g // nz) * nz + nz):
-                        touched[g // nz] = 1
-                if c != 4 and sflat[f + 1] != GRANULAR:
-                    if not _rock_above_voids(sflat, f + 1, (f // nz) * nz + nz):
-                        touched[f // nz] = 1
+                # a pile top can change only where the rock moved was a column's top (g, level
+                # k + 1) or landed above a column's top (f, level k): unless rock lies above
+                # it, past any run of voids (with arching, 5 of 6 such cells on a panel cave
+                # had rock above a stalled void; each mark cost surface flow a measurement).
+                # A climb straight up (c == 4, g = f + 1) only swaps rock and void inside one
+                # column: its top moves only if g was the top, which the first test marks.
+                # Without that exception every vertical step of every void in the mass marked
+                # its column, and surface flow re-measured half the footprint every shift
+                if not _rock_above_voids(sflat, g + 1, g + nz - k - 1):
+                    touched[g // nz] = 1
+                if c != 4 and not _rock_above_voids(sflat, f + 1, f + nz - k):
+                    touched[f // nz] = 1
             pi = i + c // 3 - 1
             pj = j + c % 3 - 1
             if wakes:

@@ -246,9 +246,8 @@ class RerunSink:
     def finish(self) -> None:
         """The run is over: a child logging process may end the recording now, while its
         owner writes the outputs; `close` then waits for it."""
-        finish = getattr(self.writer, "finish", None)
-        if finish is not None and not self.closed:
-            finish()
+        if not self.closed:
+            self.writer.finish()
 
     def close(self) -> None:
         """Finish the recording (an .rrd file gets its footer; a child process is waited

@@ -53,9 +53,7 @@ def _drawn(result: RunResult, slice_m: float) -> pd.DataFrame:
     cum[order] = pd.Series(m[order]).groupby(dp[order]).cumsum().to_numpy()
     height = np.divide(cum, t_per_m[dp], out=np.zeros(len(dp)), where=t_per_m[dp] > 0)
     k_above = o % nz - level[dp]
-    dilution_code = np.zeros(len(grid.materials), bool)
-    dilution_code[ctx.dilution_codes] = True
-    is_dil = dilution_code[grid.insitu_material[o]]
+    is_dil = ctx.dilution_by_code()[grid.insitu_material[o]]
     return pd.DataFrame({"dp": dp, "height_m": height, "slice": np.floor(k_above * dz / slice_m).astype(np.int64),
                          "mass_t": m, "metal": m * grid.insitu_grade[o], "dilution_t": m * is_dil,
                          "ore_t": m * ~is_dil})
@@ -71,8 +69,7 @@ def _insitu_slices(result: RunResult, slice_m: float) -> pd.DataFrame:
     material = grid.insitu_material.reshape(geom.shape)
     mass_cells = grid.insitu_mass.reshape(geom.shape)
     grade_cells = grid.insitu_grade.reshape(geom.shape)
-    is_dil_code = np.zeros(len(grid.materials), bool)
-    is_dil_code[ctx.dilution_codes] = True
+    is_dil_code = ctx.dilution_by_code()
     k = np.arange(nz)
     n_slices = int(np.floor((nz - 1) * geom.cell_size[2] / slice_m)) + 1
     cells = np.zeros(n_slices, np.int64)
@@ -183,7 +180,7 @@ def achieved_recovery(result: RunResult) -> dict[str, float]:
     grid = ctx.grid
     o = result.extraction["origin"].to_numpy(np.int64)
     m = grid.insitu_mass[o].astype(np.float64)
-    drawn_ore_t = float(m[~np.isin(grid.insitu_material[o], ctx.dilution_codes)].sum())
+    drawn_ore_t = float(m[~ctx.dilution_by_code()[grid.insitu_material[o]]].sum())
     drawn_metal = float(m @ grid.insitu_grade[o].astype(np.float64))
     insitu = _insitu_slices(result, 1e9).sum()
     ev = result.events

@@ -197,6 +197,9 @@ class FrameWriter:
             warnings.warn(f"rerun: the live stream failed ({exc}); the run goes on and writes its outputs",
                           stacklevel=2)
 
+    def finish(self) -> None:
+        """Nothing to do here: this stream is finished by `close`."""
+
     def close(self) -> None:
         """Flush, and close the stream's sinks (an .rrd file gets its footer)."""
         self.flush()

@@ -295,7 +295,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t
     table = summary(runs)
     files = write_design(runs, table, curves, args.cutoff, out, wall, executor.name)
-    print_summary(table, sys.stdout)
+    print_summary(table, runs, sys.stdout)
     print(f"{len(layouts)} layouts x {args.realisations} realisations on {executor.name} in {wall:.1f} s; "
           f"outputs in {args.out}/: {', '.join(files)} (the layouts' cases in layouts/)")
     return 0
@@ -510,7 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (design.parquet, ped_spacing.png, report.html, layouts/)")
     p.add_argument("--drift-spacing", default="25,30,35", metavar="M,M,...",
                    help="production drift spacings (m), whole numbers of cells")
-    p.add_argument("--drawpoint-spacing", default="12.5,15,17.5", metavar="M,M,...",
+    p.add_argument("--drawpoint-spacing", default="10,15,20,25,30", metavar="M,M,...",
                    help="drawpoint spacings along the drifts (m)")
     p.add_argument("--ore-column", default="150", metavar="M,M,...",
                    help="ore column heights (m); the first is the spacing sweep's, the others are run at the "

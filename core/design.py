@@ -26,6 +26,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from .executor import Executor, RunTask, SerialExecutor, TaskResult, realisation_seed, run_task
@@ -136,4 +137,49 @@ def summary(runs: pd.DataFrame) -> pd.DataFrame:
     out = g.mean(numeric_only=True).drop(columns=["realisation", "seed"])
     out["ped_std"] = g["ped_pct"].std()
     out["realisations"] = g.size()
+    out["ped_se"] = out["ped_std"] / out["realisations"] ** 0.5
     return out.reset_index()
+
+
+@dataclass(frozen=True)
+class SpacingEffect:
+    """PED's change per metre of one spacing, the other held, at one column height:
+    `slope` and its standard error `se` (% of column per m), the 95 % interval, and
+    `direction`: "falls" or "rises" when the interval excludes zero, else "not resolved"."""
+
+    axis: str            # "de_m" (along the drift) or "dc_m" (between drifts)
+    slope: float
+    se: float
+    low: float
+    high: float
+    direction: str
+
+
+def spacing_effects(runs: pd.DataFrame) -> tuple[float, dict[str, SpacingEffect]]:
+    """How PED depends on each spacing (seed Fig. 6), measured on the realisations.
+
+    Ordinary least squares of every realisation's interior PED on both spacings at the most
+    common column height, PED = a + b dc + c de; `b` and `c` with Student-t 95 % intervals
+    (residual degrees of freedom). One fit over the whole (dc, de) grid uses every run for
+    both slopes, so it resolves a trend that layout means, a standard deviation apart, hide.
+    An axis swept at one value only gets no effect. Returns the height and the effects by axis."""
+    from scipy import stats
+
+    height = runs["ore_column_m"].mode().iloc[0]
+    at = runs[(runs["ore_column_m"] == height) & runs["ped_pct"].notna()]
+    axes = [a for a in ("dc_m", "de_m") if at[a].nunique() > 1]
+    if not axes or len(at) <= len(axes) + 1:
+        return float(height), {}
+    X = np.column_stack([np.ones(len(at))] + [at[a].to_numpy(float) for a in axes])
+    y = at["ped_pct"].to_numpy(float)
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    dof = len(y) - X.shape[1]
+    sigma2 = float(((y - X @ coef) ** 2).sum()) / dof
+    se = np.sqrt(np.diag(np.linalg.inv(X.T @ X)) * sigma2)
+    t = float(stats.t.ppf(0.975, dof))
+    out = {}
+    for n, a in enumerate(axes, start=1):
+        low, high = coef[n] - t * se[n], coef[n] + t * se[n]
+        direction = "falls" if high < 0 else "rises" if low > 0 else "not resolved"
+        out[a] = SpacingEffect(a, float(coef[n]), float(se[n]), float(low), float(high), direction)
+    return float(height), out

@@ -192,7 +192,7 @@ def _merge_by_time(counts, phase):
     t_out = np.empty(total)
     a = 0
     for d in range(counts.shape[0]):  # in (drawpoint, m) order: stable within each bucket
-        for m in range(counts[d]):
+        for _m in range(counts[d]):
             b = bucket[a]
             q = fill[b]
             fill[b] = q + 1

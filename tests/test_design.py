@@ -10,7 +10,7 @@ import pandas as pd
 
 from caveflow.core.case import load_case
 from caveflow.core.cli import main
-from caveflow.core.design import Layout, interior, layout_case, sweep
+from caveflow.core.design import Layout, interior, layout_case, spacing_effects, sweep
 
 
 def test_a_layout_case_is_a_normal_case_with_concurrent_draw(tmp_path):
@@ -46,7 +46,11 @@ def test_design_sweep_writes_the_seeds_charts_and_ped_falls_with_spacing(tmp_pat
     assert np.isfinite(table["metal_recovery_at_cutoff_pct"]).all()
     assert (table["metal_recovery_at_cutoff_pct"].between(1, 100)).all()
     assert len(pd.read_parquet(out / "design_runs.parquet")) == 6
-    assert "Spearman" in json.loads((out / "design.json").read_text())["trend"]
+    record = json.loads((out / "design.json").read_text())
+    assert "Spearman" in record["trend"] and "per m of drawpoint spacing" in record["trend"]
+    effect = record["spacing_effects"]["de_m"]
+    assert effect["ci95"][0] <= effect["ped_pct_per_m"] <= effect["ci95"][1]
+    assert "dc_m" not in record["spacing_effects"]  # one drift spacing: no slope to give
     assert (out / "layouts" / "dc6_de8_h12" / "case.toml").is_file()
 
 
@@ -59,3 +63,25 @@ def test_bad_design_options_are_errors(tmp_path, capsys):
     f.write_text("keep")
     assert main(["design", "--out", str(f)]) == 2
     assert "--out names a file" in capsys.readouterr().err and f.read_text() == "keep"
+
+
+def _runs(slope_dc: float, slope_de: float, realisations: int, seed: int) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    rows = [{"dc_m": dc, "de_m": de, "ore_column_m": 150.0, "realisation": r,
+             "ped_pct": 90 + slope_dc * dc + slope_de * de + rng.normal(0, 1.3)}
+            for dc in (25, 30, 35) for de in (10, 15, 20) for r in range(realisations)]
+    rows += [{"dc_m": 30, "de_m": 15, "ore_column_m": 100.0, "realisation": r, "ped_pct": 20.0}
+             for r in range(realisations)]  # another height: not in the spacing fit
+    return pd.DataFrame(rows)
+
+
+def test_spacing_effects_recover_known_slopes_and_say_when_noise_hides_them():
+    height, eff = spacing_effects(_runs(-0.6, -0.2, 8, seed=1))
+    assert height == 150.0
+    assert eff["dc_m"].direction == "falls" and eff["de_m"].direction == "falls"
+    for axis, true in (("dc_m", -0.6), ("de_m", -0.2)):
+        assert eff[axis].low < true < eff[axis].high
+        assert abs(eff[axis].slope - true) < 3 * eff[axis].se
+    # no effect at all: over 40 noise-only studies the 95 % intervals exclude zero about 5 % of the time
+    resolved = sum(e.direction != "not resolved" for s in range(40) for e in spacing_effects(_runs(0, 0, 4, s))[1].values())
+    assert resolved <= 10  # of 80 intervals; expected 4

@@ -16,8 +16,9 @@ Keys (all measured in this invocation, on this machine):
 * ``scaling``: replay wall time as cells, drawpoints and tonnes drawn grow (three sizes each);
 * ``rerun_overhead_pct``: how much longer ``caveflow run --rerun-save FILE.rrd`` (default
   frame settings; the same logging as streaming to a viewer) takes than ``caveflow run``,
-  whole process, median of 5 alternating repetitions (``--reps``), on the shipped cases and a generated
-  1/16 panel cave; the largest of them, and each case's replay-only figure too.
+  whole process, median of 5 alternating repetitions (``--reps``; ABBA order), on the shipped cases
+  and a generated 1/16 panel cave; the largest of them, and each case's replay-only figure too,
+  the median of the paired overheads and its 95 % bootstrap interval.
 
 Every group of figures carries ``cpu_steal_pct``: the share of the machine's CPU time the
 hypervisor gave to other guests while it was measured (/proc/stat). On a shared VM it can
@@ -253,6 +254,16 @@ def scaling(quick: bool) -> dict:
 
 # ---- live streaming to Rerun ---------------------------------------------------------------
 
+def paired_interval(plain: list[float], live: list[float], draws: int = 10_000) -> list[float]:
+    """95 % bootstrap interval (percentile, pairs resampled) of the median of the paired
+    overheads, 100 (live / plain - 1), in %: how far the noise of a shared machine leaves
+    the figure uncertain."""
+    ratio = 100 * (np.asarray(live) / np.asarray(plain) - 1)
+    rng = np.random.default_rng(0)
+    medians = np.median(ratio[rng.integers(0, len(ratio), (draws, len(ratio)))], axis=1)
+    return [float(np.percentile(medians, 2.5)), float(np.percentile(medians, 97.5))]
+
+
 def rerun_overhead(tmp: Path, quick: bool, reps: int | None = None) -> dict:
     """Whole-process wall time of `caveflow run` with and without `--rerun-save`, alternating."""
     cases = {"teniente_30x15": REPO / "schedules" / "teniente_30x15"}
@@ -265,8 +276,10 @@ def rerun_overhead(tmp: Path, quick: bool, reps: int | None = None) -> dict:
         plain, live, replay_plain, replay_live, logging, cpu_plain, cpu_live = [], [], [], [], [], [], []
         run_child(["run", str(folder), "--out", str(tmp / "warm"), "--quiet", "--shifts", "2",
                    "--rerun-save", str(tmp / "warm.rrd")])  # compile caches warm
-        for _ in range(reps):
-            for streamed in (False, True):
+        for rep in range(reps):
+            # ABBA order: a run's after-effects (its written files flushed to disk, a warmer
+            # page cache) fall on the other kind of run as often as on its own
+            for streamed in ((False, True) if rep % 2 == 0 else (True, False)):
                 o = tmp / f"{name}_{streamed}"
                 argv = ["run", str(folder), "--out", str(o), "--quiet"]
                 if streamed:
@@ -287,6 +300,7 @@ def rerun_overhead(tmp: Path, quick: bool, reps: int | None = None) -> dict:
                               "cpu_s": float(np.median(cpu_plain)), "cpu_with_rerun_s": float(np.median(cpu_live)),
                               "cpu_overhead_pct": 100 * (np.median(cpu_live) / np.median(cpu_plain) - 1),
                               "paired_overhead_pct": float(np.median(100 * (np.array(live) / np.array(plain) - 1))),
+                              "paired_overhead_ci95_pct": paired_interval(plain, live),
                               "rrd_mb": size / 1e6,
                               "logging_s": float(np.median(logging))}
     out["rerun_overhead_pct"] = max(c["overhead_pct"] for c in out["cases"].values())

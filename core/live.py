@@ -258,14 +258,16 @@ class RerunSink:
 
     # -- taking frames ----------------------------------------------------------------------
     def _events(self, run) -> None:
-        """Hand the events since the last call to the writer, in one batch."""
+        """Hand the events since the last call to the writer, in one batch, as columns: the
+        writer formats their lines (in the child process, not on the engine's thread: a case
+        with 57,000 hang-ups would spend 0.15 s here)."""
         new = run.events[self.n_events:]
         self.n_events = len(run.events)
         if not new:
             return
-        text, level = event_lines([self.ids[e[1]] for e in new], [e[2] for e in new], [e[3] for e in new],
-                                  [e[4] for e in new])
-        self.writer.events(np.array([e[0] for e in new], np.int64), text, level)
+        shift, dp, kind, value, detail = zip(*new, strict=True)
+        self.writer.events(np.array(shift, np.int64), np.array(dp, np.int32), list(kind),
+                           np.array(value, np.float64), list(detail))
 
     def _frame(self, run, shift: int, status: np.ndarray) -> None:
         """The frame at `shift`: copies of the drawpoints' status and series, the voxel

@@ -150,7 +150,7 @@ class FrameWriter:
         legend, the surface's triangles (`surface_ij` vertices a side), the voxel radius (m)
         and the series' names. `dates`: shift -> datetime64 of the `date` time line."""
         rr, st = self.rr, self.stream
-        self.dates, self.sx, self.sy = dates, sx, sy
+        self.ids, self.dates, self.sx, self.sy = list(ids), dates, sx, sy
         st.log("cave", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         log_grid_box(rr, st, lower, size, name)
         log_drawpoints_static(rr, st, dp_xyz, ids, radii)
@@ -176,10 +176,14 @@ class FrameWriter:
         st.log("cave/surface", rr.Mesh3D.from_fields(vertex_positions=np.stack([self.sx, self.sy, zs], 1),
                                                      vertex_colors=surface_colour))
 
-    def events(self, shifts: np.ndarray, text: list[str], level: list[str]) -> None:
+    def events(self, shifts: np.ndarray, drawpoints: np.ndarray, kinds: list[str], values: np.ndarray,
+               details: list[str]) -> None:
         """Events in one batch (`send_columns`), each at its own shift (and date): a case with
-        tens of thousands of hang-ups would spend seconds logging them one by one."""
+        tens of thousands of hang-ups would spend seconds logging them one by one.
+        `drawpoints`: indices into `start`'s ids; `values` as the event table's."""
         rr = self.rr
+        ids = self.ids
+        text, level = event_lines([ids[d] for d in drawpoints], kinds, values, details)
         times = [rr.TimeColumn("shift", sequence=np.asarray(shifts, np.int64))]
         if self.dates:
             dates = [self.dates.get(int(v)) for v in shifts]

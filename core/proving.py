@@ -23,7 +23,7 @@ one mechanism (or none) is concealed with random parameters and location
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +61,11 @@ class Trial:
     true_evidence: float      # what the true model itself gains over the baseline (BIC rule)
     wall_s: float
     seed: int
+    # why a verdict fell as it did: the diagnosis's warnings (rejected on the held-out shifts,
+    # beaten by a refit) and every candidate's options, evidence and held-out misfit
+    warnings: list[str] = field(default_factory=list)
+    candidates: list[dict[str, Any]] = field(default_factory=list)
+    holdout_misfit_baseline: float | None = None
 
     @property
     def detectable(self) -> bool:
@@ -125,7 +130,10 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
         holdout={"grade_rmse": {"baseline": g["before"], "fitted": g["after"], "true": floor.get("grade_rmse")},
                  "dilution_rmse": {"baseline": dl["before"], "fitted": dl["after"], "true": floor.get("dilution_rmse")}},
         evidence={e["mechanism"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),
-        wall_s=round(time.perf_counter() - t0, 1), seed=seed)
+        wall_s=round(time.perf_counter() - t0, 1), seed=seed, warnings=list(r["warnings"]),
+        candidates=[{k: e[k] for k in ("mechanism", "options", "parameters", "evidence", "misfit_holdout")}
+                    for e in r["explanations"]],
+        holdout_misfit_baseline=r["holdout_misfit_baseline"])
 
 
 def confusion(trials: list[Trial]) -> pd.DataFrame:

@@ -42,11 +42,13 @@ def summarise(trials) -> dict:
             continue
         g = [t.gap_closed_grade for t in ts if t.correct and t.gap_closed_grade is not None]
         d = [t.gap_closed_dilution for t in ts if t.correct and t.gap_closed_dilution is not None]
+        dv = [t.gap_closed_deviance for t in ts if t.correct and t.gap_closed_deviance is not None]
         ov = [t.overlap() for t in ts if t.correct and t.overlap() is not None]
         per[cls] = {"correct": sum(t.correct for t in ts), "of": len(ts),
                     "located_overlap": f"{sum(ov)} of {len(ov)}" if ov else None,
                     "median_gap_closed_grade": float(np.median(g)) if g else None,
                     "median_gap_closed_dilution": float(np.median(d)) if d else None,
+                    "median_gap_closed_deviance": float(np.median(dv)) if dv else None,
                     "median_wall_s": float(np.median([t.wall_s for t in ts])),
                     "detectable": sum(t.detectable for t in ts),
                     "median_true_evidence": float(np.median([t.true_evidence for t in ts]))}

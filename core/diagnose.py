@@ -10,7 +10,7 @@ random numbers, so configurations differ by their physics, not their luck):
    fittable parameters of the rules it uses: arching threshold, the repose angle where the
    grid resolves it) refitted on the calibration shifts. The refit competes as an
    explanation of its own, *miscalibration*, with the evidence rule below: if it explains
-   more than the best mechanism (and lowers the held-out error), the finding is
+   more than the best mechanism (and passes the held-out check below), the finding is
    miscalibration, with the new values, and the verdict `none`. The mechanisms are fitted
    on the case as given, so a refit cannot absorb part of their effect first.
 3. **Locate** (`locate.locate`) on the baseline: drawpoints, periods, footprint-wide bias,
@@ -28,9 +28,9 @@ random numbers, so configurations differ by their physics, not their luck):
    over the baseline less a BIC penalty, (D_base - D) / 2 - k ln(N) / 2, with k the
    parameters fitted plus one for a discrete choice and N the calibration bins, less ln A
    for the choice among A alternatives.
-5. **Select**: the candidate of highest evidence, if that exceeds `EVIDENCE_MIN` and the
-   held-out error falls too (grade and dilution RMSE, each over the measured spread);
-   otherwise `none`. Candidates within `CONFOUND_MARGIN` of
+5. **Select**: the candidate of highest evidence, if that exceeds `EVIDENCE_MIN` and, on the
+   held-out shifts, its full replay lowers the bins' deviance (on the baseline's scale, as
+   in 4) by more than `HOLDOUT_MIN`; otherwise `none`. Candidates within `CONFOUND_MARGIN` of
    the best are reported as confounded with it: the data cannot tell them apart.
 6. **Show the fit**: full replays of the baseline and the selected model; grade and
    dilution RMSE on the calibration and the held-out shifts, and the residual map after.
@@ -69,6 +69,9 @@ from .residuals import bin_residuals
 
 EVIDENCE_MIN = 10.0    # log-evidence a candidate needs over the baseline (Kass & Raftery: > 5 is very strong)
 CONFOUND_MARGIN = 3.0  # candidates this close in log-evidence to the best are not told apart
+# the held-out check: a candidate must lower the held-out bins' deviance by more than this
+# (twice the log-likelihood ratio; 6 is "strong" on Kass & Raftery's scale)
+HOLDOUT_MIN = 6.0
 BASE_RULES = ("arching", "surface_flow")  # in the baseline; their parameters are refitted there
 
 
@@ -323,10 +326,17 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     for c in leaders:
         c.holdout_chi2 = chi2_held(full_of[c.mechanism])
         c.holdout_misfit = errors_of(full_of[c.mechanism], recorded, held_shifts, scales)["misfit"]
-    # the held-out check: the shift-level grade and dilution RMSE (each over the measured
-    # spread) must fall; not the chi-square, whose scale is the baseline's, too narrow for
-    # a mechanism that adds spread of its own (an inclined back that hangs drawpoints up)
-    passing = [c for c in leaders if c.holdout_misfit < held_misfit_base]
+    # the held-out check: the deviance of the held-out bins (chi-square on the baseline's
+    # scale) must fall by more than HOLDOUT_MIN. Not the shift-level RMSE: in 5 blind
+    # worn-brow trials the true model itself had a higher held-out RMSE than the baseline in
+    # 3 (a local effect drowns in every drawpoint's shift-to-shift noise), while its held-out
+    # deviance was lower in all 5
+    def held_out_gain(held_chi2: float | None, misfit: float) -> float:
+        if chi_held_base is None or held_chi2 is None:  # nothing held out in bins: the RMSE decides
+            return HOLDOUT_MIN + 1 if misfit < held_misfit_base else -math.inf
+        return chi_held_base - held_chi2
+
+    passing = [c for c in leaders if held_out_gain(c.holdout_chi2, c.holdout_misfit) > HOLDOUT_MIN]
     sel = passing[0] if passing else None
     verdict = sel.mechanism if sel else "none"
     confounded = [c.mechanism for c in passing[1:] if sel.evidence - c.evidence < CONFOUND_MARGIN] if sel else []
@@ -337,10 +347,13 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     for c in leaders:
         if c not in passing:
             warnings.append(f"{c.mechanism} fitted the calibration shifts (evidence {c.evidence:.1f}) but did not "
+                            f"lower the held-out deviance by more than {HOLDOUT_MIN:g} ({c.holdout_chi2:.1f} vs "
+                            f"{chi_held_base:.1f}): rejected" if chi_held_base is not None and c.holdout_chi2 is not None
+                            else f"{c.mechanism} fitted the calibration shifts (evidence {c.evidence:.1f}) but did not "
                             f"lower the held-out error ({c.holdout_misfit:.3f} vs {held_misfit_base:.3f}): rejected")
 
     # miscalibration wins when the refit of the base parameters explains more than the best
-    # mechanism and also lowers the held-out error
+    # mechanism and also passes the held-out check
     miscal = None
     sel_ens = full_of.get(verdict)
     base_overrides: tuple[str, ...] = ()  # the fragment's base parameters: the refit, if it wins
@@ -348,7 +361,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         (refit_ens,) = run_ensembles(path, seed, K, [refit_overrides], executor)
         runs += K
         refit_misfit = errors_of(refit_ens, recorded, held_shifts, scales)["misfit"]
-        if refit_misfit < held_misfit_base:
+        if held_out_gain(chi2_held(refit_ens), refit_misfit) > HOLDOUT_MIN:
             miscal = {p.key: v for p, v in zip(base_params, fitted, strict=True)}
             if sel is not None:
                 warnings.append(f"{sel.mechanism} (evidence {sel.evidence:.1f}) explains less than refitting the base "
@@ -391,7 +404,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         "after": {"mismatches": loc_after["mismatches"], "flagged": loc_after["flagged"]},
         "noise_estimate": base_bins.noise_var,
         "split_shift": int(fit_shifts[-1]), "calibration_bins": n_cal, "realisations": K,
-        "evidence_min": EVIDENCE_MIN, "holdout_misfit_baseline": round(held_misfit_base, 4), "replays": runs,
+        "evidence_min": EVIDENCE_MIN, "holdout_deviance_min_gain": HOLDOUT_MIN, "holdout_misfit_baseline": round(held_misfit_base, 4), "replays": runs,
         "wall_s": round(time.perf_counter() - t0, 1),
     }
     report["summary"] = _narrative(verdict, loc, sel, fit, miscal, confounded)

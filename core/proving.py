@@ -56,6 +56,9 @@ class Trial:
     fitted: dict[str, Any]
     gap_closed_grade: float | None
     gap_closed_dilution: float | None
+    # the same on the held-out bins' deviance (the diagnosis's held-out check), where a local
+    # effect is not drowned by every drawpoint's shift-level noise
+    gap_closed_deviance: float | None
     holdout: dict[str, dict[str, float | None]]
     evidence: dict[str, float]
     true_evidence: float      # what the true model itself gains over the baseline (BIC rule)
@@ -119,6 +122,13 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     k_true = len(conc.settings) if conc.mechanism != "none" else 0
     true_evidence = _bic(base_cal.chi2(), bin_residuals(true_ens, rec_cal, ref_cal, base_cal)[0].chi2(), k_true,
                          len(base_cal.bins))
+    dev = r["fit"]["deviance"]["holdout"]
+    rec_held = rec[rec["shift"].isin(held)]
+    true_dev = None
+    if dev["before"] is not None and len(rec_held):  # on the diagnosis's scale and bins
+        base_all, _ = bin_residuals(d.baseline, rec)
+        base_held, ref_held = bin_residuals(d.baseline, rec_held, scale=base_all)
+        true_dev = bin_residuals(true_ens, rec_held, ref_held, base_held)[0].chi2()
     g, dl = r["fit"]["holdout"], r["fit"]["dilution_rmse"]["holdout"]
     sel = next((e for e in r["explanations"] if e["selected"]), None)
     return Trial(
@@ -127,6 +137,7 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
         true_settings=conc.settings, fitted={**(sel["parameters"] if sel else {}), **(sel["options"] if sel else {})},
         gap_closed_grade=_gap(g["before"], g["after"], floor.get("grade_rmse")),
         gap_closed_dilution=_gap(dl["before"], dl["after"], floor.get("dilution_rmse")),
+        gap_closed_deviance=_gap(dev["before"], dev["after"], true_dev),
         holdout={"grade_rmse": {"baseline": g["before"], "fitted": g["after"], "true": floor.get("grade_rmse")},
                  "dilution_rmse": {"baseline": dl["before"], "fitted": dl["after"], "true": floor.get("dilution_rmse")}},
         evidence={e["mechanism"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),

@@ -126,6 +126,9 @@ def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp
     assert fit["metric"] == "grade_rmse"
     assert fit["holdout"]["after"] < fit["holdout"]["before"]
     assert fit["dilution_rmse"]["calibration"]["after"] < fit["dilution_rmse"]["calibration"]["before"]
+    # the held-out check that selected it: the held-out bins' deviance fell by more than the margin
+    gain = fit["deviance"]["holdout"]["before"] - sel[0]["deviance_holdout"]
+    assert gain > d["holdout_deviance_min_gain"] > 0, gain
     frag = tomllib.loads((out / "diagnosis_case.toml").read_text())
     assert frag["rules"]["lateral_dilution"]["enabled"] is True
     assert frag["rules"]["lateral_dilution"]["side"] == "east"

@@ -134,10 +134,15 @@ def surface_tops(state, origin, ii, jj):
 
 
 def _dates(schedule: pd.DataFrame) -> dict[int, Any]:
+    """Shift -> datetime64[ns] of the `date` time line: each shift's first date given (none
+    without a `date` column; a shift whose date does not parse is left off)."""
     if "date" not in schedule:
         return {}
-    d = pd.to_datetime(schedule.groupby("shift")["date"].first(), errors="coerce").dropna()
-    return {int(s): np.datetime64(t.to_datetime64(), "ns") for s, t in d.items()}
+    # the first dated row of each shift (a groupby over every row costs 20-40 ms a case)
+    firsts = schedule.loc[schedule["date"].notna(), ["shift", "date"]].drop_duplicates("shift")
+    when = pd.to_datetime(firsts["date"], errors="coerce").to_numpy("datetime64[ns]")
+    ok = ~np.isnat(when)
+    return dict(zip(firsts["shift"].to_numpy()[ok].tolist(), when[ok], strict=True))
 
 
 class RerunSink:
@@ -258,16 +263,14 @@ class RerunSink:
 
     # -- taking frames ----------------------------------------------------------------------
     def _events(self, run) -> None:
-        """Hand the events since the last call to the writer, in one batch, as columns: the
-        writer formats their lines (in the child process, not on the engine's thread: a case
-        with 57,000 hang-ups would spend 0.15 s here)."""
+        """Hand the events since the last call to the writer, in one batch, as they are: the
+        writer takes them apart and formats their lines (in the child process, or on the
+        pipe's thread, not on the engine's: a case with 57,000 hang-ups would spend 0.1-0.2 s
+        here)."""
         new = run.events[self.n_events:]
         self.n_events = len(run.events)
-        if not new:
-            return
-        shift, dp, kind, value, detail = zip(*new, strict=True)
-        self.writer.events(np.array(shift, np.int64), np.array(dp, np.int32), list(kind),
-                           np.array(value, np.float64), list(detail))
+        if new:
+            self.writer.events(new)
 
     def _frame(self, run, shift: int, status: np.ndarray) -> None:
         """The frame at `shift`: copies of the drawpoints' status and series, the voxel

@@ -176,13 +176,13 @@ class FrameWriter:
         st.log("cave/surface", rr.Mesh3D.from_fields(vertex_positions=np.stack([self.sx, self.sy, zs], 1),
                                                      vertex_colors=surface_colour))
 
-    def events(self, shifts: np.ndarray, drawpoints: np.ndarray, kinds: list[str], values: np.ndarray,
-               details: list[str]) -> None:
+    def events(self, events: list[tuple[int, int, str, float, str]]) -> None:
         """Events in one batch (`send_columns`), each at its own shift (and date): a case with
-        tens of thousands of hang-ups would spend seconds logging them one by one.
-        `drawpoints`: indices into `start`'s ids; `values` as the event table's."""
+        tens of thousands of hang-ups would spend seconds logging them one by one. `events`:
+        the run's (shift, drawpoint index into `start`'s ids, kind, value, detail)."""
         rr = self.rr
         ids = self.ids
+        shifts, drawpoints, kinds, values, details = zip(*events, strict=True)
         text, level = event_lines([ids[d] for d in drawpoints], kinds, values, details)
         times = [rr.TimeColumn("shift", sequence=np.asarray(shifts, np.int64))]
         if self.dates:
@@ -304,6 +304,22 @@ def warm_up() -> None:
     st.disconnect()
 
 
+def _below_the_engine() -> None:
+    """Run this process only on CPU time the engine leaves idle: Linux's SCHED_IDLE class
+    (below nice 19), else nice 19. Where both want a core the replay comes first; the frames
+    wait in the pipe, and are logged in the engine's single-threaded stretches (its per-shift
+    Python, its start-up, the outputs being written)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.nice(19)
+    except (AttributeError, OSError):
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """The child of `ProcessWriter`: warm up, wait for the recording's name, open it, then log
     the pickled calls read from stdin until it closes. Closed before it was opened (the run
@@ -313,10 +329,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argparse.ArgumentParser(prog="python -m caveflow.core.rerun_log",
                             description="caveflow's Rerun logging process; reads pickled calls on stdin").parse_args(argv)
     source = sys.stdin.buffer
-    if hasattr(os, "nice"):
-        # below the engine: where both want the CPU, the replay comes first; the frames wait
-        # in the pipe, and the recording is finished while the outputs are written
-        os.nice(10)
+    _below_the_engine()
     try:
         warm_up()
     except Exception as exc:  # open_stream reports it below, where the parent hears of it

@@ -20,8 +20,9 @@ one):
 
 The grid is only read, between shifts, on the engine's thread: the sink takes each frame's
 arrays and hands them to a writer (`rerun_log`). With `--rerun-save` and `--rerun-connect`
-that is a child process which imports the SDK (~0.4 s of Python), opens the recording and
-logs, on the second core; `benchmarks/run.py --only rerun` measures what streaming costs.
+that is a child process which imports the SDK (1.3 s of CPU, paid while the case loads),
+opens the recording and logs on CPU time the replay leaves idle; `benchmarks/run.py --only
+rerun` measures what streaming costs.
 
 `view_run(out_dir, stream)` logs a finished run's outputs (draw and event tables, Parquet or
 MCAP) the same way, without the voxel cloud and surface (a run's outputs hold no grid state).

@@ -116,10 +116,9 @@ def ped_design_chart(by_spacing: Mapping[float, float], by_height: Mapping[float
 
 def ped_spacing_chart(layouts: pd.DataFrame, title: str = "PED against layout (seed Fig. 6)"):
     """Mean interior PED (% of column) against drawpoint spacing, one line per drift spacing,
-    bars +/- one standard error of the mean over the realisations (the standard deviation
-    when there is no `ped_se`); and against ore column height when `layouts` has more than
-    one (columns dc_m, de_m, ore_column_m, ped_pct, ped_se or ped_std)."""
-    bar = "ped_se" if "ped_se" in layouts else "ped_std"
+    bars +/- one standard error of the mean over the realisations; and against ore column
+    height when `layouts` has more than one (columns dc_m, de_m, ore_column_m, ped_pct, ped_se:
+    `design.summary`)."""
     heights = sorted(layouts["ore_column_m"].unique())
     main_h = layouts["ore_column_m"].mode().iloc[0]
     fig = figure(7.6 if len(heights) > 1 else 4.0, 3.0)
@@ -131,7 +130,7 @@ def ped_spacing_chart(layouts: pd.DataFrame, title: str = "PED against layout (s
     dcs = sorted(at["dc_m"].unique())
     for n, (dc, g) in enumerate(at.groupby("dc_m")):
         g = g.sort_values("de_m")
-        ax.errorbar(g["de_m"], g["ped_pct"], yerr=g[bar], fmt="o-", ms=3.5, lw=1, capsize=2,
+        ax.errorbar(g["de_m"], g["ped_pct"], yerr=g["ped_se"], fmt="o-", ms=3.5, lw=1, capsize=2,
                     color=cmap(0.85 * n / max(len(dcs) - 1, 1)), label=f"drifts {dc:g} m apart")
     ax.set(xlabel="drawpoint spacing along the drift (m)", ylabel="mean interior PED (% of column)",
            title=f"{main_h:g} m ore column")
@@ -140,7 +139,7 @@ def ped_spacing_chart(layouts: pd.DataFrame, title: str = "PED against layout (s
         ax2 = fig.add_subplot(1, 2, 2)
         dc, de = layouts.groupby(["dc_m", "de_m"])["ore_column_m"].nunique().idxmax()  # the swept layout
         by_h = layouts[(layouts["dc_m"] == dc) & (layouts["de_m"] == de)].sort_values("ore_column_m")
-        ax2.errorbar(by_h["ore_column_m"], by_h["ped_pct"], yerr=by_h[bar], fmt="o-", ms=3.5, lw=1,
+        ax2.errorbar(by_h["ore_column_m"], by_h["ped_pct"], yerr=by_h["ped_se"], fmt="o-", ms=3.5, lw=1,
                      capsize=2, color=SIMULATED)
         ax2.set(xlabel="ore column height (m)", ylabel="mean interior PED (% of column)",
                 title=f"{by_h['dc_m'].iloc[0]:g} x {by_h['de_m'].iloc[0]:g} m layout")

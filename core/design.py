@@ -143,11 +143,11 @@ def summary(runs: pd.DataFrame) -> pd.DataFrame:
 
 @dataclass(frozen=True)
 class SpacingEffect:
-    """PED's change per metre of one spacing, the other held, at one column height:
+    """PED's change per metre of one spacing (`spacing_effects` keys it by its column, dc_m
+    between drifts or de_m along them), the other held, at one column height:
     `slope` and its standard error `se` (% of column per m), the 95 % interval, and
     `direction`: "falls" or "rises" when the interval excludes zero, else "not resolved"."""
 
-    axis: str            # "de_m" (along the drift) or "dc_m" (between drifts)
     slope: float
     se: float
     low: float
@@ -181,5 +181,5 @@ def spacing_effects(runs: pd.DataFrame) -> tuple[float, dict[str, SpacingEffect]
     for n, a in enumerate(axes, start=1):
         low, high = coef[n] - t * se[n], coef[n] + t * se[n]
         direction = "falls" if high < 0 else "rises" if low > 0 else "not resolved"
-        out[a] = SpacingEffect(a, float(coef[n]), float(se[n]), float(low), float(high), direction)
+        out[a] = SpacingEffect(float(coef[n]), float(se[n]), float(low), float(high), direction)
     return float(height), out

@@ -12,7 +12,7 @@ import pandas as pd
 
 from . import report
 from .charts import ped_spacing_chart, recovery_cutoff_chart, save
-from .design import spacing_effects
+from .design import SpacingEffect, spacing_effects
 
 COLUMNS = {"dc_m": "drift spacing (m)", "de_m": "drawpoint spacing (m)", "ore_column_m": "ore column (m)",
            "ped_pct": "PED %", "ped_std": "PED std", "ped_se": "PED s.e.", "height_at_cutoff_m": "height at cut-off (m)",
@@ -23,13 +23,12 @@ COLUMNS = {"dc_m": "drift spacing (m)", "de_m": "drawpoint spacing (m)", "ore_co
 AXES = {"de_m": ("along the drift", "drawpoint spacing"), "dc_m": ("between drifts", "drift spacing")}
 
 
-def trend(runs: pd.DataFrame) -> str:
+def trend(runs: pd.DataFrame, height: float, effects: dict[str, SpacingEffect]) -> str:
     """Whether PED falls as spacing grows (seed Fig. 6), in words: each spacing's slope with
-    its 95 % interval (`design.spacing_effects`), and the Spearman correlation of the
-    layouts' mean PED with it, at the main column height."""
+    its 95 % interval (`design.spacing_effects(runs)` gives `height` and `effects`), and the
+    Spearman correlation of the layouts' mean PED with it, at that column height."""
     from scipy.stats import spearmanr
 
-    height, effects = spacing_effects(runs)
     if not effects:
         return ""
     means = runs[runs["ore_column_m"] == height].groupby(["dc_m", "de_m"], as_index=False)["ped_pct"].mean()
@@ -58,18 +57,19 @@ def write_design(runs: pd.DataFrame, layouts: pd.DataFrame, curves: dict[str, pd
     ped_png = save(ped_spacing_chart(layouts), out / "ped_spacing.png")
     recovery_png = save(recovery_cutoff_chart(curves, layouts, cutoff_grade), out / "recovery_at_cutoff.png")
     table = layouts[list(COLUMNS)].rename(columns=COLUMNS)
+    height, effects = spacing_effects(runs)
+    text = trend(runs, height, effects)
     intro = (f"<p class='note'>{len(layouts)} layouts x {int(layouts['realisations'].iloc[0])} realisations on "
              f"{executor_name} in {wall_s:.0f} s; concurrent draw, no shut-off, cut-off {cutoff_grade:g} read off "
              f"the recovery curves as in the seed. PED: mean over the interior drawpoints; bars on the chart: one "
-             f"standard error of the mean over the realisations.</p><p>{trend(runs)}</p>")
+             f"standard error of the mean over the realisations.</p><p>{text}</p>")
     sections = [("Layouts", report.table_html(table)),
                 ("PED against spacing (seed Fig. 6)", report.png_file(ped_png)),
                 ("Recovery at cut-off", report.png_file(recovery_png))]
     (out / "report.html").write_text(report.page("Production-level design: PED and recovery by layout",
                                                  sections, intro))
-    height, effects = spacing_effects(runs)
     (out / "design.json").write_text(json.dumps({
-        "cutoff_grade": cutoff_grade, "wall_s": wall_s, "trend": trend(runs),
+        "cutoff_grade": cutoff_grade, "wall_s": wall_s, "trend": text,
         "spacing_effects": {"ore_column_m": height, **{a: {"ped_pct_per_m": e.slope, "se": e.se, "ci95": [e.low, e.high],
                                                            "direction": e.direction} for a, e in effects.items()}},
         "layouts": json.loads(layouts.replace({np.nan: None}).to_json(orient="records"))}, indent=2))
@@ -83,4 +83,4 @@ def print_summary(layouts: pd.DataFrame, runs: pd.DataFrame, stream: TextIO) -> 
         h = "-" if not math.isfinite(r.height_at_cutoff_m) else f"{r.height_at_cutoff_m:.0f} m"
         print(f"{f'{r.dc_m:g} x {r.de_m:g}, {r.ore_column_m:g} column':<22} {r.ped_pct:>8.1f} {r.ped_std:>5.1f} "
               f"{h:>18} {r.metal_recovery_at_cutoff_pct:>11.1f}", file=stream)
-    print(trend(runs), file=stream)
+    print(trend(runs, *spacing_effects(runs)), file=stream)

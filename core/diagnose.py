@@ -272,11 +272,11 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     # evidence is the refit's gain over the case as given (on which the mechanisms are fitted)
     refit_overrides = overrides_for(base_params, fitted)
     miscal_evidence = _bic(chi_base, chi_fit, len(base_params), n_cal)
-    base_held, ref_held = (bin_residuals(base, rec_held, scale=base_bins) if len(rec_held)
-                           else (None, None))
+    # split_shifts always holds some recorded shifts out, so there are held-out rows to bin
+    base_held, ref_held = bin_residuals(base, rec_held, scale=base_bins)
 
-    def chi2_held(e: Ensemble) -> float | None:
-        return bin_residuals(e, rec_held, ref_held, base_held)[0].chi2() if base_held is not None else None
+    def chi2_held(e: Ensemble) -> float:
+        return bin_residuals(e, rec_held, ref_held, base_held)[0].chi2()
     say(f"located: {len(loc['mismatches'])} mismatch(es); drawpoints out of bounds: {loc['flagged'] or 'none'}")
 
     scopes = scope_alternatives(loc["scores"], dps, loc["flagged"])
@@ -321,7 +321,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     full = run_ensembles(path, seed, K, [c.overrides for c in leaders], executor) if leaders else []
     runs += K * len(leaders)
     full_of = {c.mechanism: e for c, e in zip(leaders, full, strict=True)}
-    chi_held_base = base_held.chi2() if base_held is not None else None
+    chi_held_base = base_held.chi2()
     held_misfit_base = errors_of(base, recorded, held_shifts, scales)["misfit"]
     for c in leaders:
         c.holdout_chi2 = chi2_held(full_of[c.mechanism])
@@ -331,12 +331,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     # worn-brow trials the true model itself had a higher held-out RMSE than the baseline in
     # 3 (a local effect drowns in every drawpoint's shift-to-shift noise), while its held-out
     # deviance was lower in all 5
-    def held_out_gain(held_chi2: float | None, misfit: float) -> float:
-        if chi_held_base is None or held_chi2 is None:  # nothing held out in bins: the RMSE decides
-            return HOLDOUT_MIN + 1 if misfit < held_misfit_base else -math.inf
-        return chi_held_base - held_chi2
-
-    passing = [c for c in leaders if held_out_gain(c.holdout_chi2, c.holdout_misfit) > HOLDOUT_MIN]
+    passing = [c for c in leaders if chi_held_base - c.holdout_chi2 > HOLDOUT_MIN]
     sel = passing[0] if passing else None
     verdict = sel.mechanism if sel else "none"
     confounded = [c.mechanism for c in passing[1:] if sel.evidence - c.evidence < CONFOUND_MARGIN] if sel else []
@@ -348,9 +343,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         if c not in passing:
             warnings.append(f"{c.mechanism} fitted the calibration shifts (evidence {c.evidence:.1f}) but did not "
                             f"lower the held-out deviance by more than {HOLDOUT_MIN:g} ({c.holdout_chi2:.1f} vs "
-                            f"{chi_held_base:.1f}): rejected" if chi_held_base is not None and c.holdout_chi2 is not None
-                            else f"{c.mechanism} fitted the calibration shifts (evidence {c.evidence:.1f}) but did not "
-                            f"lower the held-out error ({c.holdout_misfit:.3f} vs {held_misfit_base:.3f}): rejected")
+                            f"{chi_held_base:.1f}): rejected")
 
     # miscalibration wins when the refit of the base parameters explains more than the best
     # mechanism and also passes the held-out check
@@ -360,8 +353,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     if miscal_evidence > EVIDENCE_MIN and (sel is None or miscal_evidence > sel.evidence):
         (refit_ens,) = run_ensembles(path, seed, K, [refit_overrides], executor)
         runs += K
-        refit_misfit = errors_of(refit_ens, recorded, held_shifts, scales)["misfit"]
-        if held_out_gain(chi2_held(refit_ens), refit_misfit) > HOLDOUT_MIN:
+        if chi_held_base - chi2_held(refit_ens) > HOLDOUT_MIN:
             miscal = {p.key: v for p, v in zip(base_params, fitted, strict=True)}
             if sel is not None:
                 warnings.append(f"{sel.mechanism} (evidence {sel.evidence:.1f}) explains less than refitting the base "
@@ -384,8 +376,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
            "dilution_rmse": {n: {k: errs[n][k].get("dilution_rmse") for k in ("before", "after")} for n in errs},
            "deviance": {"calibration": {"before": round(chi_base, 2),
                                         "after": round(sel.chi2 if sel else (chi_fit if miscal else chi_base), 2)},
-                        "holdout": {"before": None if chi_held_base is None else round(chi_held_base, 2),
-                                    "after": None if held_after is None else round(held_after, 2)}}}
+                        "holdout": {"before": round(chi_held_base, 2), "after": round(held_after, 2)}}}
     explanations = [dict(c.row(), selected=c is sel) for c in cands]
     report = {
         "verdict": verdict,

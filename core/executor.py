@@ -32,7 +32,7 @@ from typing import Any, Protocol
 import numpy as np
 import pandas as pd
 
-from .errors import SchedulerError  # noqa: F401  (raised here, caught by the command line)
+from .errors import SchedulerError
 
 # the per-shift columns a task returns (the contract's draw table, trimmed)
 TASK_COLUMNS = ["shift", "drawpoint", "tonnes", "grade", "dilution_pct", "pct_column"]

@@ -122,13 +122,11 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     k_true = len(conc.settings) if conc.mechanism != "none" else 0
     true_evidence = _bic(base_cal.chi2(), bin_residuals(true_ens, rec_cal, ref_cal, base_cal)[0].chi2(), k_true,
                          len(base_cal.bins))
+    # the true model's held-out deviance on the diagnosis's bins and scale (`diagnose`'s chi2_held)
     dev = r["fit"]["deviance"]["holdout"]
     rec_held = rec[rec["shift"].isin(held)]
-    true_dev = None
-    if dev["before"] is not None and len(rec_held):  # on the diagnosis's scale and bins
-        base_all, _ = bin_residuals(d.baseline, rec)
-        base_held, ref_held = bin_residuals(d.baseline, rec_held, scale=base_all)
-        true_dev = bin_residuals(true_ens, rec_held, ref_held, base_held)[0].chi2()
+    base_held, ref_held = bin_residuals(d.baseline, rec_held, scale=bin_residuals(d.baseline, rec)[0])
+    true_dev = bin_residuals(true_ens, rec_held, ref_held, base_held)[0].chi2()
     g, dl = r["fit"]["holdout"], r["fit"]["dilution_rmse"]["holdout"]
     sel = next((e for e in r["explanations"] if e["selected"]), None)
     return Trial(

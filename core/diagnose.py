@@ -65,7 +65,7 @@ from .compare import measured_scales
 from .ensemble import Ensemble, run_ensembles
 from .executor import Executor, SerialExecutor
 from .locate import locate, nearest
-from .residuals import bin_residuals
+from .residuals import Deviance, bin_residuals
 
 EVIDENCE_MIN = 10.0    # log-evidence a candidate needs over the baseline (Kass & Raftery: > 5 is very strong)
 CONFOUND_MARGIN = 3.0  # candidates this close in log-evidence to the best are not told apart
@@ -261,10 +261,13 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     loc = locate(base_bins.bins, dps, sched, seed)
     base_cal, ref_cal = bin_residuals(base, rec_cal)
     chi_base, n_cal = base_cal.chi2(), len(base_cal.bins)
+    # the calibration bins' chi-square on the baseline's scale (its spread and the recordings'
+    # noise): the deviance of a Gaussian likelihood of fixed variance
+    chi2_cal = Deviance(rec_cal, ref_cal, base_cal)
     base_params = fittable_parameters(case, registry)
     say(f"baseline: refitting {', '.join(p.key for p in base_params)} on shifts up to {fit_shifts[-1]}")
     fitted, chi_fit, hist = search(path, seed, K, executor, base_params,
-                                   lambda e: bin_residuals(e, rec_cal, ref_cal, base_cal)[0].chi2(),
+                                   chi2_cal,
                                    n_shifts=n_fit,
                                    max_evaluations=max_evaluations, log=say)
     runs += K * len(hist)
@@ -274,17 +277,10 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     miscal_evidence = _bic(chi_base, chi_fit, len(base_params), n_cal)
     # split_shifts always holds some recorded shifts out, so there are held-out rows to bin
     base_held, ref_held = bin_residuals(base, rec_held, scale=base_bins)
-
-    def chi2_held(e: Ensemble) -> float:
-        return bin_residuals(e, rec_held, ref_held, base_held)[0].chi2()
+    chi2_held = Deviance(rec_held, ref_held, base_held)
     say(f"located: {len(loc['mismatches'])} mismatch(es); drawpoints out of bounds: {loc['flagged'] or 'none'}")
 
     scopes = scope_alternatives(loc["scores"], dps, loc["flagged"])
-
-    def chi2_cal(e: Ensemble) -> float:
-        """The calibration bins' chi-square on the baseline's scale (its spread and the
-        recordings' noise): the deviance of a Gaussian likelihood of fixed variance."""
-        return bin_residuals(e, rec_cal, ref_cal, base_cal)[0].chi2()
 
     # 4. every candidate: its discrete alternatives, then its parameters
     cands: list[Candidate] = []

@@ -38,7 +38,7 @@ from .diagnose import _errors as errors
 from .ensemble import run_ensembles
 from .executor import Executor
 from .layouts import caving_case
-from .residuals import bin_residuals
+from .residuals import Deviance, bin_residuals
 from .synth import MECHANISMS, random_concealment, synthesize
 
 CLASSES = MECHANISMS + ("none",)
@@ -120,13 +120,13 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     rec_cal = rec[rec["shift"].isin(fit_shifts)]
     base_cal, ref_cal = bin_residuals(d.baseline, rec_cal)
     k_true = len(conc.settings) if conc.mechanism != "none" else 0
-    true_evidence = _bic(base_cal.chi2(), bin_residuals(true_ens, rec_cal, ref_cal, base_cal)[0].chi2(), k_true,
+    true_evidence = _bic(base_cal.chi2(), Deviance(rec_cal, ref_cal, base_cal)(true_ens), k_true,
                          len(base_cal.bins))
     # the true model's held-out deviance on the diagnosis's bins and scale (`diagnose`'s chi2_held)
     dev = r["fit"]["deviance"]["holdout"]
     rec_held = rec[rec["shift"].isin(held)]
     base_held, ref_held = bin_residuals(d.baseline, rec_held, scale=bin_residuals(d.baseline, rec)[0])
-    true_dev = bin_residuals(true_ens, rec_held, ref_held, base_held)[0].chi2()
+    true_dev = Deviance(rec_held, ref_held, base_held)(true_ens)
     g, dl = r["fit"]["holdout"], r["fit"]["dilution_rmse"]["holdout"]
     sel = next((e for e in r["explanations"] if e["selected"]), None)
     return Trial(

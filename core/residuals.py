@@ -151,3 +151,70 @@ def bin_residuals(ensemble: Ensemble, recorded: pd.DataFrame, reference: dict[st
     bins["sigma"] = np.sqrt(var)
     bins["z"] = bins["resid"] / bins["sigma"]
     return Binned(bins.drop(columns=["var_own"]), noise, k, dict(ref_floor)), reference
+
+
+class Deviance:
+    """The chi-square of ensembles against fixed recorded rows, on fixed bins and a fixed
+    scale: `Deviance(recorded, reference, scale)(e)` equals
+    `bin_residuals(e, recorded, reference, scale)[0].chi2()`.
+
+    The diagnosis scores a hundred or more candidate ensembles against the same rows; this
+    does the joins and the grouping once, here, and each ensemble costs one array look-up
+    per realisation and a few `bincount`s (in the fast confusion test the pandas version
+    took as long as the replays)."""
+
+    def __init__(self, recorded: pd.DataFrame, reference: dict[str, pd.DataFrame], scale: Binned):
+        idx = ["shift", "drawpoint"]
+        self.drawpoints = pd.Index(pd.unique(recorded["drawpoint"].astype(str)))
+        self.n_dp = max(1, len(self.drawpoints))
+        self.parts = []  # per metric: (column, keys, m, group, var_fixed, noise)
+        for metric, col in METRICS.items():
+            if col not in recorded or metric not in reference:
+                continue
+            rec = recorded[idx + [col]].dropna()
+            ref = reference[metric]
+            if rec.duplicated(idx).any() or ref.duplicated(idx).any():
+                raise ValueError("Deviance: recorded rows repeat a (shift, drawpoint)")
+            r = rec.merge(ref, on=idx, how="inner")
+            keys = self._keys(r["shift"].to_numpy(np.int64), r["drawpoint"])
+            groups = r.groupby(["drawpoint", "bin"], sort=False).ngroup().to_numpy()
+            first = r.groupby(["drawpoint", "bin"], sort=False).head(1)[["drawpoint", "bin"]]
+            # var_model per group from the scale, else its median (bin_residuals' scaled branch)
+            sb = scale.bins[scale.bins["metric"] == metric]
+            var = first.merge(sb[["drawpoint", "bin", "var_model"]], on=["drawpoint", "bin"], how="left")["var_model"]
+            var = var.fillna(sb["var_model"].median() if len(sb) else np.nan).to_numpy(float)
+            var = np.maximum(var, scale.floor.get(metric, 1e-12))
+            self.parts.append((col, keys, r[col].to_numpy(float), groups, var, float(scale.noise_var.get(metric, 0.0))))
+
+    def _keys(self, shift: np.ndarray, drawpoint: pd.Series) -> np.ndarray:
+        code = self.drawpoints.get_indexer(drawpoint.astype(str))
+        return np.where(code >= 0, shift * self.n_dp + code, -1)
+
+    def __call__(self, ensemble: Ensemble) -> float:
+        k = ensemble.k
+        tables = []
+        for res in ensemble.results:
+            d = res.draw
+            tables.append((self._keys(d["shift"].to_numpy(np.int64), d["drawpoint"]), d))
+        chi2 = 0.0
+        for col, keys, m, groups, var, noise in self.parts:
+            size = int(max(keys.max(initial=-1), max((t[0].max(initial=-1) for t in tables), default=-1))) + 1
+            real = np.full((k, len(keys)), np.nan)
+            for i, (dk, d) in enumerate(tables):
+                dense = np.full(size, np.nan)
+                ok = dk >= 0
+                dense[dk[ok]] = d[col].to_numpy(float)[ok]
+                real[i] = dense[keys]
+            finite = np.isfinite(real)
+            present = finite.sum(axis=0)
+            keep = present >= 2
+            mean = np.where(finite, real, 0.0).sum(axis=0)[keep] / present[keep]
+            e = m[keep] - mean
+            g = groups[keep]
+            n = np.bincount(g, minlength=len(var))
+            s = np.bincount(g, weights=e, minlength=len(var))
+            used = n > 0
+            resid = s[used] / n[used]
+            sigma2 = var[used] * (1 + 1 / k) + noise / n[used]
+            chi2 += float(np.sum(resid ** 2 / sigma2))
+        return chi2

@@ -197,3 +197,26 @@ def test_make_demo_case_script_makes_the_shipped_case(tmp_path):
         pd.testing.assert_frame_equal(pd.read_csv(tmp_path / name),
                                       pd.read_csv(ROOT / "schedules" / "concealed_demo" / name))
     assert read_truth(tmp_path / "truth").mechanism == "lateral_dilution"
+
+
+def test_the_fast_deviance_equals_the_binned_chi_square(small_case):
+    """`Deviance` (the diagnosis's scorer, joins done once) gives bin_residuals' chi-square
+    on the calibration, held-out and whole rows, for the baseline and a changed model,
+    including rows some realisations did not draw."""
+    from caveflow.core.diagnose import split_shifts
+    from caveflow.core.residuals import Deviance
+
+    conc = Concealment("fines_migration", {"percolation": 0.6}, [])
+    rec = synthesize(small_case, conc, small_case / "rec_dev.csv", small_case / "truth_dev", noise_seed=3)
+    base, other = (run_ensemble(str(small_case), 5, 3, overrides=o) for o in ((), ("flow.n=2.6",)))
+    # a realisation that missed some shifts: its rows are gone, as for a drawpoint hung up
+    other.results[1].draw = other.results[1].draw.iloc[::3]
+    fit, held = split_shifts(rec, 0.7)
+    whole, ref_all = bin_residuals(base, rec)
+    for rows, scale_of in ((rec[rec["shift"].isin(fit)], None), (rec[rec["shift"].isin(held)], whole)):
+        scale, ref = bin_residuals(base, rows, scale=scale_of)
+        score = Deviance(rows, ref, scale)
+        for e in (base, other):
+            assert score(e) == pytest.approx(bin_residuals(e, rows, ref, scale)[0].chi2(), rel=1e-12)
+    assert Deviance(rec, ref_all, whole)(other) == pytest.approx(bin_residuals(other, rec, ref_all, whole)[0].chi2(),
+                                                                 rel=1e-12)

@@ -54,13 +54,14 @@ def _chunks(path: Path, columns: list[str] | None) -> Iterator[tuple[int, pd.Dat
     suffix = path.suffix.lower()
     try:
         if suffix == ".csv":
-            reader = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True,
-                                 chunksize=CHUNK_ROWS, usecols=columns)
-            offset = 0
-            for chunk in reader:
-                chunk.columns = [str(c).strip() for c in chunk.columns]
-                yield offset, chunk.reset_index(drop=True)
-                offset += len(chunk)
+            # `with`: a reader left by an error in the caller is closed when the generator is
+            with pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True,
+                             chunksize=CHUNK_ROWS, usecols=columns) as reader:
+                offset = 0
+                for chunk in reader:
+                    chunk.columns = [str(c).strip() for c in chunk.columns]
+                    yield offset, chunk.reset_index(drop=True)
+                    offset += len(chunk)
             return
         if suffix in (".parquet", ".pq"):
             import pyarrow.parquet as pq

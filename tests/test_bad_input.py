@@ -1,13 +1,17 @@
 """Every bad input gives its own error naming file, row and column, exit status 2, and
-leaves earlier outputs untouched (tested through the command line, as a user meets it)."""
+leaves earlier outputs untouched (tested through the command line, as a user meets it; the
+table of bad rows through `cli.main` in this process, the exit status the `caveflow` script
+returns, with one of them also through the installed command)."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pandas as pd
 import pytest
 
+from caveflow.core.cli import main as caveflow
 from conftest import run_cli, write_case
 
 
@@ -58,21 +62,47 @@ CASES = {
 }
 
 
+@pytest.fixture(scope="module")
+def good_run(tmp_path_factory):
+    """A good case and the outputs of its run, which every bad edit must leave untouched."""
+    root = tmp_path_factory.mktemp("good")
+    case = write_case(root / "case", shifts=20)
+    assert caveflow(["run", str(case), "--out", str(root / "out"), "--quiet"]) == 0
+    return case, root / "out"
+
+
 @pytest.mark.parametrize("name", sorted(CASES))
-def test_bad_input_exit_2_and_names_the_place(tmp_path, name):
-    case = write_case(tmp_path / "case", shifts=20)
-    out = tmp_path / "out"
-    ok = run_cli("run", str(case), "--out", str(out), "--quiet")
-    assert ok.returncode == 0, ok.stderr
+def test_bad_input_exit_2_and_names_the_place(tmp_path, good_run, capsys, name):
+    case, out = tmp_path / "case", tmp_path / "out"
+    shutil.copytree(good_run[0], case)
+    shutil.copytree(good_run[1], out)
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     file, edit, fragments = CASES[name]
     edit_csv(case / file, edit)
+    capsys.readouterr()
+    code = caveflow(["run", str(case), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    for f in fragments:
+        assert f in err, (f, err)
+    assert "Traceback" not in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing written is lost
+
+
+def test_a_bad_row_through_the_installed_command(tmp_path, good_run):
+    """The same through the `caveflow` script, as a user meets it: exit status 2 and the
+    place, and the earlier outputs kept."""
+    case, out = tmp_path / "case", tmp_path / "out"
+    shutil.copytree(good_run[0], case)
+    shutil.copytree(good_run[1], out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    file, edit, fragments = CASES["nan_tonnes"]
+    edit_csv(case / file, edit)
     res = run_cli("run", str(case), "--out", str(out), "--quiet")
     assert res.returncode == 2, res.stderr
-    for f in fragments:
-        assert f in res.stderr, (f, res.stderr)
+    assert all(f in res.stderr for f in fragments), res.stderr
     assert "Traceback" not in res.stderr
-    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing written is lost
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
 
 
 def test_unknown_dilution_material(tmp_path):

@@ -5,7 +5,8 @@ trial, a caving sector is generated with its own seed, the mechanism concealed w
 parameters and location, recordings synthesised with sampling noise, and `caveflow
 diagnose` run blind (core/proving.py). Prints one JSON object: the matrix, its diagonal
 share, the rate of `none` on pure noise, the located-drawpoint overlap, the held-out gap
-closed (grade and dilution) per class, and every trial; `--markdown` also prints the matrix
+closed (grade and dilution RMSE, and the binned deviance of grade and of dilution) per class,
+how many correct trials closed half the held-out deviance gap for both, and every trial; `--markdown` also prints the matrix
 as the README shows it.
 
 Usage: python benchmarks/confusion.py [--trials 5] [--workers 2] [--quick] [--classes a,b]
@@ -44,11 +45,22 @@ def summarise(trials) -> dict:
         d = [t.gap_closed_dilution for t in ts if t.correct and t.gap_closed_dilution is not None]
         dv = [t.gap_closed_deviance for t in ts if t.correct and t.gap_closed_deviance is not None]
         ov = [t.overlap() for t in ts if t.correct and t.overlap() is not None]
+        by = {m: [t.gap_closed_deviance_by_metric.get(m) for t in ts if t.correct] for m in ("grade", "dilution")}
+        by = {m: [v for v in vs if v is not None] for m, vs in by.items()}
+        # the bar, trial by trial: half the held-out gap closed for grade and for dilution
+        # (a metric whose gap the true model itself does not open, `proving._gap`, is not counted)
+        measurable = [t for t in ts if t.correct and any(t.gap_closed_deviance_by_metric.get(m) is not None
+                                                          for m in ("grade", "dilution"))]
+        half = [t for t in measurable if all(t.gap_closed_deviance_by_metric.get(m) is None
+                                             or t.gap_closed_deviance_by_metric[m] >= 0.5 for m in ("grade", "dilution"))]
         per[cls] = {"correct": sum(t.correct for t in ts), "of": len(ts),
                     "located_overlap": f"{sum(ov)} of {len(ov)}" if ov else None,
                     "median_gap_closed_grade": float(np.median(g)) if g else None,
                     "median_gap_closed_dilution": float(np.median(d)) if d else None,
                     "median_gap_closed_deviance": float(np.median(dv)) if dv else None,
+                    **{f"gap_closed_deviance_{m}": {"median": float(np.median(v)), "min": float(np.min(v))}
+                       for m, v in by.items() if v},
+                    "half_gap_closed_grade_and_dilution": f"{len(half)} of {len(measurable)}",
                     "median_wall_s": float(np.median([t.wall_s for t in ts])),
                     "detectable": sum(t.detectable for t in ts),
                     "median_true_evidence": float(np.median([t.true_evidence for t in ts]))}

@@ -13,9 +13,14 @@ one mechanism (or none) is concealed with random parameters and location
   baseline (`true_evidence`, the same BIC rule, its parameters counted); below the
   threshold, a `none` is the right answer for these recordings;
 * on the held-out shifts, the fraction of the gap closed: (baseline error - fitted error) /
-  (baseline error - true model's error), for grade RMSE and dilution RMSE, where the true
-  model is the case with the concealment switched on, run as an ensemble with the same
-  seeds (its error is the noise floor).
+  (baseline error - true model's error), where the true model is the case with the
+  concealment switched on, run as an ensemble with the same seeds (its error is the noise
+  floor). The error is measured two ways: the shift-level RMSE of grade and of dilution, and
+  the binned deviance (the diagnosis's held-out check, on the baseline's scale) of grade, of
+  dilution and of all metrics. The shift-level RMSE is dominated by each drawpoint's
+  shift-to-shift noise: for a local effect the true model's own RMSE is often no lower than
+  the baseline's, and its gap is then undefined; a deviance gap is measured only where the
+  true model lowers that deviance by more than `HOLDOUT_MIN`.
 
 `confusion` tallies trials into a matrix (rows: concealed, columns: verdict).
 """
@@ -33,7 +38,7 @@ import pandas as pd
 from .calibrate import split_shifts
 from .case import load_case
 from .compare import measured_scales
-from .diagnose import EVIDENCE_MIN, _bic, diagnose
+from .diagnose import EVIDENCE_MIN, HOLDOUT_MIN, _bic, diagnose
 from .diagnose import _errors as errors
 from .ensemble import run_ensembles
 from .executor import Executor
@@ -59,6 +64,8 @@ class Trial:
     # the same on the held-out bins' deviance (the diagnosis's held-out check), where a local
     # effect is not drowned by every drawpoint's shift-level noise
     gap_closed_deviance: float | None
+    gap_closed_deviance_by_metric: dict[str, float | None]   # grade, dilution, tonnes
+    holdout_deviance: dict[str, dict[str, float]]             # per metric: baseline, fitted, true
     holdout: dict[str, dict[str, float | None]]
     evidence: dict[str, float]
     true_evidence: float      # what the true model itself gains over the baseline (BIC rule)
@@ -91,8 +98,10 @@ class Trial:
         return bool(set(found) & set(self.true_drawpoints))
 
 
-def _gap(before: float | None, after: float | None, floor: float | None) -> float | None:
-    if None in (before, after, floor) or before - floor <= 1e-9:
+def _gap(before: float | None, after: float | None, floor: float | None, min_gap: float = 1e-9) -> float | None:
+    """(before - after) / (before - floor): the share of the gap closed; None where there is
+    no gap, the true model being no better than the baseline by more than `min_gap`."""
+    if None in (before, after, floor) or before - floor <= min_gap:
         return None
     return float((before - after) / (before - floor))
 
@@ -126,7 +135,12 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     dev = r["fit"]["deviance"]["holdout"]
     rec_held = rec[rec["shift"].isin(held)]
     base_held, ref_held = bin_residuals(d.baseline, rec_held, scale=bin_residuals(d.baseline, rec)[0])
-    true_dev = Deviance(rec_held, ref_held, base_held)(true_ens)
+    held_dev = Deviance(rec_held, ref_held, base_held)
+    true_dev = held_dev(true_ens)
+    # the same per metric: grade and dilution each (the issue's "for grade and for dilution")
+    dev_of = {"baseline": held_dev.by_metric(d.baseline), "fitted": held_dev.by_metric(d.selected or d.baseline),
+              "true": held_dev.by_metric(true_ens)}
+    deviance = {m: {k: round(v[m], 2) for k, v in dev_of.items()} for m in dev_of["baseline"]}
     g, dl = r["fit"]["holdout"], r["fit"]["dilution_rmse"]["holdout"]
     sel = next((e for e in r["explanations"] if e["selected"]), None)
     return Trial(
@@ -135,7 +149,13 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
         true_settings=conc.settings, fitted={**(sel["parameters"] if sel else {}), **(sel["options"] if sel else {})},
         gap_closed_grade=_gap(g["before"], g["after"], floor.get("grade_rmse")),
         gap_closed_dilution=_gap(dl["before"], dl["after"], floor.get("dilution_rmse")),
-        gap_closed_deviance=_gap(dev["before"], dev["after"], true_dev),
+        # a deviance gap is only measured where the true model itself lowers the held-out
+        # deviance by more than the diagnosis's held-out margin: below that the truth is
+        # within the noise of the baseline there, and the ratio is noise over noise
+        gap_closed_deviance=_gap(dev["before"], dev["after"], true_dev, HOLDOUT_MIN),
+        gap_closed_deviance_by_metric={m: _gap(v["baseline"], v["fitted"], v["true"], HOLDOUT_MIN)
+                                       for m, v in deviance.items()},
+        holdout_deviance=deviance,
         holdout={"grade_rmse": {"baseline": g["before"], "fitted": g["after"], "true": floor.get("grade_rmse")},
                  "dilution_rmse": {"baseline": dl["before"], "fitted": dl["after"], "true": floor.get("dilution_rmse")}},
         evidence={e["mechanism"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),

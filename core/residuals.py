@@ -167,7 +167,7 @@ class Deviance:
         idx = ["shift", "drawpoint"]
         self.drawpoints = pd.Index(pd.unique(recorded["drawpoint"].astype(str)))
         self.n_dp = max(1, len(self.drawpoints))
-        self.parts = []  # per metric: (column, keys, m, group, var_fixed, noise)
+        self.parts = []  # per metric: (metric, column, keys, m, group, var_fixed, noise)
         for metric, col in METRICS.items():
             if col not in recorded or metric not in reference:
                 continue
@@ -184,20 +184,25 @@ class Deviance:
             var = first.merge(sb[["drawpoint", "bin", "var_model"]], on=["drawpoint", "bin"], how="left")["var_model"]
             var = var.fillna(sb["var_model"].median() if len(sb) else np.nan).to_numpy(float)
             var = np.maximum(var, scale.floor.get(metric, 1e-12))
-            self.parts.append((col, keys, r[col].to_numpy(float), groups, var, float(scale.noise_var.get(metric, 0.0))))
+            self.parts.append((metric, col, keys, r[col].to_numpy(float), groups, var, float(scale.noise_var.get(metric, 0.0))))
 
     def _keys(self, shift: np.ndarray, drawpoint: pd.Series) -> np.ndarray:
         code = self.drawpoints.get_indexer(drawpoint.astype(str))
         return np.where(code >= 0, shift * self.n_dp + code, -1)
 
     def __call__(self, ensemble: Ensemble) -> float:
+        return float(sum(self.by_metric(ensemble).values()))
+
+    def by_metric(self, ensemble: Ensemble) -> dict[str, float]:
+        """The chi-square of each metric's bins (grade, dilution, tonnes): their sum is the
+        deviance."""
         k = ensemble.k
         tables = []
         for res in ensemble.results:
             d = res.draw
             tables.append((self._keys(d["shift"].to_numpy(np.int64), d["drawpoint"]), d))
-        chi2 = 0.0
-        for col, keys, m, groups, var, noise in self.parts:
+        out = {}
+        for metric, col, keys, m, groups, var, noise in self.parts:
             size = int(max(keys.max(initial=-1), max((t[0].max(initial=-1) for t in tables), default=-1))) + 1
             real = np.full((k, len(keys)), np.nan)
             for i, (dk, d) in enumerate(tables):
@@ -216,5 +221,5 @@ class Deviance:
             used = n > 0
             resid = s[used] / n[used]
             sigma2 = var[used] * (1 + 1 / k) + noise / n[used]
-            chi2 += float(np.sum(resid ** 2 / sigma2))
-        return chi2
+            out[metric] = float(np.sum(resid ** 2 / sigma2))
+        return out

@@ -149,14 +149,27 @@ def errors_of(ensemble: Ensemble, recorded: pd.DataFrame, shifts: np.ndarray, sc
     return out
 
 
+def halton(dims: int, count: int) -> np.ndarray:
+    """The first `count` points of the Halton sequence in `dims` dimensions (bases 2, 3, 5,
+    ...; scipy's, unscrambled, from its second point): a deterministic spread over the unit
+    cube, (count, dims). In one dimension 1/2, 1/4, 3/4, 1/8, ..."""
+    from scipy.stats import qmc
+
+    h = qmc.Halton(d=dims, scramble=False)
+    h.fast_forward(1)  # the first point is the corner 0
+    return h.random(count)
+
+
 def search(case_path: str, seed: int, realisations: int, executor: Executor, params: list[FitParameter],
            objective, *, n_shifts: int | None = None, base_overrides: tuple[str, ...] = (),
            max_evaluations: int = 60, popsize: int | None = None, start: list[float] | None = None,
-           log=None) -> tuple[list[float], float, list[dict[str, Any]]]:
+           smooth: bool = False, log=None) -> tuple[list[float], float, list[dict[str, Any]]]:
     """Minimise `objective(ensemble)` over `params` (see the module docstring for the
     search), each candidate an ensemble of `realisations` replays of the first `n_shifts`
     shifts with the same seeds; returns (best values, best objective, history). The start
-    (default: the parameters' values) is evaluated first."""
+    (default: the parameters' values) is evaluated first. With `smooth`, the values returned
+    are the minimum of a quadratic fitted to the evaluations (`surface_minimum`), replayed
+    once more for their objective, where the quadratic fits well enough."""
     import cma
 
     cache: dict[tuple[str, ...], float] = {}
@@ -202,7 +215,64 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
             es.tell(xs, evaluate(values))
     best_conf = min(cache, key=cache.get)
     fitted = [float(kv.split("=", 1)[1]) for kv in best_conf[len(base_overrides):]]
+    if smooth and params:
+        xs = [[p.to_unit(float(kv.split("=", 1)[1])) for p, kv in zip(params, conf[len(base_overrides):], strict=True)]
+              for conf in cache]
+        found = surface_minimum(np.array(xs), np.array(list(cache.values())))
+        if found is not None:
+            u, spread = found
+            values = [p.from_unit(x) for p, x in zip(params, u, strict=True)]
+            (f,) = evaluate([values])
+            # the surface's minimum, with its own replay's objective: not the least of many
+            # noisy evaluations, which is biased low (the winner's curse); unless the replay
+            # there is worse than the least by more than twice the surface's scatter (the
+            # objective is not a bowl there: a step, a cliff)
+            if f <= cache[best_conf] + 2 * spread:
+                if log:
+                    log(f"  the fitted surface's minimum: {f:.4f} (least evaluated {cache[best_conf]:.4f})")
+                return values, f, history
+            if log:
+                log(f"  the fitted surface's minimum replayed at {f:.4f}, worse than the least evaluated "
+                    f"{cache[best_conf]:.4f} by more than twice its scatter ({spread:.4f}): kept the least")
+        elif log:
+            log("  no quadratic surface fits the evaluations (R^2 < 0.5): kept the least evaluated")
     return fitted, cache[best_conf], history
+
+
+def surface_minimum(x: np.ndarray, f: np.ndarray, *, min_r2: float = 0.5) -> tuple[np.ndarray, float] | None:
+    """The minimum over the unit box of a quadratic fitted by least squares to the evaluations
+    nearest the least one (x in unit coordinates, (n, d); f their objective), and the
+    standard deviation of the fit's residuals; None when there are fewer than two points
+    more than coefficients or the quadratic explains less than `min_r2` of their variance.
+
+    The objective of a stochastic replay is rough: with common random numbers a small change
+    of a parameter still reroutes the walk, and the objective moves by about a fifth of a
+    mechanism's effect between neighbouring values (brow wear: 215-240 at rates 0.05 m/kt
+    apart, 282 without it). The least of the evaluations then picks noise; a fitted surface
+    averages it (a response surface, Box & Wilson 1951)."""
+    n, d = x.shape
+    n_coef = 1 + d + d * (d + 1) // 2
+    if n < n_coef + 2:
+        return None
+    # the points nearest the least evaluation (a quadratic is a local model; a nested grid or
+    # an evolution strategy's cloud puts most of its points there anyway)
+    near = np.argsort(np.linalg.norm(x - x[np.argmin(f)], axis=1), kind="stable")[:max(n_coef + 2, 3 * n_coef)]
+    x, f = x[near], f[near]
+
+    def design(z: np.ndarray) -> np.ndarray:
+        cols = [np.ones(len(z))] + [z[:, i] for i in range(d)]
+        cols += [z[:, i] * z[:, j] for i in range(d) for j in range(i, d)]
+        return np.stack(cols, axis=1)
+
+    a, y = design(x), f
+    coef, *_ = np.linalg.lstsq(a, y, rcond=None)
+    resid = y - a @ coef
+    if np.var(y) <= 0 or 1 - np.var(resid) / np.var(y) < min_r2:
+        return None
+    # the minimum over the box, searched on a dense spread of points (a quadratic with box
+    # bounds may have its minimum on a face or, not convex, at a corner)
+    probe = np.vstack([halton(d, 4000), x])
+    return probe[int(np.argmin(design(probe) @ coef))], float(np.std(resid))
 
 
 def calibrate(case: Case, recorded: pd.DataFrame, params: list[FitParameter], *, realisations: int = 4,

@@ -19,15 +19,18 @@ random numbers, so configurations differ by their physics, not their luck):
    fittable parameters is a candidate (a user's plugin competes like the built-in ones).
    Its discrete alternatives (`RuleSet.diagnosis_options`, and for a scoped rule the
    located drawpoints and the neighbourhoods of the drawpoints furthest out of bounds) are
-   tried at three values of its first parameter (the others in the middle of their
-   ranges), the best is kept and its
-   `diagnosis_parameters` fitted (`calibrate.search`) to minimise the deviance D of the
-   calibration bins: their chi-square on the baseline's scale (its spread and the recordings'
-   noise, so every configuration is judged on one scale; on its own spread, K = 4 is too few
-   to trust bins where the realisations agree). Its evidence is the log-likelihood gained
-   over the baseline less a BIC penalty, (D_base - D) / 2 - k ln(N) / 2, with k the
-   parameters fitted plus one for a discrete choice and N the calibration bins, less ln A
-   for the choice among A alternatives.
+   tried at the same few points spread over its parameters' ranges (`halton`: three for one
+   parameter, two a parameter for more). The best `FIT_TOP` alternatives at those points are
+   each fitted and the better fit kept: a scope list is first refined one drawpoint at a
+   time (one added from its ring or one taken out, while that lowers the deviance by more
+   than `SCOPE_MIN_GAIN`: the drawpoints out of bounds are a mechanism's core, its edge often
+   is not), then its `diagnosis_parameters` are fitted (`calibrate.search`) to minimise the
+   deviance D of the calibration bins: their chi-square on the baseline's scale (its spread
+   and the recordings' noise, so every configuration is judged on one scale; on its own
+   spread, K = 4 is too few to trust bins where the realisations agree). Its evidence is the
+   log-likelihood gained over the baseline less a BIC penalty, (D_base - D) / 2 - k ln(N) / 2,
+   with k the parameters fitted plus one for a discrete choice and N the calibration bins,
+   less ln A for the choice among A alternatives (the scope moves tried count among them).
 5. **Select**: the candidate of highest evidence, if that exceeds `EVIDENCE_MIN` and, on the
    held-out shifts, its full replay lowers the bins' deviance (on the baseline's scale, as
    in 4) by more than `HOLDOUT_MIN`; otherwise `none`. Candidates within `CONFOUND_MARGIN` of
@@ -56,6 +59,7 @@ from .calibrate import (
     FitParameter,
     errors_of,
     fittable_parameters,
+    halton,
     overrides_for,
     search,
     split_shifts,
@@ -73,6 +77,15 @@ CONFOUND_MARGIN = 3.0  # candidates this close in log-evidence to the best are n
 # (twice the log-likelihood ratio; 6 is "strong" on Kass & Raftery's scale)
 HOLDOUT_MIN = 6.0
 BASE_RULES = ("arching", "surface_flow")  # in the baseline; their parameters are refitted there
+# a scoped candidate's best scope is refined by single moves (one drawpoint added from its
+# ring of neighbours, or one taken out) while a move lowers the calibration deviance by
+# more than SCOPE_MIN_GAIN (one unit of log-likelihood), at most SCOPE_ROUNDS times
+SCOPE_ROUNDS = 2
+SCOPE_MIN_GAIN = 2.0
+FIT_TOP = 2  # alternatives fitted per candidate (the best at the probes)
+# a fit's values: the minimum of a quadratic fitted to its evaluations, not the least of
+# them (calibrate.surface_minimum: the objective is rough)
+SMOOTH = True
 
 
 @dataclass
@@ -95,7 +108,8 @@ class Candidate:
                 "options": self.options, "evidence": round(self.evidence, 2), "deviance_calibration": round(self.chi2, 2),
                 "fitted_parameters": self.k, "deviance_holdout": None if self.holdout_chi2 is None else
                 round(self.holdout_chi2, 2), "misfit_holdout": None if self.holdout_misfit is None else
-                round(self.holdout_misfit, 4), "evaluations": self.evaluations}
+                round(self.holdout_misfit, 4), "evaluations": self.evaluations,
+                "alternatives": self.alternatives}
 
 
 @dataclass
@@ -152,6 +166,29 @@ def scope_alternatives(scores: pd.DataFrame, drawpoints: pd.DataFrame, located: 
         if s not in unique:
             unique.append(s)
     return unique
+
+
+def _probe_count(params: list) -> int:
+    """Points at which each alternative is first tried: three for one parameter, two per
+    parameter beyond."""
+    return max(3, 2 * len(params))
+
+
+def scope_moves(scope: list[str], drawpoints: pd.DataFrame) -> list[list[str]]:
+    """The scopes one move from `scope`: each drawpoint of its ring (within 1.5 drawpoint
+    spacings of a member, the spacing being the median nearest-neighbour distance) added, and
+    each member taken out (while one is left)."""
+    ids = [str(i) for i in drawpoints["id"]]
+    xy = drawpoints[["x", "y"]].to_numpy(float)
+    d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+    np.fill_diagonal(d, np.inf)
+    spacing = float(np.median(d.min(axis=1))) if len(ids) > 1 else 0.0
+    members = [ids.index(m) for m in scope if m in ids]
+    ring = [i for i in range(len(ids)) if i not in members and d[i, members].min() <= 1.5 * spacing]
+    moves = [sorted(scope + [ids[i]]) for i in ring]
+    if len(scope) > 1:
+        moves += [sorted(m for m in scope if m != out) for out in scope]
+    return moves
 
 
 def alternatives(cls, scopes: list[list[str]]) -> list[dict[str, Any]]:
@@ -266,10 +303,20 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     chi2_cal = Deviance(rec_cal, ref_cal, base_cal)
     base_params = fittable_parameters(case, registry)
     say(f"baseline: refitting {', '.join(p.key for p in base_params)} on shifts up to {fit_shifts[-1]}")
-    fitted, chi_fit, hist = search(path, seed, K, executor, base_params,
-                                   chi2_cal,
-                                   n_shifts=n_fit,
-                                   max_evaluations=max_evaluations, log=say)
+    # the refit starts from the best of the case's values and the same spread of probes the
+    # candidates get (from the case's values alone, a threshold of 7 for a case that says 4
+    # lay beyond what its few evaluations reached)
+    base_start = [p.value for p in base_params]
+    if base_params:
+        probes = [[p.from_unit(u) for p, u in zip(base_params, x, strict=True)]
+                  for x in halton(len(base_params), _probe_count(base_params))]
+        chis = [chi2_cal(e) for e in run_ensembles(path, seed, K, [overrides_for(base_params, v) for v in probes],
+                                                   executor, n_fit)]
+        runs += K * len(probes)
+        if min(chis) < chi_base:
+            base_start = probes[int(np.argmin(chis))]
+    fitted, chi_fit, hist = search(path, seed, K, executor, base_params, chi2_cal, n_shifts=n_fit, start=base_start,
+                                   max_evaluations=max_evaluations, smooth=SMOOTH, log=say)
     runs += K * len(hist)
     # miscalibration is an explanation like the mechanisms, on the same footing: its
     # evidence is the refit's gain over the case as given (on which the mechanisms are fitted)
@@ -287,28 +334,56 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     for cls in candidate_rules(case, registry):
         params = fit_parameters(cls)
         alts = alternatives(cls, scopes)
-        # each alternative at three values of the first parameter (a quarter, half and three
-        # quarters of its range; the others in the middle): one point may show no effect
-        probes = [[p.from_unit(u) if i == 0 else p.value for i, p in enumerate(params)] for u in (0.25, 0.5, 0.75)]
+        # each alternative at the same few points spread over the parameters' ranges (one
+        # point may show no effect; a point on one axis can pick the wrong alternative when
+        # the others are far from the truth: a cave back caving at twice its rate looked best
+        # caving east when it caved south)
+        probes = [[p.from_unit(u) for p, u in zip(params, x, strict=True)] for x in halton(len(params), _probe_count(params))]
         confs = [_option_overrides(cls.name, a) + overrides_for(params, v) for a in alts for v in probes]
         chis = np.array([chi2_cal(e) for e in run_ensembles(path, seed, K, confs, executor, n_fit)])
         runs += K * len(confs)
-        scored = chis.reshape(len(alts), len(probes)).min(axis=1)
-        best = int(np.argmin(scored))
-        start = probes[int(np.argmin(chis.reshape(len(alts), len(probes))[best]))]
-        fixed = _option_overrides(cls.name, alts[best])
-        say(f"candidate {cls.name}: {len(alts)} alternative(s), best {alts[best] or 'defaults'}; fitting "
-            f"{', '.join(p.key.split('.')[-1] for p in params)}")
-        values, chi, h = search(path, seed, K, executor, params, chi2_cal, n_shifts=n_fit, base_overrides=fixed,
-                                max_evaluations=max_evaluations, start=start, log=say)
-        runs += K * len(h)
-        k = len(params) + (1 if len(alts) > 1 else 0)
-        # a choice among A alternatives costs ln A more (a uniform prior over them)
-        evidence = _bic(chi_base, chi, k, n_cal) - math.log(len(alts))
-        c = Candidate(cls.name, alts[best], {p.key: v for p, v in zip(params, values, strict=True)},
-                      fixed + overrides_for(params, values), chi, k, evidence,
-                      evaluations=len(h) + len(confs),
-                      alternatives=[{"options": a, "deviance": round(s, 2)} for a, s in zip(alts, scored, strict=True)])
+        by_alt = chis.reshape(len(alts), len(probes))
+        scored = by_alt.min(axis=1)
+        n_choices, evals = len(alts), len(confs)
+        fits = []
+        # the FIT_TOP best alternatives are each fitted, and the better fit kept: at the
+        # probes two alternatives can be close, and the better one after fitting is not
+        # always the better one before
+        for a in np.argsort(scored, kind="stable")[:FIT_TOP]:
+            start = probes[int(np.argmin(by_alt[a]))]
+            chosen, chosen_chi = alts[a], float(scored[a])
+            # 4b. a scope found from the located drawpoints is refined one drawpoint at a time:
+            # the located ones are those out of bounds, the mechanism's edge often is not
+            for _ in range(SCOPE_ROUNDS if isinstance(chosen.get("scope"), list) else 0):
+                moves = scope_moves(chosen["scope"], dps)
+                confs = [_option_overrides(cls.name, {**chosen, "scope": m}) + overrides_for(params, start)
+                         for m in moves]
+                move_chis = [chi2_cal(e) for e in run_ensembles(path, seed, K, confs, executor, n_fit)] if moves else []
+                runs += K * len(confs)
+                n_choices += len(moves)
+                evals += len(moves)
+                if not moves or min(move_chis) >= chosen_chi - SCOPE_MIN_GAIN:
+                    break
+                i = int(np.argmin(move_chis))
+                chosen, chosen_chi = {**chosen, "scope": moves[i]}, float(move_chis[i])
+                say(f"candidate {cls.name}: scope refined to {', '.join(moves[i])} (deviance {chosen_chi:.1f})")
+            say(f"candidate {cls.name}: {len(alts)} alternative(s); fitting {chosen or 'defaults'}: "
+                f"{', '.join(p.key.split('.')[-1] for p in params)}")
+            values, chi, h = search(path, seed, K, executor, params, chi2_cal, n_shifts=n_fit,
+                                    base_overrides=_option_overrides(cls.name, chosen),
+                                    max_evaluations=max_evaluations, start=start, smooth=SMOOTH, log=say)
+            runs += K * len(h)
+            evals += len(h)
+            fits.append((chi, chosen, values))
+        chi, chosen, values = min(fits, key=lambda f: f[0])
+        fixed = _option_overrides(cls.name, chosen)
+        k = len(params) + (1 if n_choices > 1 else 0)
+        # a choice among A alternatives (the scope moves tried among them) costs ln A more
+        # (a uniform prior over them)
+        evidence = _bic(chi_base, chi, k, n_cal) - math.log(n_choices)
+        c = Candidate(cls.name, chosen, {p.key: v for p, v in zip(params, values, strict=True)},
+                      fixed + overrides_for(params, values), chi, k, evidence, evaluations=evals,
+                      alternatives=[{"options": a, "deviance": round(float(s), 2)} for a, s in zip(alts, scored, strict=True)])
         cands.append(c)
     cands.sort(key=lambda c: -c.evidence)
 

@@ -83,3 +83,26 @@ def test_two_parameters_go_through_cma_es_within_bounds_and_never_worsen_the_cal
     # the case as given is a candidate, and runs are causal: the fit never gets worse on its own shifts
     assert cal.calibration["after"]["misfit"] <= cal.calibration["before"]["misfit"] + 1e-12
     assert "[flow]" in cal.fragment() and "[rules.arching]" in cal.fragment()
+
+
+def test_the_fitted_surface_finds_a_noisy_minimum_better_than_the_least_evaluation():
+    """On a quadratic bowl with noise a fifth of its depth (as a replay's objective is), the
+    quadratic surface's minimum is nearer the true one than the least of the evaluations,
+    over 40 noisy draws; a surface that explains nothing (pure noise) is refused."""
+    from caveflow.core.calibrate import halton, surface_minimum
+
+    truth = np.array([0.3, 0.65])
+    x = halton(2, 18)
+    rng = np.random.default_rng(4)
+    err_surface, err_least = [], []
+    for _ in range(40):
+        f = 100 * ((x - truth) ** 2).sum(axis=1) + rng.normal(0, 4, len(x))
+        found = surface_minimum(x, f)
+        assert found is not None
+        u, spread = found
+        assert ((0 <= u) & (u <= 1)).all() and 1 < spread < 6  # about the noise (sd 4)
+        err_surface.append(np.hypot(*(u - truth)))
+        err_least.append(np.hypot(*(x[np.argmin(f)] - truth)))
+    assert np.median(err_surface) < 0.7 * np.median(err_least), (np.median(err_surface), np.median(err_least))
+    assert surface_minimum(x, rng.normal(0, 1, len(x))) is None
+    assert surface_minimum(x[:5], np.arange(5.0)) is None  # too few points for six coefficients

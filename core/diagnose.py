@@ -270,8 +270,9 @@ def _span(dps: list[str]) -> str:
 
 def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed: int | None = None,
              executor: Executor | None = None, fit_fraction: float = 0.7, max_evaluations: int = 12,
-             registry=None, log=None) -> Diagnosis:
-    """Run the diagnosis of `case` against `recorded` (module docstring)."""
+             fit_top: int = FIT_TOP, registry=None, log=None) -> Diagnosis:
+    """Run the diagnosis of `case` against `recorded` (module docstring). `fit_top`: how many
+    of a candidate's alternatives are fitted (the best at the probes; default `FIT_TOP`)."""
     from .registry import load_registry
 
     t0 = time.perf_counter()
@@ -349,7 +350,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         # the FIT_TOP best alternatives are each fitted, and the better fit kept: at the
         # probes two alternatives can be close, and the better one after fitting is not
         # always the better one before
-        for a in np.argsort(scored, kind="stable")[:FIT_TOP]:
+        for a in np.argsort(scored, kind="stable")[:max(1, fit_top)]:
             start = probes[int(np.argmin(by_alt[a]))]
             chosen, chosen_chi = alts[a], float(scored[a])
             # 4b. a scope found from the located drawpoints is refined one drawpoint at a time:

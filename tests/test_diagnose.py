@@ -140,7 +140,7 @@ def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp
 
 
 @pytest.mark.skipif(not os.environ.get("CAVEFLOW_SLOW_TESTS"),
-                    reason="45 s alone, more than CI's budget allows: run with CAVEFLOW_SLOW_TESTS=1")
+                    reason="22-45 s alone, more than CI's budget allows: run with CAVEFLOW_SLOW_TESTS=1")
 def test_a_mismatch_that_a_refit_removes_is_miscalibration(tmp_path):
     """Recordings made with an arching threshold of 7 (the case says 4), nothing concealed: the verdict
     is none, and the report names the refit as miscalibration, with the threshold raised and
@@ -171,12 +171,13 @@ def test_fast_confusion_one_blind_trial_per_class(tmp_path):
     """Each of the five classes concealed once, at random, on its own small sector; the
     diagnosis runs blind. On pure noise the verdict is none; at least four of five are right,
     and a wrong one may only be a miss (none), never the wrong mechanism: this 3 x 3 sector
-    with 3 realisations and 6 evaluations a fit is smaller than any a mine would diagnose
-    (the full matrix, 5 trials a class on the 4 x 4 sector, is in the README from
+    with 3 realisations, 6 evaluations a fit and one alternative fitted per candidate (CI's
+    time; the default fits two) is smaller than any a mine would diagnose (the full matrix,
+    5 trials a class on the 4 x 4 sector with the defaults, is in the README from
     benchmarks/confusion.py)."""
     ex = LocalExecutor(2)
     try:
-        trials = [run_trial(cls, 1, tmp_path / cls, ex, realisations=3, max_evaluations=6, case_kw=TINY)
+        trials = [run_trial(cls, 1, tmp_path / cls, ex, realisations=3, max_evaluations=6, case_kw=TINY, fit_top=1)
                   for cls in CLASSES]
     finally:
         ex.close()

@@ -184,6 +184,8 @@ def scope_moves(scope: list[str], drawpoints: pd.DataFrame) -> list[list[str]]:
     np.fill_diagonal(d, np.inf)
     spacing = float(np.median(d.min(axis=1))) if len(ids) > 1 else 0.0
     members = [ids.index(m) for m in scope if m in ids]
+    if not members:
+        return []
     ring = [i for i in range(len(ids)) if i not in members and d[i, members].min() <= 1.5 * spacing]
     moves = [sorted(scope + [ids[i]]) for i in ring]
     if len(scope) > 1:
@@ -305,8 +307,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     base_params = fittable_parameters(case, registry)
     say(f"baseline: refitting {', '.join(p.key for p in base_params)} on shifts up to {fit_shifts[-1]}")
     # the refit starts from the best of the case's values and the same spread of probes the
-    # candidates get (from the case's values alone, a threshold of 7 for a case that says 4
-    # lay beyond what its few evaluations reached)
+    # candidates get (started from the case's values alone, on recordings made with an arching
+    # threshold of 7 for a case that says 4, it explained less than fines migration did)
     base_start = [p.value for p in base_params]
     if base_params:
         probes = [[p.from_unit(u) for p, u in zip(base_params, x, strict=True)]
@@ -337,8 +339,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         alts = alternatives(cls, scopes)
         # each alternative at the same few points spread over the parameters' ranges (one
         # point may show no effect; a point on one axis can pick the wrong alternative when
-        # the others are far from the truth: a cave back caving at twice its rate looked best
-        # caving east when it caved south)
+        # the others are far from the truth: at probe rates all above its own, a cave back
+        # that caved south fitted best caving east)
         probes = [[p.from_unit(u) for p, u in zip(params, x, strict=True)] for x in halton(len(params), _probe_count(params))]
         confs = [_option_overrides(cls.name, a) + overrides_for(params, v) for a in alts for v in probes]
         chis = np.array([chi2_cal(e) for e in run_ensembles(path, seed, K, confs, executor, n_fit)])

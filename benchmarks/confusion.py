@@ -45,8 +45,8 @@ def summarise(trials) -> dict:
         d = [t.gap_closed_dilution for t in ts if t.correct and t.gap_closed_dilution is not None]
         dv = [t.gap_closed_deviance for t in ts if t.correct and t.gap_closed_deviance is not None]
         ov = [t.overlap() for t in ts if t.correct and t.overlap() is not None]
-        by = {m: [t.gap_closed_deviance_by_metric.get(m) for t in ts if t.correct] for m in ("grade", "dilution")}
-        by = {m: [v for v in vs if v is not None] for m, vs in by.items()}
+        by = {m: [v for t in ts if t.correct if (v := t.gap_closed_deviance_by_metric.get(m)) is not None]
+              for m in ("grade", "dilution")}
         # the bar, trial by trial: half the held-out gap closed for grade and for dilution
         # (a metric whose gap the true model itself does not open, `proving._gap`, is not counted)
         measurable = [t for t in ts if t.correct and any(t.gap_closed_deviance_by_metric.get(m) is not None

@@ -246,8 +246,8 @@ def surface_minimum(x: np.ndarray, f: np.ndarray, *, min_r2: float = 0.5) -> tup
     more than coefficients or the quadratic explains less than `min_r2` of their variance.
 
     The objective of a stochastic replay is rough: with common random numbers a small change
-    of a parameter still reroutes the walk, and the objective moves by about a fifth of a
-    mechanism's effect between neighbouring values (brow wear: 215-240 at rates 0.05 m/kt
+    of a parameter still reroutes the walk, and the objective moves by up to a third of a
+    mechanism's effect between neighbouring values (brow wear: 212-240 at rates 0.05 m/kt
     apart, 282 without it). The least of the evaluations then picks noise; a fitted surface
     averages it (a response surface, Box & Wilson 1951)."""
     n, d = x.shape

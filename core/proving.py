@@ -38,7 +38,7 @@ import pandas as pd
 from .calibrate import split_shifts
 from .case import load_case
 from .compare import measured_scales
-from .diagnose import EVIDENCE_MIN, HOLDOUT_MIN, _bic, diagnose
+from .diagnose import EVIDENCE_MIN, FIT_TOP, HOLDOUT_MIN, _bic, diagnose
 from .diagnose import _errors as errors
 from .ensemble import run_ensembles
 from .executor import Executor
@@ -107,7 +107,7 @@ def _gap(before: float | None, after: float | None, floor: float | None, min_gap
 
 
 def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, realisations: int = 4,
-              max_evaluations: int = 12, case_kw: dict[str, Any] | None = None, fit_top: int | None = None) -> Trial:
+              max_evaluations: int = 12, case_kw: dict[str, Any] | None = None, fit_top: int = FIT_TOP) -> Trial:
     """One blind trial (module docstring), in `folder`."""
     t0 = time.perf_counter()
     case_dir = caving_case(folder / "case", seed=1000 + seed, **(case_kw or {}))
@@ -116,7 +116,7 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     case = load_case(case_dir, ['tables.recorded="recorded.csv"'])
     rec = case.recorded
     d = diagnose(case, rec, realisations=realisations, executor=executor, max_evaluations=max_evaluations,
-                 fit_fraction=FIT_FRACTION, **({} if fit_top is None else {"fit_top": fit_top}))
+                 fit_fraction=FIT_FRACTION, fit_top=fit_top)
     r = d.report
     # the true model's own held-out error: the noise floor
     fit_shifts, held = split_shifts(rec, FIT_FRACTION)

@@ -197,19 +197,23 @@ class Deviance:
         """The chi-square of each metric's bins (grade, dilution, tonnes): their sum is the
         deviance."""
         k = ensemble.k
-        tables = []
-        for res in ensemble.results:
-            d = res.draw
-            tables.append((self._keys(d["shift"].to_numpy(np.int64), d["drawpoint"]), d))
+        draws = [res.draw for res in ensemble.results]
+        draw_keys = [self._keys(d["shift"].to_numpy(np.int64), d["drawpoint"]) for d in draws]
+        size = 1 + max([int(p[2].max(initial=-1)) for p in self.parts] + [int(dk.max(initial=-1)) for dk in draw_keys])
+        # per realisation, the row of its draw table that holds each recorded key (-1: none)
+        rows_of = []
+        for dk in draw_keys:
+            row_at = np.full(size, -1, np.int64)
+            ok = dk >= 0
+            row_at[dk[ok]] = np.flatnonzero(ok)
+            rows_of.append(row_at)
         out = {}
         for metric, col, keys, m, groups, var, noise in self.parts:
-            size = int(max(keys.max(initial=-1), max((t[0].max(initial=-1) for t in tables), default=-1))) + 1
             real = np.full((k, len(keys)), np.nan)
-            for i, (dk, d) in enumerate(tables):
-                dense = np.full(size, np.nan)
-                ok = dk >= 0
-                dense[dk[ok]] = d[col].to_numpy(float)[ok]
-                real[i] = dense[keys]
+            for i, (d, row_at) in enumerate(zip(draws, rows_of, strict=True)):
+                rows = row_at[keys]
+                drawn = rows >= 0
+                real[i, drawn] = d[col].to_numpy(float)[rows[drawn]]
             finite = np.isfinite(real)
             present = finite.sum(axis=0)
             keep = present >= 2

@@ -213,8 +213,10 @@ def test_the_fast_deviance_equals_the_binned_chi_square(small_case):
     conc = Concealment("fines_migration", {"percolation": 0.6}, [])
     rec = synthesize(small_case, conc, small_case / "rec_dev.csv", small_case / "truth_dev", noise_seed=3)
     base, other = (run_ensemble(str(small_case), 5, 3, overrides=o) for o in ((), ("flow.n=2.6",)))
-    # a realisation that missed some shifts: its rows are gone, as for a drawpoint hung up
+    # realisations that missed some shifts (their rows gone, as for a drawpoint hung up): two
+    # of three miss different rows, so some rows are left with one realisation (not scored)
     other.results[1].draw = other.results[1].draw.iloc[::3]
+    other.results[2].draw = other.results[2].draw.iloc[1::3]
     fit, held = split_shifts(rec, 0.7)
     whole, ref_all = bin_residuals(base, rec)
     for rows, scale_of in ((rec[rec["shift"].isin(fit)], None), (rec[rec["shift"].isin(held)], whole)):
@@ -222,6 +224,8 @@ def test_the_fast_deviance_equals_the_binned_chi_square(small_case):
         score = Deviance(rows, ref, scale)
         for e in (base, other):
             assert score(e) == pytest.approx(bin_residuals(e, rows, ref, scale)[0].chi2(), rel=1e-12)
+            parts = score.by_metric(e)
+            assert {"grade", "dilution"} <= set(parts) and sum(parts.values()) == pytest.approx(score(e))
     assert Deviance(rec, ref_all, whole)(other) == pytest.approx(bin_residuals(other, rec, ref_all, whole)[0].chi2(),
                                                                  rel=1e-12)
 

@@ -222,7 +222,9 @@ class ProcessWriter:
     the child to finish the recording, `cancel()` stops a child that was never opened."""
 
     def __init__(self) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "caveflow.core.rerun_log"], stdin=subprocess.PIPE)
+        self.proc = subprocess.Popen([sys.executable, "-m", "caveflow.core.rerun_log"], stdin=subprocess.PIPE,
+                                     bufsize=0)
+        _widen_pipe(self.proc.stdin.fileno())
         self.calls: queue.SimpleQueue = queue.SimpleQueue()
         self.broken = False
         self.opened = False
@@ -230,33 +232,46 @@ class ProcessWriter:
         self.pump = threading.Thread(target=self._pump, name="caveflow-rerun-pipe", daemon=True)
         self.pump.start()
 
+    def _send(self, call: tuple) -> None:
+        """Pickle `call` here (a frame is a few arrays: well under a millisecond) and queue
+        the bytes for the pipe's thread. Pickled on that thread instead, every chunk it
+        wrote took the interpreter lock back from the engine's thread. On teniente_30x15, with
+        the bytes written to /dev/null instead of a child: 3.45 s pickled there, 3.27 s with
+        the frames dropped unsent; 3.40 s pickled here, 3.34 s dropped (two series, medians
+        of 8)."""
+        self.calls.put(pickle.dumps(call, protocol=pickle.HIGHEST_PROTOCOL))
+
     def _pump(self) -> None:
-        pipe = self.proc.stdin
-        while (call := self.calls.get()) is not None:
+        """Write the queued bytes down the pipe: one `os.write` per frame where the pipe has
+        room (the lock is released while it waits), so this thread rarely wants the lock."""
+        fd = self.proc.stdin.fileno()
+        while (blob := self.calls.get()) is not None:
             if self.broken:
                 continue
+            view = memoryview(blob)
             try:
-                pickle.dump(call, pipe, protocol=pickle.HIGHEST_PROTOCOL)
+                while view:
+                    view = view[os.write(fd, view):]
             except (BrokenPipeError, OSError):
                 self.broken = True  # the child is gone; close() says why
         try:
-            pipe.close()
+            self.proc.stdin.close()
         except (BrokenPipeError, OSError):
             self.broken = True
 
     def open(self, application_id: str, *, save: str | Path | None = None, connect: str | None = None) -> None:
         """Open the recording (see `open_stream`) in the child."""
         self.opened = True
-        self.calls.put(("open", (application_id, None if save is None else str(save), connect)))
+        self._send(("open", (application_id, None if save is None else str(save), connect)))
 
     def start(self, *args) -> None:
-        self.calls.put(("start", args))
+        self._send(("start", args))
 
     def frame(self, *args) -> None:
-        self.calls.put(("frame", args))
+        self._send(("frame", args))
 
     def events(self, *args) -> None:
-        self.calls.put(("events", args))
+        self._send(("events", args))
 
     def flush(self) -> None:
         """Nothing to do here: the child flushes when the run is over."""
@@ -282,6 +297,21 @@ class ProcessWriter:
         self.proc.kill()
         self.proc.wait()
         self.pump.join()
+
+
+PIPE_BYTES = 1 << 20  # Linux's default most for an unprivileged process (fs.pipe-max-size)
+
+
+def _widen_pipe(fd: int) -> None:
+    """Give the pipe to the child room for a few frames (Linux: 64 KiB by default, a frame
+    of the voxel cloud is up to 300 KB), so a frame is one write and the child, which logs
+    only on idle CPU, can fall behind by a few frames without the pipe's thread waiting."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+    except (ImportError, OSError):
+        pass  # not Linux, or a lower limit: the pipe's thread then writes in more pieces
 
 
 def warm_up() -> None:

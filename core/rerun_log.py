@@ -216,9 +216,9 @@ class ProcessWriter:
     runs here. It is started before the case is read: importing the SDK and Rerun's set-up on
     its first log call (1.3 s of CPU, paid once per process: `warm_up`) then run while this
     process reads the case and loads its kernel, on one core of two, instead of beside the
-    walk. `open` names the recording once the case is known; calls are queued and sent
-    (pickled) by a thread of this process, so a frame costs the engine thread only the time
-    to take its arrays. A child that fails warns, and the run goes on; `close()` waits for
+    walk. `open` names the recording once the case is known; each call is pickled on the
+    engine's thread and its bytes written down the pipe by a thread of this process, so a
+    frame costs the engine thread only the time to take and pickle its arrays. A child that fails warns, and the run goes on; `close()` waits for
     the child to finish the recording, `cancel()` stops a child that was never opened."""
 
     def __init__(self) -> None:

@@ -163,11 +163,13 @@ def halton(dims: int, count: int) -> np.ndarray:
 def search(case_path: str, seed: int, realisations: int, executor: Executor, params: list[FitParameter],
            objective, *, n_shifts: int | None = None, base_overrides: tuple[str, ...] = (),
            max_evaluations: int = 60, popsize: int | None = None, start: list[float] | None = None,
-           smooth: bool = False, log=None) -> tuple[list[float], float, list[dict[str, Any]]]:
+           sigma: float = 0.3, smooth: bool = False, log=None) -> tuple[list[float], float, list[dict[str, Any]]]:
     """Minimise `objective(ensemble)` over `params` (see the module docstring for the
     search), each candidate an ensemble of `realisations` replays of the first `n_shifts`
     shifts with the same seeds; returns (best values, best objective, history). The start
-    (default: the parameters' values) is evaluated first. With `smooth`, the values returned
+    (default: the parameters' values) is evaluated first. `sigma`: CMA-ES's first step, in
+    units of each parameter's range (a start already chosen from a spread of probes wants a
+    smaller, local one). With `smooth`, the values returned
     are the minimum of a quadratic fitted to the evaluations (`surface_minimum`), replayed
     once more for their objective, where the quadratic fits well enough."""
     import cma
@@ -208,7 +210,7 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
                 "tolfun": 1e-4, "tolx": 1e-3}
         if popsize:
             opts["popsize"] = popsize
-        es = cma.CMAEvolutionStrategy(x0, 0.3, opts)
+        es = cma.CMAEvolutionStrategy(x0, sigma, opts)
         while not es.stop() and len(cache) < max_evaluations:
             xs = es.ask()
             values = [[p.from_unit(u) for p, u in zip(params, x, strict=True)] for x in xs]

@@ -24,8 +24,9 @@ random numbers, so configurations differ by their physics, not their luck):
    each fitted and the better fit kept: a scope list is first refined one drawpoint at a
    time (one added from its ring or one taken out, while that lowers the deviance by more
    than `SCOPE_MIN_GAIN`: the drawpoints out of bounds are a mechanism's core, its edge often
-   is not), then its `diagnosis_parameters` are fitted (`calibrate.search`, ending at the
-   minimum of a quadratic fitted to the evaluations where one fits) to minimise the
+   is not), then its `diagnosis_parameters` are fitted (`calibrate.search` from the best
+   probe, its first step the rule's `diagnosis_step`, ending at the minimum of a quadratic
+   fitted to the evaluations where one fits) to minimise the
    deviance D of the calibration bins: their chi-square on the baseline's scale (its spread
    and the recordings' noise, so every configuration is judged on one scale; on its own
    spread, K = 4 is too few to trust bins where the realisations agree). Its evidence is the
@@ -375,7 +376,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
                 f"{', '.join(p.key.split('.')[-1] for p in params)}")
             values, chi, h = search(path, seed, K, executor, params, chi2_cal, n_shifts=n_fit,
                                     base_overrides=_option_overrides(cls.name, chosen),
-                                    max_evaluations=max_evaluations, start=start, smooth=SMOOTH, log=say)
+                                    max_evaluations=max_evaluations, start=start, sigma=cls.diagnosis_step,
+                                    smooth=SMOOTH, log=say)
             runs += K * len(h)
             evals += len(h)
             fits.append((chi, chosen, values))

@@ -118,6 +118,11 @@ class RuleSet:
     # drawpoints, the neighbourhoods of the worst ones)? None: yes if it has a scope option.
     # False for a mechanism that acts across the whole footprint by nature
     diagnosis_scoped: ClassVar[bool | None] = None
+    # the first step of the diagnosis's fit (CMA-ES's sigma), in units of each diagnosis
+    # parameter's range, from the best of the probes: broad (0.3) where the objective is flat
+    # and rough between them, as brow wear's is; local where it falls in a narrow valley, as
+    # cave direction's does (its rate and back height together set when dilution arrives)
+    diagnosis_step: ClassVar[float] = 0.3
 
     def __init__(self, values: Mapping[str, Any] | None = None) -> None:
         values = dict(values or {})
@@ -215,6 +220,9 @@ def check_rule_set(cls: Any) -> RuleCheck:
             opt.parse(opt.default)
         except Exception as exc:  # noqa: BLE001 - a default that does not parse is a declaration bug
             p.append(f"option {opt.name}: default {opt.default!r} does not parse: {exc}")
+    step = cls.diagnosis_step
+    if isinstance(step, bool) or not isinstance(step, (int, float)) or not 0 < step <= 1:
+        p.append(f"diagnosis_step {step!r} must be a number in (0, 1]: a share of each parameter's range")
     for f in (*cls.reads, *cls.writes):
         if f not in FIELDS:
             p.append(f"reads or writes unknown grid field '{f}' (known: {sorted(FIELDS)})")

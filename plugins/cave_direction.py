@@ -111,6 +111,11 @@ class CaveDirection(RuleSet):
                             "anisotropy": (0.3, 1.0)}
     diagnosis_options = {"azimuth_deg": (0.0, 90.0, 180.0, 270.0)}
     diagnosis_scoped = False  # it acts across the footprint (DOMAIN.md fingerprints)
+    # the fit searches near the best probe: the deviance falls in a narrow valley of rate and
+    # back height (1,500-11,600 over the probes of one blind trial). With the broad default
+    # step, 14 evaluations never improved on the probe (blind trial seed 1: 0.34 of the
+    # held-out gap closed); with 0.15 they do (0.66)
+    diagnosis_step = 0.15
     reads = ("state", "origin")
     writes = ("state", "origin")
 

@@ -153,6 +153,16 @@ def test_broken_third_party_plugins_are_reported_and_skipped(monkeypatch, tmp_pa
     assert r.draw["tonnes"].sum() > 0  # the run goes on
 
 
+@pytest.mark.parametrize("step, ok", [(0.15, True), (1, True), (0.0, False), (1.5, False), ("0.2", False),
+                                      (True, False)])
+def test_a_diagnosis_step_outside_0_1_breaks_the_contract(step, ok):
+    """`diagnosis_step` is a share of each parameter's range: the fit's first step."""
+    cls = type("Stepped", (caveflow_cave_back.CaveBack,), {"diagnosis_step": step, "__doc__": "x"})
+    problems = check_rule_set(cls).problems
+    assert (problems == []) is ok, problems
+    assert ok or "diagnosis_step" in problems[0]
+
+
 def test_plugins_command_lists_rules_with_parameters():
     res = run_cli("plugins")
     assert res.returncode == 0

@@ -168,9 +168,8 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
     search), each candidate an ensemble of `realisations` replays of the first `n_shifts`
     shifts with the same seeds; returns (best values, best objective, history). The start
     (default: the parameters' values) is evaluated first. `sigma`: CMA-ES's first step, in
-    units of each parameter's range (a start already chosen from a spread of probes wants a
-    smaller, local one). With `smooth`, the values returned
-    are the minimum of a quadratic fitted to the evaluations (`surface_minimum`), replayed
+    units of each parameter's range (the diagnosis passes each rule's `diagnosis_step`).
+    With `smooth`, the values returned are the minimum of a quadratic fitted to the evaluations (`surface_minimum`), replayed
     once more for their objective, where the quadratic fits well enough."""
     import cma
 

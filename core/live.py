@@ -20,7 +20,7 @@ one):
 
 The grid is only read, between shifts, on the engine's thread: the sink takes each frame's
 arrays and hands them to a writer (`rerun_log`). With `--rerun-save` and `--rerun-connect`
-that is a child process which imports the SDK (1.3 s of CPU, paid while the case loads),
+that is a child process which imports the SDK (1.0-1.5 s of CPU, paid while the case loads),
 opens the recording and logs on CPU time the replay leaves idle; `benchmarks/run.py --only
 rerun` measures what streaming costs.
 
@@ -265,9 +265,9 @@ class RerunSink:
     # -- taking frames ----------------------------------------------------------------------
     def _events(self, run) -> None:
         """Hand the events since the last call to the writer, in one batch, as they are: the
-        writer takes them apart and formats their lines (in the child process, or on the
-        pipe's thread, not on the engine's: a case with 57,000 hang-ups would spend 0.1-0.2 s
-        here)."""
+        writer takes them apart and formats their lines (in the child process, not on the
+        engine's thread: a case with 57,000 hang-ups would spend 0.1-0.2 s here; pickling
+        them as tuples for the child takes 9 ms)."""
         new = run.events[self.n_events:]
         self.n_events = len(run.events)
         if new:

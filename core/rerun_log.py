@@ -5,7 +5,7 @@ child process.
 numpy arrays and lists, see its methods) to an open recording stream. `ProcessWriter` sends
 the same calls to `python -m caveflow.core.rerun_log`, a child process that imports the SDK,
 opens the recording and logs them there. Importing rerun and its set-up on the first log
-call cost ~1.3 s of CPU once per process; the child is started before the case is read, so
+call cost 1.0-1.5 s of CPU once per process; the child is started before the case is read, so
 that runs beside reading the case instead of beside the walk (`benchmarks/run.py --only
 rerun`). This module imports only numpy and the standard library, so the child starts
 without pandas or numba; rerun is imported when a stream is opened or warmed up.
@@ -214,12 +214,13 @@ class ProcessWriter:
     """A `FrameWriter` in a child process (`python -m caveflow.core.rerun_log`), for
     `--rerun-save` and `--rerun-connect`: the child imports the SDK and logs while the engine
     runs here. It is started before the case is read: importing the SDK and Rerun's set-up on
-    its first log call (1.3 s of CPU, paid once per process: `warm_up`) then run while this
-    process reads the case and loads its kernel, on one core of two, instead of beside the
-    walk. `open` names the recording once the case is known; each call is pickled on the
+    its first log call (1.0-1.5 s of CPU, paid once per process: `warm_up`) then run while
+    this process reads the case and loads its kernel, on one core of two, instead of beside
+    the walk. `open` names the recording once the case is known; each call is pickled on the
     engine's thread and its bytes written down the pipe by a thread of this process, so a
-    frame costs the engine thread only the time to take and pickle its arrays. A child that fails warns, and the run goes on; `close()` waits for
-    the child to finish the recording, `cancel()` stops a child that was never opened."""
+    frame costs the engine thread only the time to take and pickle its arrays. A child that
+    fails warns, and the run goes on; `close()` waits for the child to finish the recording,
+    `cancel()` stops a child that was never opened."""
 
     def __init__(self) -> None:
         self.proc = subprocess.Popen([sys.executable, "-m", "caveflow.core.rerun_log"], stdin=subprocess.PIPE,
@@ -303,8 +304,8 @@ PIPE_BYTES = 1 << 20  # Linux's default most for an unprivileged process (fs.pip
 
 
 def _widen_pipe(fd: int) -> None:
-    """Give the pipe to the child room for a few frames (Linux: 64 KiB by default, a frame
-    of the voxel cloud is up to 300 KB), so a frame is one write and the child, which logs
+    """Give the pipe to the child room for a few frames (Linux: 64 KiB by default; a frame
+    is up to 400 KB: 20,000 moved cells and a 120 x 120 surface), so a frame is one write and the child, which logs
     only on idle CPU, can fall behind by a few frames without the pipe's thread waiting."""
     try:
         import fcntl

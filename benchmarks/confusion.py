@@ -6,8 +6,8 @@ parameters and location, recordings synthesised with sampling noise, and `cavefl
 diagnose` run blind (core/proving.py). Prints one JSON object: the matrix, its diagonal
 share, the rate of `none` on pure noise, the located-drawpoint overlap, the held-out gap
 closed (grade and dilution RMSE, and the binned deviance of grade and of dilution) per class,
-how many correct trials closed half the held-out deviance gap for both, and every trial; `--markdown` also prints the matrix
-as the README shows it.
+how many correct trials closed half the held-out deviance gap for both, and every trial;
+`--markdown` also prints the matrix as the README shows it.
 
 Usage: python benchmarks/confusion.py [--trials 5] [--workers 2] [--quick] [--classes a,b]
 `--quick` is the CI-sized version: one trial per class on a smaller sector, 3 realisations.
@@ -29,6 +29,7 @@ from caveflow.core.proving import CLASSES, confusion, markdown, run_trial, trial
 
 QUICK = {"realisations": 3, "max_evaluations": 6, "case_kw": {"nx_dp": 3, "ny_dp": 3, "contact_m": 14, "column_m": 22}}
 FULL = {"realisations": 4, "max_evaluations": 12, "case_kw": {}}
+BAR_METRICS = ("grade", "dilution")  # the bar: half the held-out gap closed for each
 
 
 def summarise(trials) -> dict:
@@ -46,13 +47,13 @@ def summarise(trials) -> dict:
         dv = [t.gap_closed_deviance for t in ts if t.correct and t.gap_closed_deviance is not None]
         ov = [t.overlap() for t in ts if t.correct and t.overlap() is not None]
         by = {m: [v for t in ts if t.correct if (v := t.gap_closed_deviance_by_metric.get(m)) is not None]
-              for m in ("grade", "dilution")}
+              for m in BAR_METRICS}
         # the bar, trial by trial: half the held-out gap closed for grade and for dilution
         # (a metric whose gap the true model itself does not open, `proving._gap`, is not counted)
         measurable = [t for t in ts if t.correct and any(t.gap_closed_deviance_by_metric.get(m) is not None
-                                                          for m in ("grade", "dilution"))]
+                                                          for m in BAR_METRICS)]
         half = [t for t in measurable if all(t.gap_closed_deviance_by_metric.get(m) is None
-                                             or t.gap_closed_deviance_by_metric[m] >= 0.5 for m in ("grade", "dilution"))]
+                                             or t.gap_closed_deviance_by_metric[m] >= 0.5 for m in BAR_METRICS)]
         per[cls] = {"correct": sum(t.correct for t in ts), "of": len(ts),
                     "located_overlap": f"{sum(ov)} of {len(ov)}" if ov else None,
                     "median_gap_closed_grade": float(np.median(g)) if g else None,

@@ -169,8 +169,9 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
     shifts with the same seeds; returns (best values, best objective, history). The start
     (default: the parameters' values) is evaluated first. `sigma`: CMA-ES's first step, in
     units of each parameter's range (the diagnosis passes each rule's `diagnosis_step`).
-    With `smooth`, the values returned are the minimum of a quadratic fitted to the evaluations (`surface_minimum`), replayed
-    once more for their objective, where the quadratic fits well enough."""
+    With `smooth`, the values returned are the minimum of a quadratic fitted to the
+    evaluations (`surface_minimum`), replayed once more for their objective, where the
+    quadratic fits well enough."""
     import cma
 
     cache: dict[tuple[str, ...], float] = {}
@@ -214,11 +215,13 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
             xs = es.ask()
             values = [[p.from_unit(u) for p, u in zip(params, x, strict=True)] for x in xs]
             es.tell(xs, evaluate(values))
+    def values_of(conf: tuple[str, ...]) -> list[float]:
+        return [float(kv.split("=", 1)[1]) for kv in conf[len(base_overrides):]]
+
     best_conf = min(cache, key=cache.get)
-    fitted = [float(kv.split("=", 1)[1]) for kv in best_conf[len(base_overrides):]]
+    fitted = values_of(best_conf)
     if smooth and params:
-        xs = [[p.to_unit(float(kv.split("=", 1)[1])) for p, kv in zip(params, conf[len(base_overrides):], strict=True)]
-              for conf in cache]
+        xs = [[p.to_unit(v) for p, v in zip(params, values_of(conf), strict=True)] for conf in cache]
         found = surface_minimum(np.array(xs), np.array(list(cache.values())))
         if found is not None:
             u, spread = found

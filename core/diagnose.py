@@ -172,10 +172,12 @@ def scope_alternatives(scores: pd.DataFrame, drawpoints: pd.DataFrame, located: 
     return unique
 
 
-def _probe_count(params: list) -> int:
-    """Points at which each alternative is first tried: three for one parameter, two per
-    parameter beyond."""
-    return max(3, 2 * len(params))
+def probes(params: list[FitParameter]) -> list[list[float]]:
+    """The values at which a set of parameters is first tried (each alternative of a
+    candidate, and the base parameters' refit): a Halton spread over their ranges, three
+    points for one parameter, two per parameter for more."""
+    return [[p.from_unit(u) for p, u in zip(params, x, strict=True)]
+            for x in halton(len(params), max(3, 2 * len(params)))]
 
 
 def scope_moves(scope: list[str], drawpoints: pd.DataFrame) -> list[list[str]]:
@@ -315,13 +317,12 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     # threshold of 7 for a case that says 4, it explained less than fines migration did)
     base_start = [p.value for p in base_params]
     if base_params:
-        probes = [[p.from_unit(u) for p, u in zip(base_params, x, strict=True)]
-                  for x in halton(len(base_params), _probe_count(base_params))]
-        chis = [chi2_cal(e) for e in run_ensembles(path, seed, K, [overrides_for(base_params, v) for v in probes],
+        base_probes = probes(base_params)
+        chis = [chi2_cal(e) for e in run_ensembles(path, seed, K, [overrides_for(base_params, v) for v in base_probes],
                                                    executor, n_fit)]
-        runs += K * len(probes)
+        runs += K * len(base_probes)
         if min(chis) < chi_base:
-            base_start = probes[int(np.argmin(chis))]
+            base_start = base_probes[int(np.argmin(chis))]
     fitted, chi_fit, hist = search(path, seed, K, executor, base_params, chi2_cal, n_shifts=n_fit, start=base_start,
                                    max_evaluations=max_evaluations, smooth=SMOOTH, log=say)
     runs += K * len(hist)
@@ -345,11 +346,11 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         # point may show no effect; a point on one axis can pick the wrong alternative when
         # the others are far from the truth: at probe rates all above its own, a cave back
         # that caved south fitted best caving east)
-        probes = [[p.from_unit(u) for p, u in zip(params, x, strict=True)] for x in halton(len(params), _probe_count(params))]
-        confs = [_option_overrides(cls.name, a) + overrides_for(params, v) for a in alts for v in probes]
+        points = probes(params)
+        confs = [_option_overrides(cls.name, a) + overrides_for(params, v) for a in alts for v in points]
         chis = np.array([chi2_cal(e) for e in run_ensembles(path, seed, K, confs, executor, n_fit)])
         runs += K * len(confs)
-        by_alt = chis.reshape(len(alts), len(probes))
+        by_alt = chis.reshape(len(alts), len(points))
         scored = by_alt.min(axis=1)
         n_choices, evals = len(alts), len(confs)
         fits = []
@@ -357,7 +358,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         # probes two alternatives can be close, and the better one after fitting is not
         # always the better one before
         for a in np.argsort(scored, kind="stable")[:max(1, fit_top)]:
-            start = probes[int(np.argmin(by_alt[a]))]
+            start = points[int(np.argmin(by_alt[a]))]
             chosen, chosen_chi = alts[a], float(scored[a])
             # 4b. a scope found from the located drawpoints is refined one drawpoint at a time:
             # the located ones are those out of bounds, the mechanism's edge often is not

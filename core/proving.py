@@ -136,10 +136,11 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     rec_held = rec[rec["shift"].isin(held)]
     base_held, ref_held = bin_residuals(d.baseline, rec_held, scale=bin_residuals(d.baseline, rec)[0])
     held_dev = Deviance(rec_held, ref_held, base_held)
-    true_dev = held_dev(true_ens)
-    # the same per metric: grade and dilution each (the "for grade and for dilution")
+    # per metric: grade and dilution each (the "for grade and for dilution"); their
+    # sum is the whole held-out deviance
     dev_of = {"baseline": held_dev.by_metric(d.baseline), "fitted": held_dev.by_metric(d.selected or d.baseline),
               "true": held_dev.by_metric(true_ens)}
+    true_dev = sum(dev_of["true"].values())
     deviance = {m: {k: round(v[m], 2) for k, v in dev_of.items()} for m in dev_of["baseline"]}
     g, dl = r["fit"]["holdout"], r["fit"]["dilution_rmse"]["holdout"]
     sel = next((e for e in r["explanations"] if e["selected"]), None)

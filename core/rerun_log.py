@@ -309,10 +309,14 @@ def _widen_pipe(fd: int) -> None:
     only on idle CPU, can fall behind by a few frames without the pipe's thread waiting."""
     try:
         import fcntl
-
-        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
-    except (ImportError, OSError):
-        pass  # not Linux, or a lower limit: the pipe's thread then writes in more pieces
+    except ImportError:  # Windows
+        return
+    if not hasattr(fcntl, "F_SETPIPE_SZ"):  # not Linux
+        return
+    try:
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+    except OSError:
+        pass  # a lower limit: the pipe's thread then writes a frame in more pieces
 
 
 def warm_up() -> None:

@@ -86,7 +86,7 @@ def test_two_parameters_go_through_cma_es_within_bounds_and_never_worsen_the_cal
 
 
 def test_the_fitted_surface_finds_a_noisy_minimum_better_than_the_least_evaluation():
-    """On a quadratic bowl with noise a fifth of its depth (as a replay's objective is), the
+    """On a quadratic bowl with noise (sd 4, the bowl rising 100 over a unit step), the
     quadratic surface's minimum is nearer the true one than the least of the evaluations,
     over 40 noisy draws; a surface that explains nothing (pure noise) is refused."""
     from caveflow.core.calibrate import halton, surface_minimum

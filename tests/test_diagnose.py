@@ -246,11 +246,17 @@ def test_scope_moves_add_the_ring_and_take_out_members():
 
 def test_probe_points_spread_over_every_parameter():
     """The probes of a candidate's alternatives: 1/4, 1/2, 3/4 of one parameter's range; for
-    three parameters six points, each axis covered in both halves, no two alike."""
-    from caveflow.core.diagnose import halton
+    three parameters six points inside their ranges, each range covered in both halves, no
+    two alike."""
+    from caveflow.core.calibrate import FitParameter
+    from caveflow.core.diagnose import probes
 
-    assert sorted(halton(1, 3)[:, 0]) == [0.25, 0.5, 0.75]
-    pts = halton(3, 6)
-    assert pts.shape == (6, 3) and ((pts > 0) & (pts < 1)).all()
+    rate = FitParameter("rules.x.rate", 0.2, 8.0, 1.0)
+    assert sorted(v for (v,) in probes([rate])) == pytest.approx([2.15, 4.1, 6.05])
+    three = [rate, FitParameter("rules.x.width", 3.0, 12.0, 5.0), FitParameter("rules.x.k", 0.0, 1.0, 0.5)]
+    pts = np.array(probes(three))
+    lo, hi = np.array([p.lower for p in three]), np.array([p.upper for p in three])
+    assert pts.shape == (6, 3) and ((pts > lo) & (pts < hi)).all()
     assert len({tuple(p) for p in pts}) == 6
-    assert all((pts[:, d] < 0.5).any() and (pts[:, d] > 0.5).any() for d in range(3))
+    mid = (lo + hi) / 2
+    assert all((pts[:, d] < mid[d]).any() and (pts[:, d] > mid[d]).any() for d in range(3))

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from caveflow.core.cli import interrupt_on_sigterm
 from caveflow.core.executor import LocalExecutor
 from caveflow.core.proving import CLASSES, confusion, markdown, run_trial, trial_record
 
@@ -89,6 +90,7 @@ def main() -> None:
     kw = QUICK if a.quick else FULL
     trials_per = 1 if a.quick else a.trials
     classes = [c for c in a.classes.split(",") if c]
+    interrupt_on_sigterm()  # killed, it still closes its worker pool (`finally` below)
     ex = LocalExecutor(a.workers)
     t0 = time.perf_counter()
     trials = []

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -574,8 +576,22 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def interrupt_on_sigterm() -> None:
+    """Make SIGTERM (`kill`, a batch system's time limit) raise KeyboardInterrupt in the main
+    thread, as Ctrl-C does, so that `finally` blocks close worker pools and recordings:
+    killed outright, a run would leave its `LocalExecutor`'s workers behind, orphaned and
+    idle."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+
+
+def _raise_interrupt(signum: int, _frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    interrupt_on_sigterm()
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("default")

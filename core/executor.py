@@ -167,8 +167,11 @@ class LocalExecutor:
 
     def close(self) -> None:
         if self._pool is not None:
-            self._pool.shutdown()
+            # tasks not started are dropped (an interrupted map leaves them queued); the
+            # running ones, a replay each, are waited for
+            self._pool.shutdown(cancel_futures=True)
             self._pool = None
+
 
 
 class DaskExecutor:

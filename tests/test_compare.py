@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -192,3 +198,64 @@ def test_an_unreachable_scheduler_is_bad_input_with_a_clear_message(tiny, tmp_pa
     assert code == 2
     assert "cannot reach a Dask scheduler" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is `pid` (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from Linux /proc")
+def test_a_killed_ensemble_closes_its_worker_processes(tiny, tmp_path):
+    """`kill` (SIGTERM) on `caveflow compare` running on local workers: it stops as on
+    Ctrl-C (exit 130, "interrupted") and its worker processes do not outlive it (killed
+    outright they were left behind, orphaned)."""
+    from caveflow.core.case import load_case
+    from caveflow.core.engine import simulate
+
+    rec = recordings_from(simulate(load_case(tiny), seed=99).draw, np.random.default_rng(1))
+    rec.to_csv(tmp_path / "recorded.csv", index=False)
+    exe = Path(sys.executable).parent / "caveflow"
+    # output to a file, not a pipe: orphaned workers would hold a pipe open
+    log = (tmp_path / "stderr.txt").open("w")
+    proc = subprocess.Popen([str(exe), "compare", str(tiny), "--recorded", str(tmp_path / "recorded.csv"),
+                             "--out", str(tmp_path / "out"), "--realisations", "2000", "--workers", "2"],
+                            stdout=subprocess.DEVNULL, stderr=log)
+    try:
+        deadline = time.monotonic() + 120
+        workers: list[int] = []
+        while len(workers) < 2 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+            workers = _children(proc.pid)
+        assert len(workers) >= 2, "the ensemble never started its worker processes"
+        time.sleep(1.0)  # the workers are replaying
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+        deadline = time.monotonic() + 10
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        left = [w for w in workers if _alive(w)]
+    finally:
+        log.close()
+        if proc.poll() is None:
+            proc.kill()
+        for w in _children(proc.pid) + workers:  # whatever the outcome, leave nothing running
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)
+    assert not left, "worker processes outlived the killed run"
+    assert proc.returncode == 130 and "interrupted" in (tmp_path / "stderr.txt").read_text()

@@ -223,8 +223,8 @@ def _alive(pid: int) -> bool:
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from Linux /proc")
 def test_a_killed_ensemble_closes_its_worker_processes(tiny, tmp_path):
     """`kill` (SIGTERM) on `caveflow compare` running on local workers: it stops as on
-    Ctrl-C (exit 130, "interrupted") and its worker processes do not outlive it (killed
-    outright they were left behind, orphaned)."""
+    Ctrl-C (exit 130, "interrupted", `--out` not written) and its worker processes do not
+    outlive it (killed outright they were left behind, orphaned)."""
     from caveflow.core.case import load_case
     from caveflow.core.engine import simulate
 
@@ -259,3 +259,4 @@ def test_a_killed_ensemble_closes_its_worker_processes(tiny, tmp_path):
                 os.kill(w, signal.SIGKILL)
     assert not left, "worker processes outlived the killed run"
     assert proc.returncode == 130 and "interrupted" in (tmp_path / "stderr.txt").read_text()
+    assert not (tmp_path / "out").exists()  # nothing half-written where outputs go

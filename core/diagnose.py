@@ -26,7 +26,8 @@ random numbers, so configurations differ by their physics, not their luck):
    than `SCOPE_MIN_GAIN`: the drawpoints out of bounds are a mechanism's core, its edge often
    is not), then its `diagnosis_parameters` are fitted (`calibrate.search` from the best
    probe, its first step the rule's `diagnosis_step`, ending at the minimum of a quadratic
-   fitted to the evaluations where one fits) to minimise the
+   fitted to the evaluations where one fits), and the scope refined again at the fitted
+   values (`refine_scope`), all to minimise the
    deviance D of the calibration bins: their chi-square on the baseline's scale (its spread
    and the recordings' noise, so every configuration is judged on one scale; on its own
    spread, K = 4 is too few to trust bins where the realisations agree). Its evidence is the
@@ -199,6 +200,31 @@ def scope_moves(scope: list[str], drawpoints: pd.DataFrame) -> list[list[str]]:
     return moves
 
 
+def refine_scope(mechanism: str, chosen: dict[str, Any], chi: float, values: tuple[str, ...],
+                 drawpoints: pd.DataFrame, deviance, replay: tuple, say) -> tuple[dict[str, Any], float, int, int]:
+    """Refine `chosen`'s scope list by single moves (`scope_moves`), its parameters held at
+    the overrides `values`, while the best move lowers the calibration deviance `chi` by more
+    than `SCOPE_MIN_GAIN`, at most `SCOPE_ROUNDS` times. `replay` is (case path, seed,
+    realisations, executor, shifts replayed). Returns the options, their deviance, the moves
+    tried (they count among the choices the evidence pays for) and the replays run. Options
+    without a scope list come back as they are."""
+    path, seed, K, executor, n_fit = replay
+    tried = runs = 0
+    for _ in range(SCOPE_ROUNDS if isinstance(chosen.get("scope"), list) else 0):
+        moves = scope_moves(chosen["scope"], drawpoints)
+        if not moves:
+            break
+        confs = [_option_overrides(mechanism, {**chosen, "scope": m}) + values for m in moves]
+        chis = [deviance(e) for e in run_ensembles(path, seed, K, confs, executor, n_fit)]
+        tried, runs = tried + len(moves), runs + K * len(moves)
+        if min(chis) >= chi - SCOPE_MIN_GAIN:
+            break
+        i = int(np.argmin(chis))
+        chosen, chi = {**chosen, "scope": moves[i]}, float(chis[i])
+        say(f"candidate {mechanism}: scope refined to {', '.join(moves[i])} (deviance {chi:.1f})")
+    return chosen, chi, tried, runs
+
+
 def alternatives(cls, scopes: list[list[str]]) -> list[dict[str, Any]]:
     """The discrete settings tried for `cls`: its diagnosis options, crossed with the scope
     (all drawpoints, or one of `scopes`) when it is scoped (`RuleSet.diagnosis_scoped`)."""
@@ -360,21 +386,12 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         for a in np.argsort(scored, kind="stable")[:max(1, fit_top)]:
             start = points[int(np.argmin(by_alt[a]))]
             chosen, chosen_chi = alts[a], float(scored[a])
-            # 4b. a scope found from the located drawpoints is refined one drawpoint at a time:
-            # the located ones are those out of bounds, the mechanism's edge often is not
-            for _ in range(SCOPE_ROUNDS if isinstance(chosen.get("scope"), list) else 0):
-                moves = scope_moves(chosen["scope"], dps)
-                confs = [_option_overrides(cls.name, {**chosen, "scope": m}) + overrides_for(params, start)
-                         for m in moves]
-                move_chis = [chi2_cal(e) for e in run_ensembles(path, seed, K, confs, executor, n_fit)] if moves else []
-                runs += K * len(confs)
-                n_choices += len(moves)
-                evals += len(moves)
-                if not moves or min(move_chis) >= chosen_chi - SCOPE_MIN_GAIN:
-                    break
-                i = int(np.argmin(move_chis))
-                chosen, chosen_chi = {**chosen, "scope": moves[i]}, float(move_chis[i])
-                say(f"candidate {cls.name}: scope refined to {', '.join(moves[i])} (deviance {chosen_chi:.1f})")
+            # 4b. a scope found from the located drawpoints is refined one drawpoint at a time
+            # (the located ones are those out of bounds, the mechanism's edge often is not),
+            # at the probe values, then its parameters fitted on that scope
+            chosen, chosen_chi, tried, n_runs = refine_scope(cls.name, chosen, chosen_chi, overrides_for(params, start),
+                                                             dps, chi2_cal, (path, seed, K, executor, n_fit), say)
+            n_choices, evals, runs = n_choices + tried, evals + tried, runs + n_runs
             say(f"candidate {cls.name}: {len(alts)} alternative(s); fitting {chosen or 'defaults'}: "
                 f"{', '.join(p.key.split('.')[-1] for p in params)}")
             values, chi, h = search(path, seed, K, executor, params, chi2_cal, n_shifts=n_fit,
@@ -383,6 +400,13 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
                                     smooth=SMOOTH, log=say)
             runs += K * len(h)
             evals += len(h)
+            # 4c. and refined again at the fitted values: the probe's rate and width are not
+            # the fit's, and a scope right for one is not for the other (blind brow-wear seed
+            # 4: refined at 4.1 m/kt it took in P12, not worn; at the fitted 3.6 m/kt taking
+            # P12 out lowers the calibration deviance by 8 and the held-out one by 126)
+            chosen, chi, tried, n_runs = refine_scope(cls.name, chosen, chi, overrides_for(params, values),
+                                                      dps, chi2_cal, (path, seed, K, executor, n_fit), say)
+            n_choices, evals, runs = n_choices + tried, evals + tried, runs + n_runs
             fits.append((chi, chosen, values))
         chi, chosen, values = min(fits, key=lambda f: f[0])
         fixed = _option_overrides(cls.name, chosen)

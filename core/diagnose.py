@@ -52,6 +52,7 @@ import itertools
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -201,7 +202,8 @@ def scope_moves(scope: list[str], drawpoints: pd.DataFrame) -> list[list[str]]:
 
 
 def refine_scope(mechanism: str, chosen: dict[str, Any], chi: float, values: tuple[str, ...],
-                 drawpoints: pd.DataFrame, deviance, replay: tuple, say) -> tuple[dict[str, Any], float, int, int]:
+                 drawpoints: pd.DataFrame, deviance: Callable[[Ensemble], float], replay: tuple,
+                 say: Callable[[str], None]) -> tuple[dict[str, Any], float, int, int]:
     """Refine `chosen`'s scope list by single moves (`scope_moves`), its parameters held at
     the overrides `values`, while the best move lowers the calibration deviance `chi` by more
     than `SCOPE_MIN_GAIN`, at most `SCOPE_ROUNDS` times. `replay` is (case path, seed,

@@ -173,7 +173,6 @@ class LocalExecutor:
             self._pool = None
 
 
-
 class DaskExecutor:
     """A Dask distributed cluster: `address` of its scheduler (tcp://host:8786), or a `Client`."""
 

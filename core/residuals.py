@@ -15,7 +15,10 @@ divided by its standard error under the hypothesis that the model is right, from
   drawpoint's own estimate (K is small);
 * measurement noise, per recorded value: the part of the shift-to-shift variance of the
   recorded residuals that the realisations do not have (successive differences, Rice's
-  estimator), so the diagnosis needs no noise figure from the user.
+  estimator), and at least the mean square residual of the rows where every realisation
+  gives exactly 0 (`_certain_zero`: a rounded reading is mostly the same from shift to
+  shift, and Rice's estimate misses it), so the diagnosis needs no noise figure from the
+  user.
 
 z = bin mean / sqrt(var_model (1 + 1/K) + var_noise / n) is then close to standard normal
 where the model is right (implausibility in the sense of history matching: Vernon,
@@ -37,6 +40,7 @@ BIN_PCT = 10.0
 # the mine drew, e.g. hung up under a lagging cave back, must not gain by the rows it loses)
 METRICS = {"grade": "grade", "dilution": "dilution_pct", "tonnes": "tonnes"}
 MAX_GAP_SHIFTS = 3  # successive recorded shifts of a drawpoint this close count as a pair
+MIN_CERTAIN_ROWS = 30  # rows where the model is sure of 0 needed to measure the reading's error there
 
 
 @dataclass
@@ -82,6 +86,22 @@ def _rice(values: pd.DataFrame, column: str) -> float:
     return float(np.mean(d ** 2) / 2) if len(d) > 10 else float("nan")
 
 
+def _certain_zero(e: np.ndarray, real: np.ndarray) -> float:
+    """The mean square residual `e` over the rows where every realisation (columns of
+    `real`) gives exactly 0, if there are at least MIN_CERTAIN_ROWS: there the model is sure,
+    and what is left is the reading's error, its bias included. A dilution read by eye and
+    rounded to 5 % is mostly equal from one shift to the next, so Rice's estimate of its noise
+    comes out 0, and a bin of readings where the model says 0 % (a third of them read 5) was
+    scored as if exact: on blind pure-noise recordings dilution's chi-square was 2.6-3.3 times
+    its bins, and brow wear was named in 3 of 5 (seeds 12-14). Rows where the realisations
+    agree on another value are not used: there they agree by chance (their mean square was
+    110-800, the model's own spread). The estimate errs high where the mine's dilution entered
+    before every realisation's (8-33 against the 7 the synthetic reading has at 0). 0 when
+    too few rows."""
+    zero = (np.nanmax(real, axis=1) == 0) & (np.nanmin(real, axis=1) == 0)
+    return float(np.mean(e[zero] ** 2)) if zero.sum() >= MIN_CERTAIN_ROWS else 0.0
+
+
 def assign_bins(rows: dict[str, pd.DataFrame]) -> dict[str, pd.DataFrame]:
     """The bin of every recorded row (from its % of column): the reference binning."""
     return {m: r[["shift", "drawpoint"]].assign(bin=np.floor(r["pct"].to_numpy() / BIN_PCT).astype(int))
@@ -118,6 +138,9 @@ def bin_residuals(ensemble: Ensemble, recorded: pd.DataFrame, reference: dict[st
             u_rice = np.nanmean([_rice(r.assign(_u=dev[:, c]), "_u") for c in range(real.shape[1])])
             model_short = u_rice * (1 + 1 / k) / max(1e-9, 1 - 1 / k)
             noise[metric] = float(max(0.0, _rice(r, "e") - model_short)) if np.isfinite(u_rice) else 0.0
+            # and at least the reading's error where the model is sure of the value: rows
+            # where every realisation gives exactly 0 (no dilution yet), as `_certain_zero`
+            noise[metric] = max(noise[metric], _certain_zero(r["e"].to_numpy(float), real))
         g = r.groupby(["drawpoint", "bin"])
         b = g.agg(n=("e", "size"), shift_from=("shift", "min"), shift_to=("shift", "max"), resid=("e", "mean"))
         loo_means = g[[f"u{c}" for c in range(real.shape[1])]].mean().to_numpy(float)

@@ -51,6 +51,30 @@ def test_a_realisation_is_within_bounds_of_the_others(small_case):
     assert loc["flagged"] == []
 
 
+def test_dilution_read_by_eye_and_rounded_is_scored_at_unit_scale(small_case):
+    """The fifth realisation plays the mine again, now sampled as `synth` reads a mine
+    (dilution by eye, 4 points of noise, rounded to 5 %, within 0-100): the reading's error
+    is measured where every realisation says 0 % (`_certain_zero`), so dilution's z stays of
+    unit scale. Without it its mean z^2 was 1.5-2.2 on this case and 2.6-3.3 on blind noise."""
+    from caveflow.core.ensemble import Ensemble
+    from caveflow.core.residuals import _certain_zero
+    from caveflow.core.synth import sample_recordings
+
+    case = load_case(small_case)
+    ens = run_ensemble(str(case.path), 77, 5)
+    others = Ensemble(ens.case_path, (), ens.results[:4])
+    for s in range(3):
+        rec = sample_recordings(ens.results[4].draw, np.random.default_rng(s))
+        binned, _ = bin_residuals(others, rec)
+        dil = binned.bins[binned.bins["metric"] == "dilution"]
+        assert 5.0 < binned.noise_var["dilution"] < 60.0  # 4-point noise and 5 % steps: about 7 at 0 %
+        assert 0.6 < np.mean(dil["z"] ** 2) < 1.5, np.mean(dil["z"] ** 2)
+    # only rows where every realisation is exactly 0 count, and only enough of them
+    real = np.array([[0.0, 0.0], [0.0, 5.0], [40.0, 40.0]] * 40)
+    e = np.array([5.0, 1.0, 30.0] * 40)
+    assert _certain_zero(e, real) == 25.0 and _certain_zero(e[:3], real[:3]) == 0.0
+
+
 def test_locate_finds_a_planted_bias_and_its_cluster(small_case):
     case = load_case(small_case)
     ens = run_ensemble(str(case.path), 77, 4)

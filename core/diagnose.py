@@ -85,7 +85,7 @@ BASE_RULES = ("arching", "surface_flow")  # in the baseline; their parameters ar
 # ring of neighbours, or one taken out) while a move lowers the calibration deviance by
 # more than SCOPE_MIN_GAIN (one unit of log-likelihood), at most SCOPE_ROUNDS times (2
 # left blind brow-wear seed 3 one move short of its five worn drawpoints, and it was rejected
-# on the held-out shifts; with 4 it reaches them exactly and the matrix is 25 of 25)
+# on the held-out shifts; with 4 it reaches them exactly and the matrix on seeds 1-5 is 25 of 25)
 SCOPE_ROUNDS = 4
 SCOPE_MIN_GAIN = 2.0
 FIT_TOP = 2  # alternatives fitted per candidate (the best at the probes)
@@ -405,7 +405,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             # 4c. and refined again at the fitted values: the probe's rate and width are not
             # the fit's, and a scope right for one is not for the other (blind brow-wear seed
             # 4: refined at 4.1 m/kt it took in P12, not worn; at the fitted 3.6 m/kt taking
-            # P12 out lowers the calibration deviance by 8 and the held-out one by 126)
+            # P12 out lowered the calibration deviance by 8 and the held-out one by 126, on
+            # the scale before the reading's noise was measured, `residuals._certain_zero`)
             chosen, chi, tried, n_runs = refine_scope(cls.name, chosen, chi, overrides_for(params, values),
                                                       dps, chi2_cal, (path, seed, K, executor, n_fit), say)
             n_choices, evals, runs = n_choices + tried, evals + tried, runs + n_runs

@@ -88,16 +88,17 @@ def _rice(values: pd.DataFrame, column: str) -> float:
 
 def _certain_zero(e: np.ndarray, real: np.ndarray) -> float:
     """The mean square residual `e` over the rows where every realisation (columns of
-    `real`) gives exactly 0, if there are at least MIN_CERTAIN_ROWS: there the model is sure,
-    and what is left is the reading's error, its bias included. A dilution read by eye and
-    rounded to 5 % is mostly equal from one shift to the next, so Rice's estimate of its noise
-    comes out 0, and a bin of readings where the model says 0 % (a third of them read 5) was
-    scored as if exact: on blind pure-noise recordings dilution's chi-square was 2.6-3.3 times
-    its bins, and brow wear was named in 3 of 5 (seeds 12-14). Rows where the realisations
-    agree on another value are not used: there they agree by chance (their mean square was
-    110-800, the model's own spread). The estimate errs high where the mine's dilution entered
-    before every realisation's (8-33 against the 7 the synthetic reading has at 0). 0 when
-    too few rows."""
+    `real`) gives exactly 0, if there are at least MIN_CERTAIN_ROWS (else 0): there the model
+    is sure, and what is left is the reading's error, its bias included. A dilution read by
+    eye and rounded to 5 % is mostly equal from one shift to the next, so Rice's estimate of
+    its noise can come out 0 (it did on blind noise seeds 1, 12 and 13), and a bin of readings
+    where the model says 0 % (a third of them read 5) was scored as if exact: dilution's
+    chi-square was 2.6-3.3 times its bins on noise seeds 12-14, and brow wear was named on
+    all three. Rows where the realisations agree on another value are not used: there they
+    agree by chance (their mean square was 110-800, the model's own spread). The estimate
+    errs high where the mine's dilution entered before every realisation's: 8-33 measured,
+    against about 7 that the synthetic reading has at 0 % by its construction (5 % read 27 %
+    of the time)."""
     zero = (np.nanmax(real, axis=1) == 0) & (np.nanmin(real, axis=1) == 0)
     return float(np.mean(e[zero] ** 2)) if zero.sum() >= MIN_CERTAIN_ROWS else 0.0
 
@@ -138,8 +139,7 @@ def bin_residuals(ensemble: Ensemble, recorded: pd.DataFrame, reference: dict[st
             u_rice = np.nanmean([_rice(r.assign(_u=dev[:, c]), "_u") for c in range(real.shape[1])])
             model_short = u_rice * (1 + 1 / k) / max(1e-9, 1 - 1 / k)
             noise[metric] = float(max(0.0, _rice(r, "e") - model_short)) if np.isfinite(u_rice) else 0.0
-            # and at least the reading's error where the model is sure of the value: rows
-            # where every realisation gives exactly 0 (no dilution yet), as `_certain_zero`
+            # and at least the reading's error where the model is sure of 0 (`_certain_zero`)
             noise[metric] = max(noise[metric], _certain_zero(r["e"].to_numpy(float), real))
         g = r.groupby(["drawpoint", "bin"])
         b = g.agg(n=("e", "size"), shift_from=("shift", "min"), shift_to=("shift", "max"), resid=("e", "mean"))

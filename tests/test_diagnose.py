@@ -51,13 +51,13 @@ def test_a_realisation_is_within_bounds_of_the_others(small_case):
     assert loc["flagged"] == []
 
 
-def test_dilution_read_by_eye_and_rounded_is_scored_at_unit_scale(small_case):
+def test_dilution_read_by_eye_and_rounded_stays_of_unit_scale(small_case):
     """The fifth realisation plays the mine again, now sampled as `synth` reads a mine
-    (dilution by eye, 4 points of noise, rounded to 5 %, within 0-100): the reading's error
-    is measured where every realisation says 0 % (`_certain_zero`), so dilution's z stays of
-    unit scale. Without it its mean z^2 was 1.5-2.2 on this case and 2.6-3.3 on blind noise."""
+    (dilution by eye, 4 points of noise, rounded to 5 %, within 0-100): dilution's z stays of
+    unit scale (mean z^2 0.8-1.2 here), not shrunk by the reading's error measured where the
+    model says 0 % (on this case the shift-to-shift estimate sees the noise too: without
+    `_certain_zero` the figures are 1.0-1.2; the test below is where it alone sees it)."""
     from caveflow.core.ensemble import Ensemble
-    from caveflow.core.residuals import _certain_zero
     from caveflow.core.synth import sample_recordings
 
     case = load_case(small_case)
@@ -67,12 +67,39 @@ def test_dilution_read_by_eye_and_rounded_is_scored_at_unit_scale(small_case):
         rec = sample_recordings(ens.results[4].draw, np.random.default_rng(s))
         binned, _ = bin_residuals(others, rec)
         dil = binned.bins[binned.bins["metric"] == "dilution"]
-        assert 5.0 < binned.noise_var["dilution"] < 60.0  # 4-point noise and 5 % steps: about 7 at 0 %
         assert 0.6 < np.mean(dil["z"] ** 2) < 1.5, np.mean(dil["z"] ** 2)
-    # only rows where every realisation is exactly 0 count, and only enough of them
+
+
+def test_the_reading_error_is_measured_where_every_realisation_says_zero():
+    """Four realisations that all give 0 % dilution over the first 30 % of the column, and a
+    mine read every 5 shifts (no two readings close enough for the shift-to-shift estimate)
+    as 0 or 5 %: the noise is the readings' mean square there, and those bins' |z| stays
+    under 6 (4.0 here). Without `_certain_zero` the noise was 0 and |z| reached 19, on the
+    model's floor alone. Rows where the realisations agree on another value do not count."""
+    from caveflow.core.ensemble import Ensemble
+    from caveflow.core.executor import RunTask, TaskResult
+    from caveflow.core.residuals import _certain_zero
+
+    rng = np.random.default_rng(3)
+    shifts, dps = np.arange(200), ["A", "B", "C", "D"]
+
+    def table(dilution_after):
+        rows = [(t, d, 10.0, 1.0, 0.0 if t < 120 else dilution_after(), t / 4.0) for d in dps for t in shifts]
+        return pd.DataFrame(rows, columns=["shift", "drawpoint", "tonnes", "grade", "dilution_pct", "pct_column"])
+
+    ens = Ensemble("x", (), [TaskResult(RunTask("x", i), table(lambda: rng.uniform(0, 40)),
+                                        pd.DataFrame(columns=["shift", "drawpoint", "value"])) for i in range(4)])
+    sampled = shifts[shifts % 5 == 0]
+    rec = pd.DataFrame([(t, d, 5.0 * (rng.random() < 0.3) if t < 120 else float(rng.uniform(0, 40)))
+                        for d in dps for t in sampled], columns=["shift", "drawpoint", "dilution_pct"])
+    binned, _ = bin_residuals(ens, rec)
+    early = rec[rec["shift"] < 120]["dilution_pct"]
+    assert binned.noise_var["dilution"] == pytest.approx(float(np.mean(early ** 2)))
+    zero_bins = binned.bins[(binned.bins["metric"] == "dilution") & (binned.bins["bin"] < 3)]
+    assert len(zero_bins) == 12 and zero_bins["z"].abs().max() < 6
     real = np.array([[0.0, 0.0], [0.0, 5.0], [40.0, 40.0]] * 40)
     e = np.array([5.0, 1.0, 30.0] * 40)
-    assert _certain_zero(e, real) == 25.0 and _certain_zero(e[:3], real[:3]) == 0.0
+    assert _certain_zero(e, real) == 25.0 and _certain_zero(e[:3], real[:3]) == 0.0  # too few rows
 
 
 def test_locate_finds_a_planted_bias_and_its_cluster(small_case):

@@ -14,9 +14,12 @@ one mechanism (or none) is concealed with random parameters and location
   threshold, a `none` is the right answer for these recordings;
 * on the held-out shifts, the fraction of the gap closed: (baseline error - fitted error) /
   (baseline error - true model's error), where the true model is the case with the
-  concealment switched on, run as an ensemble with the same seeds (its error is the noise
-  floor). The error is measured two ways: the shift-level RMSE of grade and of dilution, and
-  the binned deviance (the diagnosis's held-out check, on the baseline's scale) of grade, of
+  concealment switched on (its error is the noise floor). The three models are replayed
+  for this on `EVAL_REALISATIONS` realisations each, with common seeds the diagnosis never
+  used (on the diagnosis's own 4, a weak effect's gap is Monte Carlo noise, and seeds the
+  fit saw would favour the fit), and the gap's bootstrap spread over those realisations is
+  reported beside it (`held_out_errors`). The error is measured two ways: the shift-level
+  RMSE of grade and of dilution, and the binned deviance (the diagnosis's held-out check, on the baseline's scale) of grade, of
   dilution and of all metrics. The shift-level RMSE is dominated by each drawpoint's
   shift-to-shift noise: for a local effect the true model's own RMSE is often no lower than
   the baseline's, and its gap is then undefined; a deviance gap is measured only where the
@@ -40,7 +43,7 @@ from .case import load_case
 from .compare import measured_scales
 from .diagnose import EVIDENCE_MIN, FIT_TOP, HOLDOUT_MIN, _bic, diagnose
 from .diagnose import _errors as errors
-from .ensemble import run_ensembles
+from .ensemble import Ensemble, run_ensembles
 from .executor import Executor
 from .layouts import caving_case
 from .residuals import Deviance, bin_residuals
@@ -48,6 +51,13 @@ from .synth import MECHANISMS, random_concealment, synthesize
 
 CLASSES = MECHANISMS + ("none",)
 FIT_FRACTION = 0.7  # the diagnosis's default split
+# the held-out errors are measured on this many realisations of each model, with seeds the
+# diagnosis never used: on its own 4, a weak effect's measured gap is Monte Carlo noise (blind
+# brow-wear seed 12: the true rate, 3.87 m/kt, and 4.0 m/kt, the same widths 25 t apart, gave
+# held-out deviances of 37 and 72 on 4 realisations, 42 and 46 on 12)
+EVAL_REALISATIONS = 16
+EVAL_SEED_OFFSET = 1  # realisation seeds step by a large odd number: case seed + 1 starts a disjoint set
+BOOTSTRAP = 200       # resamples of the realisations for the measured gap's spread
 
 
 @dataclass
@@ -65,6 +75,8 @@ class Trial:
     # effect is not drowned by every drawpoint's shift-level noise
     gap_closed_deviance: float | None
     gap_closed_deviance_by_metric: dict[str, float | None]   # grade, dilution, tonnes
+    # the bootstrap spread of each metric's gap closed (`held_out_errors`)
+    gap_closed_se: dict[str, float | None]
     holdout_deviance: dict[str, dict[str, float]]             # per metric: baseline, fitted, true
     holdout: dict[str, dict[str, float | None]]
     evidence: dict[str, float]
@@ -76,6 +88,7 @@ class Trial:
     warnings: list[str] = field(default_factory=list)
     candidates: list[dict[str, Any]] = field(default_factory=list)
     holdout_misfit_baseline: float | None = None
+    eval_realisations: int = 0  # realisations a model's held-out errors were measured on
 
     @property
     def detectable(self) -> bool:
@@ -98,6 +111,37 @@ class Trial:
         return bool(set(found) & set(self.true_drawpoints))
 
 
+def held_out_errors(models: dict[str, Ensemble], recorded: pd.DataFrame, held: np.ndarray,
+                    scales: dict[str, float], *, resamples: int = BOOTSTRAP, seed: int = 0) -> dict[str, Any]:
+    """The held-out errors of `models` (baseline, fitted, true; ensembles with the same seeds):
+    per model the shift-level RMSE (`rmse`) and the binned deviance per metric (`deviance`,
+    on the baseline's bins and scale, as the diagnosis's held-out check), and, per metric,
+    the spread of the gap closed (`gap_se`: half the 16-84 % range over `resamples`
+    bootstrap resamples of the realisations, drawn alike for the three models, so that their
+    common random numbers stay paired; Efron & Tibshirani 1993). None where the gap is not
+    measured (`_gap`)."""
+    rec_held = recorded[recorded["shift"].isin(held)]
+    base = models["baseline"]
+    base_held, ref_held = bin_residuals(base, rec_held, scale=bin_residuals(base, recorded)[0])
+    held_dev = Deviance(rec_held, ref_held, base_held)
+    deviance = {name: held_dev.by_metric(e) for name, e in models.items()}
+    rng = np.random.default_rng(seed)
+    gaps: dict[str, list[float]] = {m: [] for m in deviance["baseline"]}
+    for _ in range(resamples if base.k > 1 else 0):
+        pick = rng.integers(0, base.k, base.k)
+        d = {n: held_dev.by_metric(Ensemble(e.case_path, e.overrides, [e.results[i] for i in pick]))
+             for n, e in models.items()}
+        for m in gaps:
+            g = _gap(d["baseline"][m], d["fitted"][m], d["true"][m])
+            if g is not None:
+                gaps[m].append(g)
+    full = {m: _gap(deviance["baseline"][m], deviance["fitted"][m], deviance["true"][m], HOLDOUT_MIN) for m in gaps}
+    spread = {m: (float(np.diff(np.percentile(v, [16, 84]))[0] / 2) if full[m] is not None and len(v) > 10 else None)
+              for m, v in gaps.items()}
+    return {"rmse": {n: errors(e, recorded, held, scales) for n, e in models.items()},
+            "deviance": deviance, "gap_se": spread}
+
+
 def _gap(before: float | None, after: float | None, floor: float | None, min_gap: float = 1e-9) -> float | None:
     """(before - after) / (before - floor): the share of the gap closed; None where there is
     no gap, the true model being no better than the baseline by more than `min_gap`."""
@@ -107,8 +151,11 @@ def _gap(before: float | None, after: float | None, floor: float | None, min_gap
 
 
 def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, realisations: int = 4,
-              max_evaluations: int = 12, case_kw: dict[str, Any] | None = None, fit_top: int = FIT_TOP) -> Trial:
-    """One blind trial (module docstring), in `folder`."""
+              max_evaluations: int = 12, case_kw: dict[str, Any] | None = None, fit_top: int = FIT_TOP,
+              eval_realisations: int = EVAL_REALISATIONS) -> Trial:
+    """One blind trial (module docstring), in `folder`. The held-out errors of the baseline,
+    the fitted and the true model are measured on `eval_realisations` realisations of each
+    with seeds the diagnosis never used (0: on the diagnosis's own ensembles)."""
     t0 = time.perf_counter()
     case_dir = caving_case(folder / "case", seed=1000 + seed, **(case_kw or {}))
     conc = random_concealment(case_dir, mechanism, np.random.default_rng(seed))
@@ -118,31 +165,32 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     d = diagnose(case, rec, realisations=realisations, executor=executor, max_evaluations=max_evaluations,
                  fit_fraction=FIT_FRACTION, fit_top=fit_top)
     r = d.report
-    # the true model's own held-out error: the noise floor
     fit_shifts, held = split_shifts(rec, FIT_FRACTION)
     scales = measured_scales(rec[rec["shift"].isin(fit_shifts)])
     seed_case = int(case.config["seed"])
     # the true model is the case as given with the concealment on (as synth made it), not
     # the diagnosis's baseline: a refit found there is the diagnosis's, not the truth
     (true_ens,) = run_ensembles(str(case.path), seed_case, realisations, [tuple(conc.overrides())], executor)
-    floor = errors(true_ens, rec, held, scales)
     rec_cal = rec[rec["shift"].isin(fit_shifts)]
     base_cal, ref_cal = bin_residuals(d.baseline, rec_cal)
     k_true = len(conc.settings) if conc.mechanism != "none" else 0
     true_evidence = _bic(base_cal.chi2(), Deviance(rec_cal, ref_cal, base_cal)(true_ens), k_true,
                          len(base_cal.bins))
-    # the true model's held-out deviance on the diagnosis's bins and scale (`diagnose`'s chi2_held)
-    dev = r["fit"]["deviance"]["holdout"]
-    rec_held = rec[rec["shift"].isin(held)]
-    base_held, ref_held = bin_residuals(d.baseline, rec_held, scale=bin_residuals(d.baseline, rec)[0])
-    held_dev = Deviance(rec_held, ref_held, base_held)
-    # per metric: grade and dilution each (the issue's "for grade and for dilution"); their
-    # sum is the whole held-out deviance
-    dev_of = {"baseline": held_dev.by_metric(d.baseline), "fitted": held_dev.by_metric(d.selected or d.baseline),
-              "true": held_dev.by_metric(true_ens)}
+    # the held-out errors: on ensembles of their own (`held_out_errors`), or the diagnosis's
+    fitted_overrides = d.selected.overrides if d.selected is not None else ()
+    if eval_realisations:
+        models = run_ensembles(str(case.path), seed_case + EVAL_SEED_OFFSET, eval_realisations,
+                               [(), tuple(fitted_overrides), tuple(conc.overrides())], executor)
+    else:
+        models = [d.baseline, d.selected or d.baseline, true_ens]
+    held_err = held_out_errors(dict(zip(("baseline", "fitted", "true"), models, strict=True)), rec, held, scales)
+    dev_of, dev_se = held_err["deviance"], held_err["gap_se"]
     true_dev = sum(dev_of["true"].values())
     deviance = {m: {k: round(v[m], 2) for k, v in dev_of.items()} for m in dev_of["baseline"]}
-    g, dl = r["fit"]["holdout"], r["fit"]["dilution_rmse"]["holdout"]
+    rmse = held_err["rmse"]
+    g = {"before": rmse["baseline"].get("grade_rmse"), "after": rmse["fitted"].get("grade_rmse")}
+    dl = {"before": rmse["baseline"].get("dilution_rmse"), "after": rmse["fitted"].get("dilution_rmse")}
+    floor = rmse["true"]
     sel = next((e for e in r["explanations"] if e["selected"]), None)
     return Trial(
         concealed=mechanism, verdict=r["verdict"], true_drawpoints=list(conc.drawpoints),
@@ -153,10 +201,13 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
         # a deviance gap is only measured where the true model itself lowers the held-out
         # deviance by more than the diagnosis's held-out margin: below that the truth is
         # within the noise of the baseline there, and the ratio is noise over noise
-        gap_closed_deviance=_gap(dev["before"], dev["after"], true_dev, HOLDOUT_MIN),
+        gap_closed_deviance=_gap(sum(dev_of["baseline"].values()), sum(dev_of["fitted"].values()), true_dev,
+                                 HOLDOUT_MIN),
         gap_closed_deviance_by_metric={m: _gap(v["baseline"], v["fitted"], v["true"], HOLDOUT_MIN)
                                        for m, v in deviance.items()},
+        gap_closed_se=dev_se,
         holdout_deviance=deviance,
+        eval_realisations=eval_realisations or realisations,
         holdout={"grade_rmse": {"baseline": g["before"], "fitted": g["after"], "true": floor.get("grade_rmse")},
                  "dilution_rmse": {"baseline": dl["before"], "fitted": dl["after"], "true": floor.get("dilution_rmse")}},
         evidence={e["mechanism"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),

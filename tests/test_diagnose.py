@@ -281,6 +281,36 @@ def test_the_fast_deviance_equals_the_binned_chi_square(small_case):
                                                                  rel=1e-12)
 
 
+def test_held_out_gap_is_one_for_the_truth_nought_for_the_baseline_with_its_spread(small_case):
+    """`proving.held_out_errors`: a fitted model that is the true one closes the whole gap on
+    every metric the truth moves, one that is the baseline closes none, both with a bootstrap
+    spread of 0 (the three models resampled alike, their seeds paired); a model between them
+    closes part of it, with a spread above 0. The measuring seeds are none of the diagnosis's."""
+    from caveflow.core.diagnose import split_shifts
+    from caveflow.core.executor import realisation_seed
+    from caveflow.core.proving import EVAL_REALISATIONS, EVAL_SEED_OFFSET, held_out_errors
+
+    truth = ("rules.fines_migration.enabled=true", "rules.fines_migration.percolation=0.8")
+    conc = Concealment("fines_migration", {"percolation": 0.8}, [])
+    rec = synthesize(small_case, conc, small_case / "rec_gap.csv", small_case / "truth_gap", noise_seed=4)
+    fit, held = split_shifts(rec, 0.7)
+    scales = {"grade": float(rec["grade"].std()), "dilution_pct": float(rec["dilution_pct"].std())}
+    base, true, half = (run_ensemble(str(small_case), 5, 4, overrides=o)
+                        for o in ((), truth, truth[:1] + ("rules.fines_migration.percolation=0.4",)))
+    for fitted, closed in ((true, 1.0), (base, 0.0)):
+        out = held_out_errors({"baseline": base, "fitted": fitted, "true": true}, rec, held, scales, resamples=40)
+        gaps = {m: v for m, v in out["gap_se"].items() if v is not None}
+        assert {"grade", "dilution"} <= set(gaps), out["deviance"]
+        for m in gaps:
+            d = out["deviance"]
+            assert (d["baseline"][m] - d["fitted"][m]) / (d["baseline"][m] - d["true"][m]) == pytest.approx(closed)
+            assert gaps[m] == pytest.approx(0.0, abs=1e-9)
+    out = held_out_errors({"baseline": base, "fitted": half, "true": true}, rec, held, scales, resamples=40)
+    assert any(v is not None and v > 0 for v in out["gap_se"].values()), out
+    mine = {realisation_seed(5, r) for r in range(4)}
+    assert not mine & {realisation_seed(5 + EVAL_SEED_OFFSET, r) for r in range(EVAL_REALISATIONS)}
+
+
 def test_scope_moves_add_the_ring_and_take_out_members():
     """On a 4 x 3 grid at 15 m, a 2-drawpoint scope's moves add each drawpoint within 1.5
     spacings of a member (its ring, diagonals included) and remove each member."""

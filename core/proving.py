@@ -19,8 +19,8 @@ one mechanism (or none) is concealed with random parameters and location
   used (on the diagnosis's own 4, a weak effect's gap is Monte Carlo noise, and seeds the
   fit saw would favour the fit), and the gap's bootstrap spread over those realisations is
   reported beside it (`held_out_errors`). The error is measured two ways: the shift-level
-  RMSE of grade and of dilution, and the binned deviance (the diagnosis's held-out check, on the baseline's scale) of grade, of
-  dilution and of all metrics. The shift-level RMSE is dominated by each drawpoint's
+  RMSE of grade and of dilution, and the binned deviance (the diagnosis's held-out check,
+  on the baseline's scale) of grade, of dilution and of all metrics. The shift-level RMSE is dominated by each drawpoint's
   shift-to-shift noise: for a local effect the true model's own RMSE is often no lower than
   the baseline's, and its gap is then undefined; a deviance gap is measured only where the
   true model lowers that deviance by more than `HOLDOUT_MIN`.

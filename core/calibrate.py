@@ -45,12 +45,19 @@ class FitParameter:
     upper: float
     value: float       # the case's value
     integer: bool = False
+    log: bool = False  # searched on the logarithm of the value (`RuleSet.diagnosis_log_scale`)
 
     def from_unit(self, u: float) -> float:
-        v = self.lower + float(np.clip(u, 0.0, 1.0)) * (self.upper - self.lower)
+        u = float(np.clip(u, 0.0, 1.0))
+        if self.log:
+            v = float(np.exp(np.log(self.lower) + u * (np.log(self.upper) - np.log(self.lower))))
+        else:
+            v = self.lower + u * (self.upper - self.lower)
         return float(round(v)) if self.integer else round(v, 4)
 
     def to_unit(self, v: float) -> float:
+        if self.log:
+            return float((np.log(v) - np.log(self.lower)) / (np.log(self.upper) - np.log(self.lower)))
         return (v - self.lower) / (self.upper - self.lower)
 
 

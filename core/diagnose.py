@@ -36,10 +36,13 @@ random numbers, so configurations differ by their physics, not their luck):
    less ln A for the choice among A alternatives (the scope moves tried count among them).
 5. **Select**: the candidate of highest evidence, if that exceeds `EVIDENCE_MIN` and, on the
    held-out shifts, its full replay lowers the bins' deviance (on the baseline's scale, as
-   in 4) by more than `HOLDOUT_MIN`; otherwise `none`. Candidates within `CONFOUND_MARGIN` of
+   in 4) by more than `HOLDOUT_MIN`; otherwise `none`. The baseline and the leaders are
+   replayed for this on `HOLDOUT_REALISATIONS` realisations (the fit's K and more): the
+   check is a decision, and on K = 4 a weak effect's held-out gain is Monte Carlo noise. Candidates within `CONFOUND_MARGIN` of
    the best are reported as confounded with it: the data cannot tell them apart.
-6. **Show the fit**: full replays of the baseline and the selected model; grade and
-   dilution RMSE on the calibration and the held-out shifts, and the residual map after.
+6. **Show the fit**: the replays of step 5 of the baseline and the selected model; grade
+   and dilution RMSE on the calibration and the held-out shifts, and the residual map
+   before and after.
 
 Outputs (`write_diagnosis`): `diagnosis.json` (../shared/CONTRACT.md, with more keys), a
 case fragment `diagnosis_case.toml` that switches the mechanism on with its fitted values,
@@ -83,12 +86,17 @@ HOLDOUT_MIN = 6.0
 BASE_RULES = ("arching", "surface_flow")  # in the baseline; their parameters are refitted there
 # a scoped candidate's best scope is refined by single moves (one drawpoint added from its
 # ring of neighbours, or one taken out) while a move lowers the calibration deviance by
-# more than SCOPE_MIN_GAIN (one unit of log-likelihood), at most SCOPE_ROUNDS times (2
-# left blind brow-wear seed 3 one move short of its five worn drawpoints, and it was rejected
-# on the held-out shifts; with 4 it reaches them exactly and the matrix on seeds 1-5 is 25 of 25)
+# more than SCOPE_MIN_GAIN, at most SCOPE_ROUNDS times (2 left blind brow-wear seed 3 one
+# move short of its five worn drawpoints, and it was rejected on the held-out shifts; with 4
+# it reaches them exactly). The gain asked is the held-out check's margin, 3 units of
+# log-likelihood: a move is the best of ten or more, each a new draw of the walk's noise at
+# that drawpoint, and at 1 unit blind seed 14 took in the unworn P10 (half the held-out gap
+# closed in neither grade nor dilution, 0.33 / 0.38; at 3 units 0.64 / 0.69)
 SCOPE_ROUNDS = 4
-SCOPE_MIN_GAIN = 2.0
+SCOPE_MIN_GAIN = 6.0
 FIT_TOP = 2  # alternatives fitted per candidate (the best at the probes)
+# realisations of the held-out check's replays, and of the before and after shown (step 5)
+HOLDOUT_REALISATIONS = 12
 # a fit's values: the minimum of a quadratic fitted to its evaluations, not the least of
 # them (calibrate.surface_minimum: the objective is rough)
 SMOOTH = True
@@ -146,15 +154,18 @@ def candidate_rules(case: Case, registry) -> list[type]:
 
 
 def fit_parameters(cls) -> list[FitParameter]:
-    """The parameters the diagnosis fits for rule set `cls`, with their search ranges; each
-    `value` is the middle of its range."""
+    """The parameters the diagnosis fits for rule set `cls`, with their search ranges (on a
+    log scale where the rule says so); each `value` is the middle of its range, on that scale."""
     declared = {p.name: p for p in cls.parameters}
     ranges = cls.diagnosis_parameters or {p.name: (p.lower, p.upper) for p in cls.parameters if p.fittable}
     out = []
     for name, (lo, hi) in ranges.items():
         p = declared[name]
-        mid = (lo + hi) / 2  # the start, and where the alternatives are compared: a visible effect
-        out.append(FitParameter(f"rules.{cls.name}.{name}", lo, hi, float(round(mid) if p.integer else mid), p.integer))
+        log = name in cls.diagnosis_log_scale
+        # the start, and where the alternatives are compared: a visible effect
+        mid = float(np.sqrt(lo * hi)) if log else (lo + hi) / 2
+        out.append(FitParameter(f"rules.{cls.name}.{name}", lo, hi, float(round(mid) if p.integer else mid), p.integer,
+                                log))
     return out
 
 
@@ -358,9 +369,6 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     # evidence is the refit's gain over the case as given (on which the mechanisms are fitted)
     refit_overrides = overrides_for(base_params, fitted)
     miscal_evidence = _bic(chi_base, chi_fit, len(base_params), n_cal)
-    # split_shifts always holds some recorded shifts out, so there are held-out rows to bin
-    base_held, ref_held = bin_residuals(base, rec_held, scale=base_bins)
-    chi2_held = Deviance(rec_held, ref_held, base_held)
     say(f"located: {len(loc['mismatches'])} mismatch(es); drawpoints out of bounds: {loc['flagged'] or 'none'}")
 
     scopes = scope_alternatives(loc["scores"], dps, loc["flagged"])
@@ -423,13 +431,22 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         cands.append(c)
     cands.sort(key=lambda c: -c.evidence)
 
-    # 5. the held-out check of the leaders, then the verdict
+    # 5. the held-out check of the leaders, then the verdict: the baseline and each leader
+    # replayed in full on KH realisations (the first K are the fit's). The check decides, and
+    # on the fit's 4 a weak effect's held-out gain is within Monte Carlo noise: blind
+    # brow-wear seed 3's fit lowered the held-out deviance by 4 there, not the margin's 6,
+    # while on 16 other realisations the true model lowers it by 25
+    KH = max(K, HOLDOUT_REALISATIONS)
     leaders = [c for c in cands if c.evidence > EVIDENCE_MIN]
-    full = run_ensembles(path, seed, K, [c.overrides for c in leaders], executor) if leaders else []
-    runs += K * len(leaders)
+    base_full, *full = run_ensembles(path, seed, KH, [()] + [c.overrides for c in leaders], executor)
+    runs += KH * (1 + len(leaders))
     full_of = {c.mechanism: e for c, e in zip(leaders, full, strict=True)}
+    # split_shifts always holds some recorded shifts out, so there are held-out rows to bin
+    base_full_bins, ref_full = bin_residuals(base_full, recorded)
+    base_held, ref_held = bin_residuals(base_full, rec_held, scale=base_full_bins)
+    chi2_held = Deviance(rec_held, ref_held, base_held)
     chi_held_base = base_held.chi2()
-    held_misfit_base = errors_of(base, recorded, held_shifts, scales)["misfit"]
+    held_misfit_base = errors_of(base_full, recorded, held_shifts, scales)["misfit"]
     for c in leaders:
         c.holdout_chi2 = chi2_held(full_of[c.mechanism])
         c.holdout_misfit = errors_of(full_of[c.mechanism], recorded, held_shifts, scales)["misfit"]
@@ -458,8 +475,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     sel_ens = full_of.get(verdict)
     base_overrides: tuple[str, ...] = ()  # the fragment's base parameters: the refit, if it wins
     if miscal_evidence > EVIDENCE_MIN and (sel is None or miscal_evidence > sel.evidence):
-        (refit_ens,) = run_ensembles(path, seed, K, [refit_overrides], executor)
-        runs += K
+        (refit_ens,) = run_ensembles(path, seed, KH, [refit_overrides], executor)
+        runs += KH
         if chi_held_base - chi2_held(refit_ens) > HOLDOUT_MIN:
             miscal = {p.key: v for p, v in zip(base_params, fitted, strict=True)}
             if sel is not None:
@@ -469,13 +486,14 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             base_overrides = refit_overrides
     held_after = chi2_held(sel_ens) if sel_ens is not None else chi_held_base
 
-    # 6. the fit, before and after
-    after = sel_ens or base
-    sel_bins = bin_residuals(after, recorded, ref_all, base_bins)[0] if sel_ens is not None else base_bins
+    # 6. the fit, before and after, both on the KH realisations of step 5
+    after = sel_ens or base_full
+    sel_bins = bin_residuals(after, recorded, ref_full, base_full_bins)[0] if sel_ens is not None else base_full_bins
     loc_after = locate(sel_bins.bins, dps, sched, seed)
     if sel:
-        sel.drawpoints = _explained(loc["scores"], loc_after["scores"], ids)
-    errs = {name: {"before": _errors(base, recorded, s, scales), "after": _errors(after, recorded, s, scales)}
+        loc_before = locate(base_full_bins.bins, dps, sched, seed)
+        sel.drawpoints = _explained(loc_before["scores"], loc_after["scores"], ids)
+    errs = {name: {"before": _errors(base_full, recorded, s, scales), "after": _errors(after, recorded, s, scales)}
             for name, s in (("calibration", fit_shifts), ("holdout", held_shifts))}
     fit = {"metric": "grade_rmse",
            "calibration": {k: errs["calibration"][k].get("grade_rmse") for k in ("before", "after")},
@@ -502,13 +520,14 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         "after": {"mismatches": loc_after["mismatches"], "flagged": loc_after["flagged"]},
         "noise_estimate": base_bins.noise_var,
         "split_shift": int(fit_shifts[-1]), "calibration_bins": n_cal, "realisations": K,
+        "holdout_realisations": KH,
         "evidence_min": EVIDENCE_MIN, "holdout_deviance_min_gain": HOLDOUT_MIN, "holdout_misfit_baseline": round(held_misfit_base, 4), "replays": runs,
         "wall_s": round(time.perf_counter() - t0, 1),
     }
     report["summary"] = _narrative(verdict, loc, sel, fit, miscal, confounded)
-    residuals = pd.concat([base_bins.bins.assign(model="baseline"), sel_bins.bins.assign(model="selected")]
-                          if sel_ens is not None else [base_bins.bins.assign(model="baseline")], ignore_index=True)
-    return Diagnosis(verdict, report, _fragment(base_overrides, sel), residuals, base, sel_ens, recorded, dps)
+    residuals = pd.concat([base_full_bins.bins.assign(model="baseline"), sel_bins.bins.assign(model="selected")]
+                          if sel_ens is not None else [base_full_bins.bins.assign(model="baseline")], ignore_index=True)
+    return Diagnosis(verdict, report, _fragment(base_overrides, sel), residuals, base_full, sel_ens, recorded, dps)
 
 
 def _fragment(base_overrides: tuple[str, ...], sel: Candidate | None) -> str:

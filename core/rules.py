@@ -123,6 +123,12 @@ class RuleSet:
     # and rough between them, as brow wear's is; local where it falls in a narrow valley, as
     # cave direction's does (its rate and back height together set when dilution arrives)
     diagnosis_step: ClassVar[float] = 0.3
+    # diagnosis parameters searched on the logarithm of their value (probes, steps and the
+    # fitted surface in log units): a rate whose range spans orders of magnitude and whose
+    # effect goes as its inverse (brow wear's widening per kt: the tonnes to each new ring of
+    # cells are 1/rate, so 0.2-1.5 m/kt, where they move most, is a sixth of a linear range
+    # of 0.2-8). Their range must be positive
+    diagnosis_log_scale: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, values: Mapping[str, Any] | None = None) -> None:
         values = dict(values or {})
@@ -223,6 +229,12 @@ def check_rule_set(cls: Any) -> RuleCheck:
     step = cls.diagnosis_step
     if isinstance(step, bool) or not isinstance(step, (int, float)) or not 0 < step <= 1:
         p.append(f"diagnosis_step {step!r} must be a number in (0, 1]: a share of each parameter's range")
+    ranges = cls.diagnosis_parameters or {q.name: (q.lower, q.upper) for q in cls.parameters if q.fittable}
+    for name in cls.diagnosis_log_scale:
+        if name not in ranges:
+            p.append(f"diagnosis_log_scale names {name!r}, which the diagnosis does not fit")
+        elif not ranges[name][0] > 0:
+            p.append(f"diagnosis_log_scale: {name}'s range {ranges[name]} must be positive to search its logarithm")
     for f in (*cls.reads, *cls.writes):
         if f not in FIELDS:
             p.append(f"reads or writes unknown grid field '{f}' (known: {sorted(FIELDS)})")

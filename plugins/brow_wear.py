@@ -47,6 +47,11 @@ class BrowWear(RuleSet):
     # the diagnosis fits the rate and the cap (which sets the later, held-out shifts); its
     # scope is tried on the drawpoints found out of bounds and their neighbourhoods
     diagnosis_parameters = {"rate_m_per_kt": (0.2, 8.0), "max_width_m": (3.0, 12.0)}
+    # the opening gains a ring of cells each time w0 + rate x kt passes the next cell centre,
+    # after tonnes that go as 1/rate: the rate is searched on its logarithm. Searched linearly,
+    # the fits of blind seeds 12 and 14 ended at 5.55 and 4.1 m/kt for true 3.87 and 2.4; on
+    # the log scale at 3.18 and 2.34 (benchmarks/confusion.py, README)
+    diagnosis_log_scale = ("rate_m_per_kt",)
     reads = ("state",)
     writes = ("state",)
 

@@ -163,6 +163,35 @@ def test_a_diagnosis_step_outside_0_1_breaks_the_contract(step, ok):
     assert ok or "diagnosis_step" in problems[0]
 
 
+@pytest.mark.parametrize("names, ranges, problem", [(("level",), None, None), (("depth",), None, "does not fit"),
+                                                    (("level",), {"level": (0.0, 90.0)}, "must be positive")])
+def test_a_log_scale_names_a_positive_fitted_parameter(names, ranges, problem):
+    """`diagnosis_log_scale` names parameters the diagnosis fits, on ranges above 0."""
+    cls = type("Logged", (caveflow_cave_back.CaveBack,),
+               {"diagnosis_log_scale": names, "diagnosis_parameters": ranges, "__doc__": "x"})
+    problems = check_rule_set(cls).problems
+    assert (problems == []) is (problem is None), problems
+    assert problem is None or problem in problems[0]
+
+
+def test_a_log_scaled_fit_parameter_spreads_its_probes_by_ratios():
+    """Brow wear's rate is searched on its logarithm (its effect goes as 1/rate): the start
+    is the range's geometric middle, unit steps are equal ratios, and the map round-trips;
+    its cap stays linear."""
+    from caveflow.core.diagnose import fit_parameters
+    from caveflow.plugins.brow_wear import BrowWear
+
+    rate, cap = fit_parameters(BrowWear)
+    assert rate.log and not cap.log
+    assert rate.value == pytest.approx((0.2 * 8.0) ** 0.5) and cap.value == pytest.approx(7.5)
+    assert rate.from_unit(0.0) == 0.2 and rate.from_unit(1.0) == 8.0
+    assert rate.from_unit(0.5) / rate.from_unit(0.25) == pytest.approx(rate.from_unit(0.25) / rate.from_unit(0.0),
+                                                                       rel=1e-3)
+    for v in (0.3, 1.7, 5.2):
+        assert rate.from_unit(rate.to_unit(v)) == pytest.approx(v, abs=1e-4)
+    assert cap.from_unit(0.5) == pytest.approx(7.5)
+
+
 def test_plugins_command_lists_rules_with_parameters():
     res = run_cli("plugins")
     assert res.returncode == 0

@@ -5,8 +5,10 @@ trial, a caving sector is generated with its own seed, the mechanism concealed w
 parameters and location, recordings synthesised with sampling noise, and `caveflow
 diagnose` run blind (core/proving.py). Prints one JSON object: the matrix, its diagonal
 share, the rate of `none` on pure noise, the located-drawpoint overlap, the held-out gap
-closed (grade and dilution RMSE, and the binned deviance of grade and of dilution) per class,
-how many correct trials closed half the held-out deviance gap for both, and every trial;
+closed (grade and dilution RMSE, and the binned deviance of grade and of dilution, measured
+on 16 realisations of the baseline, fitted and true models that the diagnosis never saw) per
+class, how many correct trials closed half the held-out deviance gap for both and which fell
+short of it by more than the gap's bootstrap spread, and every trial;
 `--markdown` also prints the matrix as the README shows it.
 
 Usage: python benchmarks/confusion.py [--trials 5] [--workers 2] [--quick] [--classes a,b]
@@ -55,6 +57,11 @@ def summarise(trials) -> dict:
                                                           for m in BAR_METRICS)]
         half = [t for t in measurable if all(t.gap_closed_deviance_by_metric.get(m) is None
                                              or t.gap_closed_deviance_by_metric[m] >= 0.5 for m in BAR_METRICS)]
+        # the misses that are clear of the bar: below half by more than the gap's own
+        # bootstrap spread (`proving.held_out_errors`) in grade or in dilution
+        clear_miss = [t for t in measurable if t not in half and any(
+            (g := t.gap_closed_deviance_by_metric.get(m)) is not None
+            and g + (t.gap_closed_se.get(m) or 0.0) < 0.5 for m in BAR_METRICS)]
         per[cls] = {"correct": sum(t.correct for t in ts), "of": len(ts),
                     "located_overlap": f"{sum(ov)} of {len(ov)}" if ov else None,
                     "median_gap_closed_grade": float(np.median(g)) if g else None,
@@ -63,6 +70,7 @@ def summarise(trials) -> dict:
                     **{f"gap_closed_deviance_{m}": {"median": float(np.median(v)), "min": float(np.min(v))}
                        for m, v in by.items() if v},
                     "half_gap_closed_grade_and_dilution": f"{len(half)} of {len(measurable)}",
+                    "below_half_by_more_than_its_spread": [t.seed for t in clear_miss],
                     "median_wall_s": float(np.median([t.wall_s for t in ts])),
                     "detectable": sum(t.detectable for t in ts),
                     "median_true_evidence": float(np.median([t.true_evidence for t in ts]))}

@@ -106,7 +106,8 @@ def html_report(d: Diagnosis, case_name: str) -> str:
                      f"{base['deviance_as_given']:.1f}, refitted {base['deviance_refitted']:.1f}.</p>"),
     ]
     intro = (f"<p class='note'>Case {html.escape(case_name)}; {r['realisations']} realisations a configuration "
-             f"(common random numbers); fitted on shifts up to {r['split_shift']}, judged on the later ones; "
+             f"(common random numbers); fitted on shifts up to {r['split_shift']}, judged on the later ones "
+             f"with {r.get('holdout_realisations', r['realisations'])} realisations of the baseline and the leaders; "
              f"{r['replays']} replays in {r['wall_s']:.0f} s. Residuals are binned by tenths of the column drawn "
              "and scaled by the ensemble spread and the measurement noise estimated from the recordings.</p>")
     return page(f"caveflow diagnose: {case_name}", sections, intro)

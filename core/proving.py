@@ -172,7 +172,10 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     # the diagnosis's baseline: a refit found there is the diagnosis's, not the truth
     (true_ens,) = run_ensembles(str(case.path), seed_case, realisations, [tuple(conc.overrides())], executor)
     rec_cal = rec[rec["shift"].isin(fit_shifts)]
-    base_cal, ref_cal = bin_residuals(d.baseline, rec_cal)
+    # on the fit's own realisations (the first K of the diagnosis's baseline replays), as the
+    # candidates' evidence is
+    fit_base = Ensemble(d.baseline.case_path, d.baseline.overrides, d.baseline.results[:realisations])
+    base_cal, ref_cal = bin_residuals(fit_base, rec_cal)
     k_true = len(conc.settings) if conc.mechanism != "none" else 0
     true_evidence = _bic(base_cal.chi2(), Deviance(rec_cal, ref_cal, base_cal)(true_ens), k_true,
                          len(base_cal.bins))

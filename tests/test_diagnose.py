@@ -180,6 +180,8 @@ def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp
     # the held-out check that selected it: the held-out bins' deviance fell by more than the margin
     gain = fit["deviance"]["holdout"]["before"] - sel[0]["deviance_holdout"]
     assert gain > d["holdout_deviance_min_gain"] > 0, gain
+    # and it was judged on more realisations than the fit's 3 (`HOLDOUT_REALISATIONS`)
+    assert d["realisations"] == 3 and d["holdout_realisations"] == 12
     frag = tomllib.loads((out / "diagnosis_case.toml").read_text())
     assert frag["rules"]["lateral_dilution"]["enabled"] is True
     assert frag["rules"]["lateral_dilution"]["side"] == "east"

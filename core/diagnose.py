@@ -38,8 +38,9 @@ random numbers, so configurations differ by their physics, not their luck):
    held-out shifts, its full replay lowers the bins' deviance (on the baseline's scale, as
    in 4) by more than `HOLDOUT_MIN`; otherwise `none`. The baseline and the leaders are
    replayed for this on `HOLDOUT_REALISATIONS` realisations (the fit's K and more): the
-   check is a decision, and on K = 4 a weak effect's held-out gain is Monte Carlo noise. Candidates within `CONFOUND_MARGIN` of
-   the best are reported as confounded with it: the data cannot tell them apart.
+   check is a decision, and on K = 4 a weak effect's held-out gain is Monte Carlo noise.
+   Candidates within `CONFOUND_MARGIN` of the best are reported as confounded with it: the
+   data cannot tell them apart.
 6. **Show the fit**: the replays of step 5 of the baseline and the selected model; grade
    and dilution RMSE on the calibration and the held-out shifts, and the residual map
    before and after.

@@ -20,8 +20,8 @@ one mechanism (or none) is concealed with random parameters and location
   fit saw would favour the fit), and the gap's bootstrap spread over those realisations is
   reported beside it (`held_out_errors`). The error is measured two ways: the shift-level
   RMSE of grade and of dilution, and the binned deviance (the diagnosis's held-out check,
-  on the baseline's scale) of grade, of dilution and of all metrics. The shift-level RMSE is dominated by each drawpoint's
-  shift-to-shift noise: for a local effect the true model's own RMSE is often no lower than
+  on the baseline's scale) of grade, of dilution and of all metrics. The shift-level RMSE
+  is dominated by each drawpoint's shift-to-shift noise: for a local effect the true model's own RMSE is often no lower than
   the baseline's, and its gap is then undefined; a deviance gap is measured only where the
   true model lowers that deviance by more than `HOLDOUT_MIN`.
 
@@ -88,7 +88,7 @@ class Trial:
     warnings: list[str] = field(default_factory=list)
     candidates: list[dict[str, Any]] = field(default_factory=list)
     holdout_misfit_baseline: float | None = None
-    eval_realisations: int = 0  # realisations a model's held-out errors were measured on
+    eval_realisations: int = EVAL_REALISATIONS  # realisations a model's held-out errors were measured on
 
     @property
     def detectable(self) -> bool:
@@ -154,8 +154,11 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
               max_evaluations: int = 12, case_kw: dict[str, Any] | None = None, fit_top: int = FIT_TOP,
               eval_realisations: int = EVAL_REALISATIONS) -> Trial:
     """One blind trial (module docstring), in `folder`. The held-out errors of the baseline,
-    the fitted and the true model are measured on `eval_realisations` realisations of each
-    with seeds the diagnosis never used (0: on the diagnosis's own ensembles)."""
+    the fitted and the true model are measured on `eval_realisations` (2 or more)
+    realisations of each, with seeds the diagnosis never used."""
+    if eval_realisations < 2:
+        raise ValueError(f"eval_realisations: {eval_realisations}; expected 2 or more (the gap's spread "
+                         "is a bootstrap over them)")
     t0 = time.perf_counter()
     case_dir = caving_case(folder / "case", seed=1000 + seed, **(case_kw or {}))
     conc = random_concealment(case_dir, mechanism, np.random.default_rng(seed))
@@ -179,13 +182,10 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     k_true = len(conc.settings) if conc.mechanism != "none" else 0
     true_evidence = _bic(base_cal.chi2(), Deviance(rec_cal, ref_cal, base_cal)(true_ens), k_true,
                          len(base_cal.bins))
-    # the held-out errors: on ensembles of their own (`held_out_errors`), or the diagnosis's
+    # the held-out errors, on ensembles of their own (`held_out_errors`)
     fitted_overrides = d.selected.overrides if d.selected is not None else ()
-    if eval_realisations:
-        models = run_ensembles(str(case.path), seed_case + EVAL_SEED_OFFSET, eval_realisations,
-                               [(), tuple(fitted_overrides), tuple(conc.overrides())], executor)
-    else:
-        models = [d.baseline, d.selected or d.baseline, true_ens]
+    models = run_ensembles(str(case.path), seed_case + EVAL_SEED_OFFSET, eval_realisations,
+                           [(), tuple(fitted_overrides), tuple(conc.overrides())], executor)
     held_err = held_out_errors(dict(zip(("baseline", "fitted", "true"), models, strict=True)), rec, held, scales)
     dev_of, dev_se = held_err["deviance"], held_err["gap_se"]
     true_dev = sum(dev_of["true"].values())
@@ -210,7 +210,7 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
                                        for m, v in deviance.items()},
         gap_closed_se=dev_se,
         holdout_deviance=deviance,
-        eval_realisations=eval_realisations or realisations,
+        eval_realisations=eval_realisations,
         holdout={"grade_rmse": {"baseline": g["before"], "fitted": g["after"], "true": floor.get("grade_rmse")},
                  "dilution_rmse": {"baseline": dl["before"], "fitted": dl["after"], "true": floor.get("dilution_rmse")}},
         evidence={e["mechanism"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),

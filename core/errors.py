@@ -42,6 +42,11 @@ class CaseError(ValueError):
         self.message = message
         super().__init__(self.describe())
 
+    def __reduce__(self):
+        # rebuilt from its fields, so an error raised in a worker process reaches the caller
+        # whole (the default rebuilds from `args`, the one formatted string, and fails)
+        return (_rebuild_case_error, (str(self.path), self.message, self.row, self.column))
+
     def describe(self) -> str:
         where = [str(self.path)]
         if self.row is not None:
@@ -53,6 +58,10 @@ class CaseError(ValueError):
             noun = "key" if self.path.suffix.lower() == ".toml" else "column"
             where.append(f"{noun} '{self.column}'")
         return f"{', '.join(where)}: {self.message}"
+
+
+def _rebuild_case_error(path: str, message: str, row: int | None, column: str | None) -> CaseError:
+    return CaseError(path, message, row=row, column=column)
 
 
 class PluginError(RuntimeError):

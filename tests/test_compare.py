@@ -177,6 +177,22 @@ def test_local_processes_and_dask_give_identical_results(tiny):
         pd.testing.assert_frame_equal(x.entries, y.entries)
 
 
+def test_bad_input_found_in_a_worker_process_reaches_the_caller_whole(tiny):
+    """A case error raised while a worker replays (here a rule set no plugin provides) comes
+    back as the same CaseError, naming file and key, not as a broken process pool: the error
+    crossed the process boundary by pickle, which rebuilt it from its one formatted string."""
+    from caveflow.core.errors import CaseError
+
+    local = LocalExecutor(2)
+    try:
+        with pytest.raises(CaseError) as err:
+            run_ensemble(str(tiny), 7, 2, local, overrides=("rules.no_such_rule.enabled=true",))
+    finally:
+        local.close()
+    assert err.value.column == "rules.no_such_rule" and err.value.path.name == "case.toml"
+    assert "unknown rule set 'no_such_rule'" in str(err.value)
+
+
 def test_one_noisy_sample_over_the_threshold_does_not_mark_an_observed_entry():
     from caveflow.core.compare import observed_entries
 

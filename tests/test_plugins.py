@@ -3,6 +3,7 @@ a custom rule that changes a run, broken third-party plugins skipped, hooks docu
 
 from __future__ import annotations
 
+import importlib.util
 import inspect
 import sys
 from importlib.metadata import EntryPoint
@@ -65,8 +66,21 @@ def test_builtins_are_registered_like_third_party_plugins():
 # --- a custom in-kernel rule (the example plugin's module), registered inline as pluggy
 # registers an entry point's module, plus a between-shift rule --------------------------
 
-sys.path.insert(0, str(REPO / "examples" / "cave_back_plugin"))
-import caveflow_cave_back  # noqa: E402
+def _import_example_plugin():
+    """The example plugin's module, imported from its file under its own name (its kernel
+    gate is resolved by that name) without putting its folder on `sys.path`: on the path, a
+    build's `caveflow_cave_back.egg-info` there would be found as an installed entry point
+    by every registry this process loads afterwards (the diagnosis would then propose a
+    candidate its worker processes cannot load)."""
+    spec = importlib.util.spec_from_file_location(
+        "caveflow_cave_back", REPO / "examples" / "cave_back_plugin" / "caveflow_cave_back.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+caveflow_cave_back = _import_example_plugin()
 
 
 class CountShifts(RuleSet):

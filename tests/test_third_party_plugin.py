@@ -4,6 +4,7 @@ its own and found through the `caveflow` entry-point group, as a user's plugin w
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 
@@ -18,8 +19,12 @@ EXAMPLE = REPO / "examples" / "cave_back_plugin"
 @pytest.fixture(scope="module")
 def plugin_env(tmp_path_factory):
     target = tmp_path_factory.mktemp("site")
+    # built from a copy: an in-tree build leaves build/ and an egg-info in the repository,
+    # and an egg-info on a process's path is an installed entry point to that process
+    source = tmp_path_factory.mktemp("src") / EXAMPLE.name
+    shutil.copytree(EXAMPLE, source, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
     subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps",
-                    "--no-build-isolation", "--target", str(target), str(EXAMPLE)],
+                    "--no-build-isolation", "--target", str(target), str(source)],
                    check=True, capture_output=True, text=True)
     env = dict(os.environ, PYTHONPATH=str(target))
     return env

@@ -316,6 +316,19 @@ def _span(dps: list[str]) -> str:
     return ", ".join(dps) if len(dps) <= 6 else ", ".join(dps[:5]) + f" and {len(dps) - 5} more"
 
 
+def _check_replayable(registry) -> None:
+    """Every candidate is replayed by `executor.run_task`, which loads its plugins from the
+    installed entry points (in this process or a worker's); a rule set registered in this
+    process alone would be proposed and then be unknown to the replays."""
+    from .executor import _task_registry
+
+    only_here = sorted(set(registry.rule_sets) - set(_task_registry().rule_sets))
+    if only_here:
+        raise ValueError(f"rule set(s) {only_here} are registered in this process only; the diagnosis's "
+                         "replays load plugins from installed entry points (install the plugin as a "
+                         "package, as examples/cave_back_plugin shows)")
+
+
 def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed: int | None = None,
              executor: Executor | None = None, fit_fraction: float = 0.7, max_evaluations: int = 12,
              fit_top: int = FIT_TOP, registry=None, log=None) -> Diagnosis:
@@ -327,6 +340,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     say = log or (lambda _m: None)
     executor = executor or SerialExecutor()
     registry = registry or load_registry()
+    _check_replayable(registry)
     seed = int(case.config["seed"] if seed is None else seed)
     path, K = str(case.path), realisations
     dps, sched = case.drawpoints, case.schedule

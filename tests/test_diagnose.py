@@ -378,3 +378,31 @@ def test_refine_scope_takes_the_best_single_move_while_it_gains(monkeypatch):
         assert chosen["scope"] == sorted(truth)
     assert dg.refine_scope("bw", {"side": "west"}, 5.0, params, dps, deviance, ("case", 1, 4, None, 50),
                            lambda _m: None) == ({"side": "west"}, 5.0, 0, 0)
+
+
+def test_a_rule_set_registered_in_this_process_only_is_refused_before_any_replay(small_case):
+    """The replays load plugins from the installed entry points; a rule set registered inline
+    would be proposed as a candidate and then be unknown to them, so it is refused at once."""
+    from caveflow.core.diagnose import diagnose
+    from caveflow.core.hookspecs import hookimpl
+    from caveflow.core.registry import load_registry
+    from caveflow.core.rules import RuleSet
+
+    class InlineOnly(RuleSet):
+        """Test rule."""
+
+        name = "inline_only"
+        summary = "does nothing"
+        source = "test fixture"
+
+    class Plugin:
+        @hookimpl
+        def caveflow_rule_sets(self):
+            return [InlineOnly]
+
+    reg = load_registry()
+    reg.register(Plugin(), name="inline-only")
+    case = load_case(small_case)
+    rec = pd.DataFrame({"shift": range(8), "drawpoint": str(case.drawpoints["id"].iloc[0]), "grade": 1.0})
+    with pytest.raises(ValueError, match=r"\['inline_only'\] are registered in this process only"):
+        diagnose(case, rec, registry=reg)

@@ -170,7 +170,8 @@ def halton(dims: int, count: int) -> np.ndarray:
 def search(case_path: str, seed: int, realisations: int, executor: Executor, params: list[FitParameter],
            objective, *, n_shifts: int | None = None, base_overrides: tuple[str, ...] = (),
            max_evaluations: int = 60, popsize: int | None = None, start: list[float] | None = None,
-           sigma: float = 0.3, smooth: bool = False, log=None) -> tuple[list[float], float, list[dict[str, Any]]]:
+           sigma: float = 0.3, smooth: bool = False, polish_evaluations: int = 0, polish_min_gain: float = 0.0,
+           log=None) -> tuple[list[float], float, list[dict[str, Any]]]:
     """Minimise `objective(ensemble)` over `params` (see the module docstring for the
     search), each candidate an ensemble of `realisations` replays of the first `n_shifts`
     shifts with the same seeds; returns (best values, best objective, history). The start
@@ -178,7 +179,10 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
     units of each parameter's range (the diagnosis passes each rule's `diagnosis_step`).
     With `smooth`, the values returned are the minimum of a quadratic fitted to the
     evaluations (`surface_minimum`), replayed once more for their objective, where the
-    quadratic fits well enough."""
+    quadratic fits well enough. With `polish_evaluations` (two or more parameters), the
+    values found are then polished by a compass search (`compass_search`) of that many
+    more evaluations, a move kept only where it lowers the objective by more than
+    `polish_min_gain`."""
     import cma
 
     cache: dict[tuple[str, ...], float] = {}
@@ -222,10 +226,56 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
             xs = es.ask()
             values = [[p.from_unit(u) for p, u in zip(params, x, strict=True)] for x in xs]
             es.tell(xs, evaluate(values))
+
     def values_of(conf: tuple[str, ...]) -> list[float]:
         return [float(kv.split("=", 1)[1]) for kv in conf[len(base_overrides):]]
 
     best_conf = min(cache, key=cache.get)
+    found, f_found = _smoothed(params, cache, best_conf, values_of, evaluate, smooth, log)
+    if polish_evaluations > 0 and len(params) > 1:
+        found, f_found = compass_search(params, evaluate, found, f_found, budget=polish_evaluations,
+                                        step=sigma / 2, min_gain=polish_min_gain, log=log)
+    return found, f_found, history
+
+
+def compass_search(params: list[FitParameter], evaluate, start: list[float], f_start: float, *, budget: int,
+                   step: float, min_gain: float = 0.0, log=None) -> tuple[list[float], float]:
+    """Polish `start` by a compass search (Kolda, Lewis & Torczon 2003, SIAM Review 45(3);
+    Hooke & Jeeves 1961): the 2d points a `step` (in units of each parameter's range) either
+    side of the current one along each axis are replayed together; the best is taken if it
+    gains more than `min_gain`, else the step is halved; until `budget` new evaluations are
+    spent or the step is under 0.01.
+
+    CMA-ES's first steps are a share of each range, and its 12 or so evaluations rarely land
+    in a narrow valley: cave direction's deviance falls in one of rate and back height
+    (1,066 at the best probe, 1,200-7,000 a step of 0.15 away in blind seed 2). With common
+    random numbers the objective is one fixed function of the parameters, so a descent along
+    the axes is sound there; `evaluate` (the search's, with its cache) returns one objective
+    per list of values."""
+    x = np.array([p.to_unit(v) for p, v in zip(params, start, strict=True)])
+    fx, spent = float(f_start), 0
+    while spent + 2 * len(params) <= budget and step >= 0.01:
+        moves = []
+        for i in range(len(params)):
+            for sign in (1.0, -1.0):
+                y = x.copy()
+                y[i] = min(1.0, max(0.0, y[i] + sign * step))
+                if not np.array_equal(y, x):
+                    moves.append(y)
+        fs = evaluate([[p.from_unit(u) for p, u in zip(params, y, strict=True)] for y in moves])
+        spent += len(moves)
+        best = int(np.argmin(fs))
+        if fx - fs[best] > min_gain:
+            x, fx = moves[best], float(fs[best])
+            if log:
+                log(f"  compass step {step:.3f}: {fx:.4f}")
+        else:
+            step /= 2
+    return [p.from_unit(u) for p, u in zip(params, x, strict=True)], fx
+
+
+def _smoothed(params, cache, best_conf, values_of, evaluate, smooth, log) -> tuple[list[float], float]:
+    """The least evaluated values, or with `smooth` the fitted surface's minimum (see `search`)."""
     fitted = values_of(best_conf)
     if smooth and params:
         xs = [[p.to_unit(v) for p, v in zip(params, values_of(conf), strict=True)] for conf in cache]
@@ -241,13 +291,13 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
             if f <= cache[best_conf] + 2 * spread:
                 if log:
                     log(f"  the fitted surface's minimum: {f:.4f} (least evaluated {cache[best_conf]:.4f})")
-                return values, f, history
+                return values, f
             if log:
                 log(f"  the fitted surface's minimum replayed at {f:.4f}, worse than the least evaluated "
                     f"{cache[best_conf]:.4f} by more than twice its scatter ({spread:.4f}): kept the least")
         elif log:
             log("  no quadratic surface fits the evaluations (R^2 < 0.5): kept the least evaluated")
-    return fitted, cache[best_conf], history
+    return fitted, cache[best_conf]
 
 
 def surface_minimum(x: np.ndarray, f: np.ndarray, *, min_r2: float = 0.5) -> tuple[np.ndarray, float] | None:

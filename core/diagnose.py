@@ -101,6 +101,12 @@ HOLDOUT_REALISATIONS = 12
 # a fit's values: the minimum of a quadratic fitted to its evaluations, not the least of
 # them (calibrate.surface_minimum: the objective is rough)
 SMOOTH = True
+# then a compass search of as many evaluations again as the fit's (`calibrate.compass_search`),
+# a move kept where it gains more than 1 unit of log-likelihood: in blind cave-direction seed
+# 2 CMA-ES's 12 never left the best probe, in a narrow valley of rate and back height
+# (calibration deviance 1,066; the truth's about 794); the compass reached 817 and the
+# held-out gap closed rose from 0.43 / 0.44 to 0.68 / 0.69 (grade / dilution)
+POLISH_MIN_GAIN = 2.0
 
 
 @dataclass
@@ -378,7 +384,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         if min(chis) < chi_base:
             base_start = base_probes[int(np.argmin(chis))]
     fitted, chi_fit, hist = search(path, seed, K, executor, base_params, chi2_cal, n_shifts=n_fit, start=base_start,
-                                   max_evaluations=max_evaluations, smooth=SMOOTH, log=say)
+                                   max_evaluations=max_evaluations, smooth=SMOOTH, polish_evaluations=max_evaluations,
+                                   polish_min_gain=POLISH_MIN_GAIN, log=say)
     runs += K * len(hist)
     # miscalibration is an explanation like the mechanisms, on the same footing: its
     # evidence is the refit's gain over the case as given (on which the mechanisms are fitted)
@@ -422,7 +429,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             values, chi, h = search(path, seed, K, executor, params, chi2_cal, n_shifts=n_fit,
                                     base_overrides=_option_overrides(cls.name, chosen),
                                     max_evaluations=max_evaluations, start=start, sigma=cls.diagnosis_step,
-                                    smooth=SMOOTH, log=say)
+                                    smooth=SMOOTH, polish_evaluations=max_evaluations,
+                                    polish_min_gain=POLISH_MIN_GAIN, log=say)
             runs += K * len(h)
             evals += len(h)
             # 4c. and refined again at the fitted values: the probe's rate and width are not

@@ -106,3 +106,26 @@ def test_the_fitted_surface_finds_a_noisy_minimum_better_than_the_least_evaluati
     assert np.median(err_surface) < 0.7 * np.median(err_least), (np.median(err_surface), np.median(err_least))
     assert surface_minimum(x, rng.normal(0, 1, len(x))) is None
     assert surface_minimum(x[:5], np.arange(5.0)) is None  # too few points for six coefficients
+
+
+def test_compass_search_walks_down_a_narrow_valley_within_its_budget():
+    """The polish after CMA-ES: along the axes, halving the step when no move gains; it stops
+    when its evaluations are spent, and keeps no move that gains `min_gain` or less."""
+    from caveflow.core.calibrate import FitParameter, compass_search
+
+    params = [FitParameter("a.x", 0.0, 1.0, 0.5), FitParameter("a.y", 0.0, 10.0, 5.0)]
+    calls = []
+
+    def evaluate(values):  # steep in x, shallow in y: a narrow valley at x = 0.3, y = 7
+        calls.append(len(values))
+        return [400.0 * (x - 0.3) ** 2 + (y / 10 - 0.7) ** 2 for x, y in values]
+
+    start = [0.6, 4.0]
+    f0 = evaluate([start])[0]
+    calls.clear()
+    (x, y), f = compass_search(params, evaluate, start, f0, budget=60, step=0.15)
+    assert abs(x - 0.3) < 0.02 and abs(y - 7.0) < 0.3 and f < 0.01 * f0
+    assert sum(calls) <= 60 and all(n == 4 for n in calls)
+    calls.clear()
+    same, f_same = compass_search(params, evaluate, start, f0, budget=60, step=0.15, min_gain=f0)
+    assert same == start and f_same == f0 and sum(calls) <= 60

@@ -18,7 +18,8 @@ did not see.
   [0, 1] within their bounds, a population at a time through the executor (local processes
   or Dask); integer parameters are rounded, and equal candidates are replayed once. One
   parameter alone is searched on nested grids of 8 points (each round within a grid step of
-  the best), also a round at a time.
+  the best), also a round at a time. The diagnosis polishes a fit of two or more
+  parameters with a compass search (`compass_search`) after CMA-ES.
 * Reported: the parameters before and after, and the error before and after on the
   calibration shifts and on the held-out shifts (full replays of the base and the fitted
   model). The fitted values are written as a `case.toml` fragment.

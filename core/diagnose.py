@@ -105,7 +105,9 @@ SMOOTH = True
 # a move kept where it gains more than 1 unit of log-likelihood: in blind cave-direction seed
 # 2 CMA-ES's 12 never left the best probe, in a narrow valley of rate and back height
 # (calibration deviance 1,066; the truth's about 794); the compass reached 817 and the
-# held-out gap closed rose from 0.43 / 0.44 to 0.68 / 0.69 (grade / dilution)
+# held-out gap closed rose from 0.43 / 0.44 to 0.68 / 0.69 (grade / dilution). It cost blind
+# brow-wear seed 12 its pass (1.20 / 1.22 -> -1.63 / -2.42: the rate traded against the width
+# cap, which the calibration shifts leave unpinned; a gain of 6 gave the same fit)
 POLISH_MIN_GAIN = 2.0
 
 

@@ -232,7 +232,27 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
         return [float(kv.split("=", 1)[1]) for kv in conf[len(base_overrides):]]
 
     best_conf = min(cache, key=cache.get)
-    found, f_found = _smoothed(params, cache, best_conf, values_of, evaluate, smooth, log)
+    found, f_found = values_of(best_conf), cache[best_conf]
+    if smooth and params:
+        xs = [[p.to_unit(v) for p, v in zip(params, values_of(conf), strict=True)] for conf in cache]
+        surface = surface_minimum(np.array(xs), np.array(list(cache.values())))
+        if surface is not None:
+            u, spread = surface
+            values = [p.from_unit(x) for p, x in zip(params, u, strict=True)]
+            (f,) = evaluate([values])
+            # the surface's minimum, with its own replay's objective: not the least of many
+            # noisy evaluations, which is biased low (the winner's curse); unless the replay
+            # there is worse than the least by more than twice the surface's scatter (the
+            # objective is not a bowl there: a step, a cliff)
+            if f <= cache[best_conf] + 2 * spread:
+                found, f_found = values, f
+                if log:
+                    log(f"  the fitted surface's minimum: {f:.4f} (least evaluated {cache[best_conf]:.4f})")
+            elif log:
+                log(f"  the fitted surface's minimum replayed at {f:.4f}, worse than the least evaluated "
+                    f"{cache[best_conf]:.4f} by more than twice its scatter ({spread:.4f}): kept the least")
+        elif log:
+            log("  no quadratic surface fits the evaluations (R^2 < 0.5): kept the least evaluated")
     if polish_evaluations > 0 and len(params) > 1:
         found, f_found = compass_search(params, evaluate, found, f_found, budget=polish_evaluations,
                                         step=sigma / 2, min_gain=polish_min_gain, log=log)
@@ -273,32 +293,6 @@ def compass_search(params: list[FitParameter], evaluate, start: list[float], f_s
         else:
             step /= 2
     return [p.from_unit(u) for p, u in zip(params, x, strict=True)], fx
-
-
-def _smoothed(params, cache, best_conf, values_of, evaluate, smooth, log) -> tuple[list[float], float]:
-    """The least evaluated values, or with `smooth` the fitted surface's minimum (see `search`)."""
-    fitted = values_of(best_conf)
-    if smooth and params:
-        xs = [[p.to_unit(v) for p, v in zip(params, values_of(conf), strict=True)] for conf in cache]
-        found = surface_minimum(np.array(xs), np.array(list(cache.values())))
-        if found is not None:
-            u, spread = found
-            values = [p.from_unit(x) for p, x in zip(params, u, strict=True)]
-            (f,) = evaluate([values])
-            # the surface's minimum, with its own replay's objective: not the least of many
-            # noisy evaluations, which is biased low (the winner's curse); unless the replay
-            # there is worse than the least by more than twice the surface's scatter (the
-            # objective is not a bowl there: a step, a cliff)
-            if f <= cache[best_conf] + 2 * spread:
-                if log:
-                    log(f"  the fitted surface's minimum: {f:.4f} (least evaluated {cache[best_conf]:.4f})")
-                return values, f
-            if log:
-                log(f"  the fitted surface's minimum replayed at {f:.4f}, worse than the least evaluated "
-                    f"{cache[best_conf]:.4f} by more than twice its scatter ({spread:.4f}): kept the least")
-        elif log:
-            log("  no quadratic surface fits the evaluations (R^2 < 0.5): kept the least evaluated")
-    return fitted, cache[best_conf]
 
 
 def surface_minimum(x: np.ndarray, f: np.ndarray, *, min_r2: float = 0.5) -> tuple[np.ndarray, float] | None:

@@ -324,13 +324,16 @@ def _span(dps: list[str]) -> str:
     return ", ".join(dps) if len(dps) <= 6 else ", ".join(dps[:5]) + f" and {len(dps) - 5} more"
 
 
-def _check_replayable(registry) -> None:
-    """Every candidate is replayed by `executor.run_task`, which loads its plugins from the
-    installed entry points (in this process or a worker's); a rule set registered in this
+def _check_replayable(case: Case, registry) -> None:
+    """Every rule set the diagnosis replays (the case's own and the candidates) is replayed by
+    `executor.run_task`, which loads plugins from the installed entry points
+    (`executor.replay_registry`, in this process or a worker's); one registered in this
     process alone would be proposed and then be unknown to the replays."""
-    from .executor import _task_registry
+    from .engine import instantiate_rules
+    from .executor import replay_registry
 
-    only_here = sorted(set(registry.rule_sets) - set(_task_registry().rule_sets))
+    replayed = {r.name for r in instantiate_rules(case, registry)} | {c.name for c in candidate_rules(case, registry)}
+    only_here = sorted(replayed - set(replay_registry().rule_sets))
     if only_here:
         raise ValueError(f"rule set(s) {only_here} are registered in this process only; the diagnosis's "
                          "replays load plugins from installed entry points (install the plugin as a "
@@ -348,7 +351,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     say = log or (lambda _m: None)
     executor = executor or SerialExecutor()
     registry = registry or load_registry()
-    _check_replayable(registry)
+    _check_replayable(case, registry)
     seed = int(case.config["seed"] if seed is None else seed)
     path, K = str(case.path), realisations
     dps, sched = case.drawpoints, case.schedule

@@ -86,7 +86,7 @@ def _load(case_path: str, overrides: tuple[str, ...]):
 
 
 @functools.lru_cache(maxsize=1)
-def _task_registry():
+def replay_registry():
     """One plugin registry per worker process: finding the entry points takes about 9 ms, a
     tenth of a small sector's replay, and the diagnosis replays hundreds of them. The
     registry holds plugin modules and classes; a run's rule sets are instances of its own."""
@@ -106,7 +106,7 @@ def run_task(task: RunTask) -> TaskResult:
         case = copy.copy(case)
         first = np.sort(case.schedule["shift"].unique())[: task.shifts]
         case.schedule = case.schedule[case.schedule["shift"] <= first[-1]].reset_index(drop=True)
-    result = simulate(case, seed=task.seed, threads=1, registry=_task_registry())
+    result = simulate(case, seed=task.seed, threads=1, registry=replay_registry())
     draw = result.draw[TASK_COLUMNS].copy()
     ev = result.events
     entries = ev.loc[ev["kind"] == "dilution_entry", ["shift", "drawpoint", "value"]].reset_index(drop=True)

@@ -381,19 +381,20 @@ def test_refine_scope_takes_the_best_single_move_while_it_gains(monkeypatch):
 
 
 def test_a_rule_set_registered_in_this_process_only_is_refused_before_any_replay(small_case):
-    """The replays load plugins from the installed entry points; a rule set registered inline
-    would be proposed as a candidate and then be unknown to them, so it is refused at once."""
+    """The replays load plugins from the installed entry points; a candidate registered inline
+    would be proposed and then be unknown to them, so it is refused at once."""
     from caveflow.core.diagnose import diagnose
     from caveflow.core.hookspecs import hookimpl
     from caveflow.core.registry import load_registry
-    from caveflow.core.rules import RuleSet
+    from caveflow.core.rules import Parameter, RuleSet
 
     class InlineOnly(RuleSet):
-        """Test rule."""
+        """Test rule: a candidate, having a parameter to fit."""
 
         name = "inline_only"
         summary = "does nothing"
         source = "test fixture"
+        parameters = (Parameter("reach_m", "m", default=1.0, lower=0.0, upper=5.0, doc="test", fittable=True),)
 
     class Plugin:
         @hookimpl

@@ -19,7 +19,8 @@ did not see.
   or Dask); integer parameters are rounded, and equal candidates are replayed once. One
   parameter alone is searched on nested grids of 8 points (each round within a grid step of
   the best), also a round at a time. The diagnosis polishes a fit of two or more
-  parameters with a compass search (`compass_search`) after CMA-ES.
+  parameters with a compass search (`compass_search`) after CMA-ES, then keeps the best of
+  the few best evaluations re-evaluated on fresh realisations (`reselect_elite`).
 * Reported: the parameters before and after, and the error before and after on the
   calibration shifts and on the held-out shifts (full replays of the base and the fitted
   model). The fitted values are written as a `case.toml` fragment.
@@ -172,6 +173,7 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
            objective, *, n_shifts: int | None = None, base_overrides: tuple[str, ...] = (),
            max_evaluations: int = 60, popsize: int | None = None, start: list[float] | None = None,
            sigma: float = 0.3, smooth: bool = False, polish_evaluations: int = 0, polish_min_gain: float = 0.0,
+           reselect: int = 0, reselect_realisations: int = 0,
            log=None) -> tuple[list[float], float, list[dict[str, Any]]]:
     """Minimise `objective(ensemble)` over `params` (see the module docstring for the
     search), each candidate an ensemble of `realisations` replays of the first `n_shifts`
@@ -183,7 +185,10 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
     quadratic fits well enough. With `polish_evaluations` (two or more parameters), the
     values found are then polished by a compass search (`compass_search`) of that many
     more evaluations, a move kept only where it lowers the objective by more than
-    `polish_min_gain`."""
+    `polish_min_gain`. With `reselect` (2 or more) and `reselect_realisations`, the values
+    returned are chosen among the `reselect` best configurations evaluated (and the values
+    found) by their objective on that many fresh realisations (`reselect_elite`); the
+    objective returned is still the one on the search's own realisations."""
     import cma
 
     cache: dict[tuple[str, ...], float] = {}
@@ -197,7 +202,8 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
             for conf, ens in zip(todo, run_ensembles(case_path, seed, realisations, list(todo), executor, n_shifts),
                                  strict=True):
                 cache[conf] = float(objective(ens))
-                history.append({"overrides": list(conf[len(base_overrides):]), "objective": cache[conf]})
+                history.append({"overrides": list(conf[len(base_overrides):]), "objective": cache[conf],
+                                "realisations": realisations})
                 if log:
                     log(f"  {' '.join(conf[len(base_overrides):])}: {cache[conf]:.4f}")
         return [cache[c] for c in confs]
@@ -256,7 +262,52 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
     if polish_evaluations > 0 and len(params) > 1:
         found, f_found = compass_search(params, evaluate, found, f_found, budget=polish_evaluations,
                                         step=sigma / 2, min_gain=polish_min_gain, log=log)
+    if reselect > 1 and reselect_realisations > 0 and len(cache) > 1:
+        evaluate([found])  # in the cache already: the key of its configuration
+        found_conf = tuple(base_overrides) + overrides_for(params, found)
+        # one configuration per objective value: values that give the same objective on K
+        # replays give the same replays (a width cap between two rings of cells, an integer
+        # rounded alike), and re-evaluating one of them is enough
+        elite, seen = [], []
+        for conf in [found_conf] + sorted(cache, key=cache.get):
+            if len(elite) < reselect and all(abs(cache[conf] - f) > 1e-9 for f in seen):
+                elite.append(conf)
+                seen.append(cache[conf])
+        fresh = reselect_elite(case_path, seed, reselect_realisations, executor, elite, objective, n_shifts, log=log)
+        history += [{"overrides": list(c[len(base_overrides):]), "objective": f, "realisations": reselect_realisations,
+                     "reselect": True} for c, f in zip(elite, fresh, strict=True)]
+        pick = elite[int(np.argmin(fresh))]
+        found, f_found = values_of(pick), cache[pick]
     return found, f_found, history
+
+
+# the fresh realisations of `reselect_elite` start from the case seed plus this: a set
+# disjoint from the search's own (case seed + 0) and from the confusion benchmark's
+# independent judge (+ 1, `proving.EVAL_SEED_OFFSET`)
+RESELECT_SEED_OFFSET = 2
+
+
+def reselect_elite(case_path: str, seed: int, realisations: int, executor: Executor, elite: list[tuple[str, ...]],
+                   objective, n_shifts: int | None, *, log=None) -> list[float]:
+    """The `objective` of each configuration of `elite` (override tuples) on `realisations`
+    replays with seeds the search never used (from the case seed plus
+    `RESELECT_SEED_OFFSET`): `search` keeps the least (the first, its incumbent, on a tie).
+
+    A search on K realisations with common random numbers minimises one fixed, rough function
+    of the parameters: a walk rerouted by a small change of a parameter is a new draw of its
+    noise, and the least of many evaluations is biased low by that noise (the winner's curse;
+    re-evaluating the best candidates on fresh samples is the standard remedy in noisy
+    optimisation, e.g. Jin & Branke 2005, IEEE Trans. Evol. Comput. 9(3)). For a weak effect
+    the noise is as large as the differences the fit looks for: in blind brow-wear seed 12,
+    worn-brow rates from 1.6 to 4.7 m/kt scored 276-341 on the fit's 4 realisations, in no
+    order, while on 16 others the true 3.87 m/kt scored 288 and the fit's 2.58 m/kt 301, and
+    the held-out grade deviance was 17 for the truth and 40 for the fit (25 without wear)."""
+    fresh = [float(objective(e)) for e in
+             run_ensembles(case_path, seed + RESELECT_SEED_OFFSET, realisations, elite, executor, n_shifts)]
+    if log:
+        log(f"  re-selected on {realisations} fresh realisations: "
+            + ", ".join(f"{f:.1f}" for f in fresh) + f" -> #{int(np.argmin(fresh)) + 1} of {len(elite)}")
+    return fresh
 
 
 def compass_search(params: list[FitParameter], evaluate, start: list[float], f_start: float, *, budget: int,

@@ -21,13 +21,14 @@ random numbers, so configurations differ by their physics, not their luck):
    located drawpoints and the neighbourhoods of the drawpoints furthest out of bounds) are
    tried at the same few points spread over its parameters' ranges (`halton`: three for one
    parameter, two a parameter for more). The best `FIT_TOP` alternatives at those points are
-   each fitted and the better fit kept: a scope list is first refined one drawpoint at a
+   each fitted and the better fit on 2K fresh realisations kept: a scope list is first refined one drawpoint at a
    time (one added from its ring or one taken out, while that lowers the deviance by more
    than `SCOPE_MIN_GAIN`: the drawpoints out of bounds are a mechanism's core, its edge often
    is not), then its `diagnosis_parameters` are fitted (`calibrate.search` from the best
    probe, its first step the rule's `diagnosis_step`, ending at the minimum of a quadratic
-   fitted to the evaluations where one fits), and the scope refined again at the fitted
-   values (`refine_scope`), all to minimise the
+   fitted to the evaluations where one fits, polished by a compass search, and re-selected
+   among the best evaluations by their deviance on 2K fresh realisations), and the scope
+   refined again at the fitted values (`refine_scope`), all to minimise the
    deviance D of the calibration bins: their chi-square on the baseline's scale (its spread
    and the recordings' noise, so every configuration is judged on one scale; on its own
    spread, K = 4 is too few to trust bins where the realisations agree). Its evidence is the
@@ -69,6 +70,7 @@ from .calibrate import (
     fittable_parameters,
     halton,
     overrides_for,
+    reselect_elite,
     search,
     split_shifts,
 )
@@ -109,6 +111,10 @@ SMOOTH = True
 # brow-wear seed 12 its pass (1.20 / 1.22 -> -1.63 / -2.42: the rate traded against the width
 # cap, which the calibration shifts leave unpinned; a gain of 6 gave the same fit)
 POLISH_MIN_GAIN = 2.0
+# and last, the values kept are re-selected among the RESELECT best evaluated (the fit's own
+# among them) by their deviance on twice K fresh realisations (`calibrate.reselect_elite`):
+# on K = 4 a weak effect's deviance is as rough as the differences the fit looks for
+RESELECT = 4
 
 
 @dataclass
@@ -390,8 +396,9 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             base_start = base_probes[int(np.argmin(chis))]
     fitted, chi_fit, hist = search(path, seed, K, executor, base_params, chi2_cal, n_shifts=n_fit, start=base_start,
                                    max_evaluations=max_evaluations, smooth=SMOOTH, polish_evaluations=max_evaluations,
-                                   polish_min_gain=POLISH_MIN_GAIN, log=say)
-    runs += K * len(hist)
+                                   polish_min_gain=POLISH_MIN_GAIN, reselect=RESELECT, reselect_realisations=2 * K,
+                                   log=say)
+    runs += sum(h["realisations"] for h in hist)
     # miscalibration is an explanation like the mechanisms, on the same footing: its
     # evidence is the refit's gain over the case as given (on which the mechanisms are fitted)
     refit_overrides = overrides_for(base_params, fitted)
@@ -435,8 +442,9 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
                                     base_overrides=_option_overrides(cls.name, chosen),
                                     max_evaluations=max_evaluations, start=start, sigma=cls.diagnosis_step,
                                     smooth=SMOOTH, polish_evaluations=max_evaluations,
-                                    polish_min_gain=POLISH_MIN_GAIN, log=say)
-            runs += K * len(h)
+                                    polish_min_gain=POLISH_MIN_GAIN, reselect=RESELECT,
+                                    reselect_realisations=2 * K, log=say)
+            runs += sum(e["realisations"] for e in h)
             evals += len(h)
             # 4c. and refined again at the fitted values: the probe's rate and width are not
             # the fit's, and a scope right for one is not for the other (blind brow-wear seed
@@ -447,7 +455,17 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
                                                       dps, chi2_cal, (path, seed, K, executor, n_fit), say)
             n_choices, evals, runs = n_choices + tried, evals + tried, runs + n_runs
             fits.append((chi, chosen, values))
-        chi, chosen, values = min(fits, key=lambda f: f[0])
+        # the better fit on 2K fresh realisations: on the fit's own K, each fit's deviance is
+        # the least of its evaluations and of its scope moves, biased low by their noise
+        confs = list(dict.fromkeys(_option_overrides(cls.name, ch) + overrides_for(params, v) for _, ch, v in fits))
+        if len(confs) > 1:
+            fresh = reselect_elite(path, seed, 2 * K, executor, confs, chi2_cal, n_fit, log=say)
+            runs, evals = runs + 2 * K * len(confs), evals + len(confs)
+            best = confs[int(np.argmin(fresh))]
+            chi, chosen, values = next(f for f in fits if _option_overrides(cls.name, f[1]) +
+                                       overrides_for(params, f[2]) == best)
+        else:
+            chi, chosen, values = min(fits, key=lambda f: f[0])
         fixed = _option_overrides(cls.name, chosen)
         k = len(params) + (1 if n_choices > 1 else 0)
         # a choice among A alternatives (the scope moves tried among them) costs ln A more

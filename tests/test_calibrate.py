@@ -129,3 +129,66 @@ def test_compass_search_walks_down_a_narrow_valley_within_its_budget():
     calls.clear()
     same, f_same = compass_search(params, evaluate, start, f0, budget=60, step=0.15, min_gain=f0)
     assert same == start and f_same == f0 and sum(calls) <= 60
+
+
+class _EchoExecutor:
+    """Returns the replay tasks it is given, unrun: the objective below reads their seeds."""
+
+    name = "echo"
+
+    def map(self, fn, items):
+        return list(items)
+
+    def close(self):
+        pass
+
+
+def _rough_bowl(salt: int, sd: float = 30.0):
+    """A bowl, 100 (x - 0.6)^2, plus the mean over an ensemble's realisations of a noise fixed
+    by (salt, the realisation's seed, x): common random numbers, yet each x a new draw, as a
+    rerouted walk is (sd 30 per realisation, 15 on 4: larger than the bowl's 36 over [0, 1])."""
+    def objective(ens):
+        x = float(ens.overrides[-1].split("=")[1])
+        noise = [np.random.default_rng([salt, t.seed, round(x * 1e4)]).normal(0, sd) for t in ens.results]
+        return 100 * (x - 0.6) ** 2 + float(np.mean(noise))
+    return objective
+
+
+def test_reselecting_the_best_evaluations_on_fresh_realisations_beats_the_least_evaluated():
+    """The least of many rough evaluations is biased by their noise (the winner's curse); the
+    best four re-evaluated on 8 fresh realisations land nearer the bowl's minimum on average,
+    over 60 draws of the noise. The re-evaluations are in the history, with their realisations,
+    and the objective returned is the one on the search's own realisations."""
+    from caveflow.core.calibrate import FitParameter, search
+
+    params = [FitParameter("a.x", 0.0, 1.0, 0.1)]
+    err_least, err_reselected = [], []
+    for salt in range(60):
+        (x0,), _, _ = search("case", 7, 4, _EchoExecutor(), params, _rough_bowl(salt), max_evaluations=12)
+        (x1,), f1, hist = search("case", 7, 4, _EchoExecutor(), params, _rough_bowl(salt), max_evaluations=12,
+                                 reselect=4, reselect_realisations=8)
+        err_least.append(abs(x0 - 0.6))
+        err_reselected.append(abs(x1 - 0.6))
+        fresh = [h for h in hist if h.get("reselect")]
+        assert len(fresh) == 4 and all(h["realisations"] == 8 for h in fresh)
+        own = {h["overrides"][0]: h["objective"] for h in hist if not h.get("reselect")}
+        assert f1 == own[f"a.x={x1}"] and all(h["realisations"] == 4 for h in hist if not h.get("reselect"))
+    assert np.mean(err_reselected) < 0.8 * np.mean(err_least), (np.mean(err_reselected), np.mean(err_least))
+
+
+def test_configurations_that_tie_on_the_search_realisations_are_re_evaluated_once():
+    """Values that replay alike (a cap between two rings of cells) tie exactly on the search's
+    realisations: the re-selection takes one of each objective value, so its fresh replays
+    go to configurations that differ."""
+    from caveflow.core.calibrate import FitParameter, search
+
+    def stepped(ens):  # four plateaus in x, noise fixed by the plateau and the seeds
+        level = int(float(ens.overrides[-1].split("=")[1]) * 3.999)
+        noise = [np.random.default_rng([level, t.seed]).normal(0, 1) for t in ens.results]
+        return float((level - 2) ** 2 + np.mean(noise))
+
+    _, _, hist = search("case", 7, 4, _EchoExecutor(), [FitParameter("a.x", 0.0, 1.0, 0.1)], stepped,
+                        max_evaluations=12, reselect=4, reselect_realisations=8)
+    own = {h["overrides"][0]: h["objective"] for h in hist if not h.get("reselect")}
+    elite = [own[h["overrides"][0]] for h in hist if h.get("reselect")]
+    assert len(elite) == 4 and len(set(elite)) == 4

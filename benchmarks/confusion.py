@@ -12,6 +12,7 @@ short of it by more than the gap's bootstrap spread, and every trial;
 `--markdown` also prints the matrix as the README shows it.
 
 Usage: python benchmarks/confusion.py [--trials 5] [--workers 2] [--quick] [--classes a,b]
+       [--first-seed N] [--markdown] [--records trials.jsonl]
 `--quick` is the CI-sized version: one trial per class on a smaller sector, 3 realisations.
 """
 
@@ -94,6 +95,9 @@ def main() -> None:
     ap.add_argument("--classes", default=",".join(CLASSES), help="comma-separated classes to run")
     ap.add_argument("--markdown", action="store_true", help="also print the matrix as a Markdown table")
     ap.add_argument("--first-seed", type=int, default=1, help="seed of the first trial (trial t uses first + t)")
+    ap.add_argument("--records", type=Path, default=None,
+                    help="append each trial's record to this file (JSON lines) as it ends: a long run stopped "
+                         "early keeps the trials it finished")
     a = ap.parse_args()
     kw = QUICK if a.quick else FULL
     trials_per = 1 if a.quick else a.trials
@@ -109,6 +113,9 @@ def main() -> None:
                     seed = a.first_seed + t
                     trial = run_trial(cls, seed, Path(tmp) / f"{cls}_{seed}", ex, **kw)
                     trials.append(trial)
+                    if a.records:
+                        with a.records.open("a") as f:
+                            f.write(json.dumps(trial_record(trial), default=str) + "\n")
                     print(f"{cls} seed {seed}: verdict {trial.verdict} ({trial.wall_s:.0f} s)", file=sys.stderr)
     finally:
         ex.close()

@@ -95,11 +95,16 @@ def main() -> None:
     ap.add_argument("--classes", default=",".join(CLASSES), help="comma-separated classes to run")
     ap.add_argument("--markdown", action="store_true", help="also print the matrix as a Markdown table")
     ap.add_argument("--first-seed", type=int, default=1, help="seed of the first trial (trial t uses first + t)")
+    ap.add_argument("--reselect", type=int, default=None,
+                    help="re-select each fit among its N best evaluations on fresh realisations "
+                         "(diagnose's `reselect`; default: diagnose's RESELECT, off)")
     ap.add_argument("--records", type=Path, default=None,
                     help="append each trial's record to this file (JSON lines) as it ends: a long run stopped "
                          "early keeps the trials it finished")
     a = ap.parse_args()
-    kw = QUICK if a.quick else FULL
+    kw = dict(QUICK if a.quick else FULL)
+    if a.reselect is not None:
+        kw["reselect"] = a.reselect
     trials_per = 1 if a.quick else a.trials
     classes = [c for c in a.classes.split(",") if c]
     interrupt_on_sigterm()  # killed, it still closes its worker pool (`finally` below)

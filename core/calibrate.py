@@ -19,8 +19,9 @@ did not see.
   or Dask); integer parameters are rounded, and equal candidates are replayed once. One
   parameter alone is searched on nested grids of 8 points (each round within a grid step of
   the best), also a round at a time. The diagnosis polishes a fit of two or more
-  parameters with a compass search (`compass_search`) after CMA-ES, then keeps the best of
-  the few best evaluations re-evaluated on fresh realisations (`reselect_elite`).
+  parameters with a compass search (`compass_search`) after CMA-ES; asked to (`reselect`),
+  it then keeps the best of its few best evaluations re-evaluated on fresh realisations
+  (`reselect_elite`).
 * Reported: the parameters before and after, and the error before and after on the
   calibration shifts and on the held-out shifts (full replays of the base and the fitted
   model). The fitted values are written as a `case.toml` fragment.

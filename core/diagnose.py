@@ -21,13 +21,14 @@ random numbers, so configurations differ by their physics, not their luck):
    located drawpoints and the neighbourhoods of the drawpoints furthest out of bounds) are
    tried at the same few points spread over its parameters' ranges (`halton`: three for one
    parameter, two a parameter for more). The best `FIT_TOP` alternatives at those points are
-   each fitted and the better fit on 2K fresh realisations kept: a scope list is first refined one drawpoint at a
-   time (one added from its ring or one taken out, while that lowers the deviance by more
+   each fitted and the better fit kept (with `reselect`, the better on 2K fresh
+   realisations): a scope list is first refined one drawpoint at a time (one added from its ring or one taken out, while that lowers the deviance by more
    than `SCOPE_MIN_GAIN`: the drawpoints out of bounds are a mechanism's core, its edge often
    is not), then its `diagnosis_parameters` are fitted (`calibrate.search` from the best
    probe, its first step the rule's `diagnosis_step`, ending at the minimum of a quadratic
-   fitted to the evaluations where one fits, polished by a compass search, and re-selected
-   among the best evaluations by their deviance on 2K fresh realisations), and the scope
+   fitted to the evaluations where one fits, polished by a compass search, and with
+   `reselect` re-selected among the best evaluations by their deviance on 2K fresh
+   realisations), and the scope
    refined again at the fitted values (`refine_scope`), all to minimise the
    deviance D of the calibration bins: their chi-square on the baseline's scale (its spread
    and the recordings' noise, so every configuration is judged on one scale; on its own
@@ -111,10 +112,15 @@ SMOOTH = True
 # brow-wear seed 12 its pass (1.20 / 1.22 -> -1.63 / -2.42: the rate traded against the width
 # cap, which the calibration shifts leave unpinned; a gain of 6 gave the same fit)
 POLISH_MIN_GAIN = 2.0
-# and last, the values kept are re-selected among the RESELECT best evaluated (the fit's own
-# among them) by their deviance on twice K fresh realisations (`calibrate.reselect_elite`):
-# on K = 4 a weak effect's deviance is as rough as the differences the fit looks for
-RESELECT = 4
+# `diagnose(reselect=N)`, N of 2 or more, re-selects a fit's values among its N best
+# evaluations (the fit's own among them) by their deviance on twice K fresh realisations
+# (`calibrate.reselect_elite`), and the better of the FIT_TOP fits the same way: on K = 4 a
+# weak effect's deviance is as rough as the differences the fit looks for. Off by default
+# until measured over a whole confusion set: with N = 4, blind brow-wear seed 12 went from
+# -1.63 / -2.42 of the held-out gap closed to 1.20 / 1.22 and seed 2 closed 1.10, but seed
+# 1 fell to 0.47 / 0.66 (0.8 or more before), and the CI-sized confusion test ran about
+# twice as long (stop 23, 2026-12-17)
+RESELECT = 0
 
 
 @dataclass
@@ -348,9 +354,10 @@ def _check_replayable(case: Case, registry) -> None:
 
 def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed: int | None = None,
              executor: Executor | None = None, fit_fraction: float = 0.7, max_evaluations: int = 12,
-             fit_top: int = FIT_TOP, registry=None, log=None) -> Diagnosis:
+             fit_top: int = FIT_TOP, reselect: int = RESELECT, registry=None, log=None) -> Diagnosis:
     """Run the diagnosis of `case` against `recorded` (module docstring). `fit_top`: how many
-    of a candidate's alternatives are fitted (the best at the probes; default `FIT_TOP`)."""
+    of a candidate's alternatives are fitted (the best at the probes; default `FIT_TOP`);
+    `reselect`: see `RESELECT`."""
     from .registry import load_registry
 
     t0 = time.perf_counter()
@@ -396,7 +403,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             base_start = base_probes[int(np.argmin(chis))]
     fitted, chi_fit, hist = search(path, seed, K, executor, base_params, chi2_cal, n_shifts=n_fit, start=base_start,
                                    max_evaluations=max_evaluations, smooth=SMOOTH, polish_evaluations=max_evaluations,
-                                   polish_min_gain=POLISH_MIN_GAIN, reselect=RESELECT, reselect_realisations=2 * K,
+                                   polish_min_gain=POLISH_MIN_GAIN, reselect=reselect, reselect_realisations=2 * K,
                                    log=say)
     runs += sum(h["realisations"] for h in hist)
     # miscalibration is an explanation like the mechanisms, on the same footing: its
@@ -442,7 +449,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
                                     base_overrides=_option_overrides(cls.name, chosen),
                                     max_evaluations=max_evaluations, start=start, sigma=cls.diagnosis_step,
                                     smooth=SMOOTH, polish_evaluations=max_evaluations,
-                                    polish_min_gain=POLISH_MIN_GAIN, reselect=RESELECT,
+                                    polish_min_gain=POLISH_MIN_GAIN, reselect=reselect,
                                     reselect_realisations=2 * K, log=say)
             runs += sum(e["realisations"] for e in h)
             evals += len(h)
@@ -458,7 +465,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         # the better fit on 2K fresh realisations: on the fit's own K, each fit's deviance is
         # the least of its evaluations and of its scope moves, biased low by their noise
         confs = list(dict.fromkeys(_option_overrides(cls.name, ch) + overrides_for(params, v) for _, ch, v in fits))
-        if len(confs) > 1:
+        if len(confs) > 1 and reselect > 1:
             fresh = reselect_elite(path, seed, 2 * K, executor, confs, chi2_cal, n_fit, log=say)
             runs, evals = runs + 2 * K * len(confs), evals + len(confs)
             best = confs[int(np.argmin(fresh))]

@@ -41,7 +41,7 @@ import pandas as pd
 from .calibrate import split_shifts
 from .case import load_case
 from .compare import measured_scales
-from .diagnose import EVIDENCE_MIN, FIT_TOP, HOLDOUT_MIN, _bic, diagnose
+from .diagnose import EVIDENCE_MIN, FIT_TOP, HOLDOUT_MIN, RESELECT, _bic, diagnose
 from .diagnose import _errors as errors
 from .ensemble import Ensemble, run_ensembles
 from .executor import Executor
@@ -152,7 +152,7 @@ def _gap(before: float | None, after: float | None, floor: float | None, min_gap
 
 def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, realisations: int = 4,
               max_evaluations: int = 12, case_kw: dict[str, Any] | None = None, fit_top: int = FIT_TOP,
-              eval_realisations: int = EVAL_REALISATIONS) -> Trial:
+              eval_realisations: int = EVAL_REALISATIONS, reselect: int = RESELECT) -> Trial:
     """One blind trial (module docstring), in `folder`. The held-out errors of the baseline,
     the fitted and the true model are measured on `eval_realisations` (2 or more)
     realisations of each, with seeds the diagnosis never used."""
@@ -166,7 +166,7 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     case = load_case(case_dir, ['tables.recorded="recorded.csv"'])
     rec = case.recorded
     d = diagnose(case, rec, realisations=realisations, executor=executor, max_evaluations=max_evaluations,
-                 fit_fraction=FIT_FRACTION, fit_top=fit_top)
+                 fit_fraction=FIT_FRACTION, fit_top=fit_top, reselect=reselect)
     r = d.report
     fit_shifts, held = split_shifts(rec, FIT_FRACTION)
     scales = measured_scales(rec[rec["shift"].isin(fit_shifts)])

@@ -109,8 +109,9 @@ SMOOTH = True
 # 2 CMA-ES's 12 never left the best probe, in a narrow valley of rate and back height
 # (calibration deviance 1,066; the truth's about 794); the compass reached 817 and the
 # held-out gap closed rose from 0.43 / 0.44 to 0.68 / 0.69 (grade / dilution). It cost blind
-# brow-wear seed 12 its pass (1.20 / 1.22 -> -1.63 / -2.42: the rate traded against the width
-# cap, which the calibration shifts leave unpinned; a gain of 6 gave the same fit)
+# brow-wear seed 12 its pass (1.20 / 1.22 -> -1.63 / -2.42; a gain of 6 gave the same fit):
+# its 2.58 m/kt beat the truth's 3.87 on the fit's 4 realisations, and lost on 16 others
+# (calibration deviance 301 against 288), so it followed their noise (see RESELECT)
 POLISH_MIN_GAIN = 2.0
 # `diagnose(reselect=N)`, N of 2 or more, re-selects a fit's values among its N best
 # evaluations (the fit's own among them) by their deviance on twice K fresh realisations
@@ -118,8 +119,8 @@ POLISH_MIN_GAIN = 2.0
 # weak effect's deviance is as rough as the differences the fit looks for. Off by default
 # until measured over a whole confusion set: with N = 4, blind brow-wear seed 12 went from
 # -1.63 / -2.42 of the held-out gap closed to 1.20 / 1.22 and seed 2 closed 1.10, but seed
-# 1 fell to 0.47 / 0.66 (0.8 or more before), and the CI-sized confusion test ran about
-# twice as long (stop 23, 2026-12-17)
+# 1 fell to 0.47 / 0.66 (0.8 or more before); a fresh-clone `make test` took 16 % longer
+# (949 s against 821 s, 2026-12-17)
 RESELECT = 0
 
 

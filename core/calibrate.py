@@ -300,9 +300,10 @@ def reselect_elite(case_path: str, seed: int, realisations: int, executor: Execu
     re-evaluating the best candidates on fresh samples is the standard remedy in noisy
     optimisation, e.g. Jin & Branke 2005, IEEE Trans. Evol. Comput. 9(3)). For a weak effect
     the noise is as large as the differences the fit looks for: in blind brow-wear seed 12,
-    worn-brow rates from 1.6 to 4.7 m/kt scored 276-341 on the fit's 4 realisations, in no
-    order, while on 16 others the true 3.87 m/kt scored 288 and the fit's 2.58 m/kt 301, and
-    the held-out grade deviance was 17 for the truth and 40 for the fit (25 without wear)."""
+    worn-brow rates from 1.6 to 4.7 m/kt scored 276-369 on the fit's 4 realisations (cap 8 m,
+    the true scope), in no order, while on 16 others the true 3.87 m/kt scored 288 and the
+    fit's 2.58 m/kt 301, and the held-out grade deviance was 17 for the truth and 40 for the
+    fit (25 without wear)."""
     fresh = [float(objective(e)) for e in
              run_ensembles(case_path, seed + RESELECT_SEED_OFFSET, realisations, elite, executor, n_shifts)]
     if log:

@@ -119,7 +119,7 @@ POLISH_MIN_GAIN = 2.0
 # weak effect's deviance is as rough as the differences the fit looks for. Off by default
 # until measured over a whole confusion set: with N = 4, blind brow-wear seed 12 went from
 # -1.63 / -2.42 of the held-out gap closed to 1.20 / 1.22, seeds 2 and 3 passed, but seed
-# 1 fell to 0.47 / 0.66 (0.8 or more before); a fresh-clone `make test` took 16 % longer
+# 1 fell to 0.47 / 0.66 (a pass before); a fresh-clone `make test` took 16 % longer
 # (949 s against 821 s, 2026-12-17)
 RESELECT = 0
 

@@ -264,7 +264,7 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
         found, f_found = compass_search(params, evaluate, found, f_found, budget=polish_evaluations,
                                         step=sigma / 2, min_gain=polish_min_gain, log=log)
     if reselect > 1 and reselect_realisations > 0 and len(cache) > 1:
-        evaluate([found])  # in the cache already: the key of its configuration
+        evaluate([found])  # a no-op: every value `found` can hold was evaluated, so it is a cache key
         found_conf = tuple(base_overrides) + overrides_for(params, found)
         # one configuration per objective value: values that give the same objective on K
         # replays give the same replays (a width cap between two rings of cells, an integer

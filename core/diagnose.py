@@ -22,14 +22,14 @@ random numbers, so configurations differ by their physics, not their luck):
    tried at the same few points spread over its parameters' ranges (`halton`: three for one
    parameter, two a parameter for more). The best `FIT_TOP` alternatives at those points are
    each fitted and the better fit kept (with `reselect`, the better on 2K fresh
-   realisations): a scope list is first refined one drawpoint at a time (one added from its ring or one taken out, while that lowers the deviance by more
-   than `SCOPE_MIN_GAIN`: the drawpoints out of bounds are a mechanism's core, its edge often
-   is not), then its `diagnosis_parameters` are fitted (`calibrate.search` from the best
+   realisations): a scope list is first refined one drawpoint at a time (one added from its
+   ring or one taken out, while that lowers the deviance by more than `SCOPE_MIN_GAIN`: the
+   drawpoints out of bounds are a mechanism's core, its edge often is not), then its `diagnosis_parameters` are fitted (`calibrate.search` from the best
    probe, its first step the rule's `diagnosis_step`, ending at the minimum of a quadratic
    fitted to the evaluations where one fits, polished by a compass search, and with
    `reselect` re-selected among the best evaluations by their deviance on 2K fresh
-   realisations), and the scope
-   refined again at the fitted values (`refine_scope`), all to minimise the
+   realisations), and the scope refined again at the fitted values (`refine_scope`), all to
+   minimise the
    deviance D of the calibration bins: their chi-square on the baseline's scale (its spread
    and the recordings' noise, so every configuration is judged on one scale; on its own
    spread, K = 4 is too few to trust bins where the realisations agree). Its evidence is the
@@ -466,13 +466,12 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             fits.append((chi, chosen, values))
         # the better fit on 2K fresh realisations: on the fit's own K, each fit's deviance is
         # the least of its evaluations and of its scope moves, biased low by their noise
-        confs = list(dict.fromkeys(_option_overrides(cls.name, ch) + overrides_for(params, v) for _, ch, v in fits))
-        if len(confs) > 1 and reselect > 1:
+        by_conf = {_option_overrides(cls.name, ch) + overrides_for(params, v): (c, ch, v) for c, ch, v in fits}
+        if len(by_conf) > 1 and reselect > 1:
+            confs = list(by_conf)
             fresh = reselect_elite(path, seed, 2 * K, executor, confs, chi2_cal, n_fit, log=say)
             runs, evals = runs + 2 * K * len(confs), evals + len(confs)
-            best = confs[int(np.argmin(fresh))]
-            chi, chosen, values = next(f for f in fits if _option_overrides(cls.name, f[1]) +
-                                       overrides_for(params, f[2]) == best)
+            chi, chosen, values = by_conf[confs[int(np.argmin(fresh))]]
         else:
             chi, chosen, values = min(fits, key=lambda f: f[0])
         fixed = _option_overrides(cls.name, chosen)

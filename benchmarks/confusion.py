@@ -12,7 +12,7 @@ short of it by more than the gap's bootstrap spread, and every trial;
 `--markdown` also prints the matrix as the README shows it.
 
 Usage: python benchmarks/confusion.py [--trials 5] [--workers 2] [--quick] [--classes a,b]
-       [--first-seed N] [--markdown] [--records trials.jsonl]
+       [--first-seed N | --seeds 4,12,35] [--markdown] [--records trials.jsonl]
 `--quick` is the CI-sized version: one trial per class on a smaller sector, 3 realisations.
 """
 
@@ -95,6 +95,9 @@ def main() -> None:
     ap.add_argument("--classes", default=",".join(CLASSES), help="comma-separated classes to run")
     ap.add_argument("--markdown", action="store_true", help="also print the matrix as a Markdown table")
     ap.add_argument("--first-seed", type=int, default=1, help="seed of the first trial (trial t uses first + t)")
+    ap.add_argument("--seeds", default=None,
+                    help="comma-separated trial seeds (instead of --trials and --first-seed), e.g. to rerun "
+                         "the trials a change should mend")
     ap.add_argument("--reselect", type=int, default=None,
                     help="re-select each fit among its N best evaluations on fresh realisations "
                          "(diagnose's `reselect`; default: diagnose's RESELECT, off)")
@@ -106,6 +109,8 @@ def main() -> None:
     if a.reselect is not None:
         kw["reselect"] = a.reselect
     trials_per = 1 if a.quick else a.trials
+    seeds = ([int(s) for s in a.seeds.split(",") if s] if a.seeds
+             else [a.first_seed + t for t in range(trials_per)])
     classes = [c for c in a.classes.split(",") if c]
     interrupt_on_sigterm()  # killed, it still closes its worker pool (`finally` below)
     ex = LocalExecutor(a.workers)
@@ -114,8 +119,7 @@ def main() -> None:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             for cls in classes:
-                for t in range(trials_per):
-                    seed = a.first_seed + t
+                for seed in seeds:
                     trial = run_trial(cls, seed, Path(tmp) / f"{cls}_{seed}", ex, **kw)
                     trials.append(trial)
                     if a.records:
@@ -125,7 +129,7 @@ def main() -> None:
     finally:
         ex.close()
     out = summarise(trials)
-    out["settings"] = {**kw, "trials_per_class": trials_per}
+    out["settings"] = {**kw, "trials_per_class": len(seeds), "seeds": seeds}
     out["wall_s"] = round(time.perf_counter() - t0, 1)
     out["trial_records"] = [trial_record(t) for t in trials]
     print(json.dumps(out, indent=1, default=str))

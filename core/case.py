@@ -28,6 +28,7 @@ The keys of `case.toml` (all optional except `[tables]`)::
 from __future__ import annotations
 
 import copy
+import json
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -214,34 +215,66 @@ def find_case_file(path: str | Path) -> Path:
     return p
 
 
-def load_case(path: str | Path, overrides: list[str] | None = None) -> Case:
-    """Read, resolve and validate the case at `path` (a folder or its case.toml)."""
+def read_config(path: str | Path, overrides: list[str] | None = None) -> tuple[Path, dict[str, Any]]:
+    """The case file at `path` (a folder or its case.toml) and its configuration: read, with
+    `overrides` applied, resolved and validated. No table is read."""
     toml_path = find_case_file(path)
     try:
         raw = tomllib.loads(toml_path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise CaseError(toml_path, f"not valid TOML: {exc}") from exc
     raw = apply_overrides(toml_path, raw, overrides or [])
-    config = resolve_config(toml_path, raw)
+    return toml_path, resolve_config(toml_path, raw)
+
+
+# the parts of a configuration that the tables are read with: where two configurations agree
+# on these, their tables are the same (`CaseTables.key`)
+TABLE_INPUTS = ("tables", "columns")
+GRID_TABLE_INPUTS = ("cell_size", "default_density")
+
+
+@dataclass
+class CaseTables:
+    """A case's tables, read and checked against each other: what a configuration's flow and
+    rule settings do not change, so a worker replaying many configurations of one case reads
+    them once (`executor._load`)."""
+
+    block_model: BlockModel
+    drawpoints: pd.DataFrame
+    schedule: pd.DataFrame
+    recorded: pd.DataFrame | None
+
+    @staticmethod
+    def key(toml_path: Path, config: dict[str, Any]) -> str:
+        """What the tables depend on: the configuration's table inputs and each named file's
+        size and modification time (so an edited file is read again)."""
+        files = {}
+        for name in sorted(config["tables"]):
+            f = toml_path.parent / str(config["tables"][name])
+            files[name] = (str(f), *((st.st_size, st.st_mtime_ns) if (st := _stat(f)) else ()))
+        inputs = {k: config[k] for k in TABLE_INPUTS} | {k: config["grid"][k] for k in GRID_TABLE_INPUTS}
+        return json.dumps([str(toml_path), inputs, files], sort_keys=True, default=str)
+
+
+def _stat(path: Path):
+    try:
+        return path.stat()
+    except OSError:
+        return None
+
+
+def read_tables(toml_path: Path, config: dict[str, Any]) -> CaseTables:
+    """Read the tables `config` names (relative to the case file) and check them against each
+    other and against the configuration's dilution materials."""
     folder = toml_path.parent
     cols = config["columns"]
     bm_path = folder / config["tables"]["block_model"]
     cell_size = tuple(config["grid"]["cell_size"]) if config["grid"]["cell_size"] else None
     bm = read_block_model(bm_path, cols["block_model"], cell_size, config["grid"]["default_density"])
-    geometry = bm.geometry
-
-    materials = set(bm.materials)
-    for m in config["dilution_materials"]:
-        if m not in materials:
-            raise CaseError(toml_path, f"dilution material '{m}' does not occur in the block model "
-                            f"(its materials: {sorted(materials)})", column="dilution_materials")
-        if m in (AIR_MATERIAL, SOLID_MATERIAL):
-            raise CaseError(toml_path, f"'{m}' is a cell state, not a dilution material",
-                            column="dilution_materials")
 
     dp_path = folder / config["tables"]["drawpoints"]
     dps = read_drawpoints(dp_path, cols["drawpoints"])
-    check_drawpoints_inside(dp_path, dps, geometry)
+    check_drawpoints_inside(dp_path, dps, bm.geometry)
 
     sched_path = folder / config["tables"]["schedule"]
     schedule = read_schedule(sched_path, cols["schedule"])
@@ -252,7 +285,31 @@ def load_case(path: str | Path, overrides: list[str] | None = None) -> Case:
         rec_path = folder / config["tables"]["recorded"]
         recorded = read_recorded(rec_path, cols["recorded"])
         check_references(rec_path, recorded, "drawpoint", set(dps["id"]), "drawpoint")
-    return Case(toml_path, config, bm, dps, schedule, recorded)
+    return CaseTables(bm, dps, schedule, recorded)
+
+
+def check_dilution_materials(toml_path: Path, config: dict[str, Any], bm: BlockModel) -> None:
+    """Every dilution material occurs in the block model and is a material, not a cell state."""
+    materials = set(bm.materials)
+    for m in config["dilution_materials"]:
+        if m not in materials:
+            raise CaseError(toml_path, f"dilution material '{m}' does not occur in the block model "
+                            f"(its materials: {sorted(materials)})", column="dilution_materials")
+        if m in (AIR_MATERIAL, SOLID_MATERIAL):
+            raise CaseError(toml_path, f"'{m}' is a cell state, not a dilution material",
+                            column="dilution_materials")
+
+
+def assemble_case(toml_path: Path, config: dict[str, Any], tables: CaseTables) -> Case:
+    """The case of `config` on `tables` (read with the same table inputs, `CaseTables.key`)."""
+    check_dilution_materials(toml_path, config, tables.block_model)
+    return Case(toml_path, config, tables.block_model, tables.drawpoints, tables.schedule, tables.recorded)
+
+
+def load_case(path: str | Path, overrides: list[str] | None = None) -> Case:
+    """Read, resolve and validate the case at `path` (a folder or its case.toml)."""
+    toml_path, config = read_config(path, overrides)
+    return assemble_case(toml_path, config, read_tables(toml_path, config))
 
 
 def check_drawpoints_inside(path: Path, dps: pd.DataFrame, geometry: GridGeometry) -> None:

@@ -78,11 +78,29 @@ class TaskResult:
     curve: pd.DataFrame | None = None  # with `task.curve`: the recovery curve (recovery_curve.parquet)
 
 
-@functools.lru_cache(maxsize=4)
 def _load(case_path: str, overrides: tuple[str, ...]):
-    from .case import load_case
+    """The case with `overrides`, its tables read once per worker for every configuration
+    that shares them (`_tables`): a diagnosis replays hundreds of configurations of one case,
+    and reading a small sector's tables (0.18-0.27 s) took as long as a replay of it. The
+    configuration (a few milliseconds) is read every time, so an edited case file counts."""
+    from .case import CaseTables, assemble_case, read_config
 
-    return load_case(case_path, list(overrides))
+    toml_path, config = read_config(case_path, list(overrides))
+    return assemble_case(toml_path, config, _tables(CaseTables.key(toml_path, config), toml_path, config))
+
+
+_TABLES: dict[str, Any] = {}
+TABLES_KEPT = 2  # cases whose tables a worker keeps (a mine's block model is large)
+
+
+def _tables(key: str, toml_path, config):
+    from .case import read_tables
+
+    if key not in _TABLES:
+        while len(_TABLES) >= TABLES_KEPT:
+            _TABLES.pop(next(iter(_TABLES)))
+        _TABLES[key] = read_tables(toml_path, config)
+    return _TABLES[key]
 
 
 @functools.lru_cache(maxsize=1)

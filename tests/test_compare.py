@@ -276,3 +276,32 @@ def test_a_killed_ensemble_closes_its_worker_processes(tiny, tmp_path):
     assert not left, "worker processes outlived the killed run"
     assert proc.returncode == 130 and "interrupted" in (tmp_path / "stderr.txt").read_text()
     assert not (tmp_path / "out").exists()  # nothing half-written where outputs go
+
+
+def test_a_worker_reads_a_cases_tables_once_for_all_its_configurations(tiny_case, monkeypatch):
+    """`executor._load`: configurations that differ in flow or rule settings share the tables
+    read for the first; a replay on shared tables is the replay on freshly read ones; an
+    edited table is read again."""
+    import caveflow.core.case as case_mod
+    from caveflow.core import executor
+    from caveflow.core.executor import run_task
+
+    reads = []
+    real = case_mod.read_tables
+    monkeypatch.setattr(case_mod, "read_tables", lambda *a: reads.append(a) or real(*a))
+    executor._TABLES.clear()
+    first = run_task(RunTask(str(tiny_case), 3, ("shut_off.max_pct_column=5",)))
+    other = run_task(RunTask(str(tiny_case), 3, ("flow.n=1.5",)))
+    assert len(reads) == 1
+    executor._TABLES.clear()
+    fresh = run_task(RunTask(str(tiny_case), 3, ("flow.n=1.5",)))
+    assert len(reads) == 2
+    pd.testing.assert_frame_equal(other.draw, fresh.draw)
+    assert not first.draw.equals(other.draw)  # the override took effect on the shared tables
+    sched = pd.read_csv(tiny_case / "schedule.csv")
+    sched["tonnes"] = sched["tonnes"] * 2
+    sched.to_csv(tiny_case / "schedule.csv", index=False)
+    os.utime(tiny_case / "schedule.csv", ns=(time.time_ns(), time.time_ns() + 10**9))
+    edited = run_task(RunTask(str(tiny_case), 3, ("flow.n=1.5",)))
+    assert len(reads) == 3
+    assert edited.draw["tonnes"].sum() > fresh.draw["tonnes"].sum()

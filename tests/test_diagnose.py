@@ -230,7 +230,9 @@ def test_fast_confusion_one_blind_trial_per_class(tmp_path):
     benchmarks/confusion.py)."""
     ex = LocalExecutor(2)
     try:
-        trials = [run_trial(cls, 1, tmp_path / cls, ex, realisations=3, max_evaluations=6, case_kw=TINY, fit_top=1)
+        # the held-out gap is not asserted here: 2 evaluation realisations (the least) of each model
+        trials = [run_trial(cls, 1, tmp_path / cls, ex, realisations=3, max_evaluations=6, case_kw=TINY, fit_top=1,
+                            eval_realisations=2)
                   for cls in CLASSES]
     finally:
         ex.close()

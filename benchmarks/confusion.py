@@ -12,7 +12,7 @@ short of it by more than the gap's bootstrap spread, and every trial;
 `--markdown` also prints the matrix as the README shows it.
 
 Usage: python benchmarks/confusion.py [--trials 5] [--workers 2] [--quick] [--classes a,b]
-       [--first-seed N | --seeds 4,12,35] [--markdown] [--records trials.jsonl]
+       [--first-seed N | --seeds 4,12,35] [--realisations K] [--markdown] [--records trials.jsonl]
 `--quick` is the CI-sized version: one trial per class on a smaller sector, 3 realisations.
 """
 
@@ -98,6 +98,8 @@ def main() -> None:
     ap.add_argument("--seeds", default=None,
                     help="comma-separated trial seeds (instead of --trials and --first-seed), e.g. to rerun "
                          "the trials a change should mend")
+    ap.add_argument("--realisations", type=int, default=None,
+                    help="realisations a fit (default: 4, or 3 with --quick)")
     ap.add_argument("--reselect", type=int, default=None,
                     help="re-select each fit among its N best evaluations on fresh realisations "
                          "(diagnose's `reselect`; default: diagnose's RESELECT, off)")
@@ -108,6 +110,8 @@ def main() -> None:
     kw = dict(QUICK if a.quick else FULL)
     if a.reselect is not None:
         kw["reselect"] = a.reselect
+    if a.realisations is not None:
+        kw["realisations"] = a.realisations
     trials_per = 1 if a.quick else a.trials
     seeds = ([int(s) for s in a.seeds.split(",") if s] if a.seeds
              else [a.first_seed + t for t in range(trials_per)])

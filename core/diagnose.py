@@ -116,12 +116,11 @@ POLISH_MIN_GAIN = 2.0
 # `diagnose(reselect=N)`, N of 2 or more, re-selects a fit's values among its N best
 # evaluations (the fit's own among them) by their deviance on twice K fresh realisations
 # (`calibrate.reselect_elite`), and the better of the FIT_TOP fits the same way: on K = 4 a
-# weak effect's deviance is as rough as the differences the fit looks for. Off by default
-# until measured over a whole confusion set: with N = 4, blind brow-wear seed 12 went from
-# -1.63 / -2.42 of the held-out gap closed to 1.20 / 1.22, seed 4 from 0.43 / 0.36 to 0.68 /
-# 0.72, seeds 2 and 3 passed, but seed 1 fell to 0.47 / 0.66 (a pass before): 4 of 5 against
-# 3 of 5; a fresh-clone `make test` took 16 % longer
-# (949 s against 821 s, 2026-12-17)
+# weak effect's deviance is as rough as the differences the fit looks for. Off: over the 15
+# blind brow-wear trials of seeds 1-5, 11-15 and 31-35 (2026-12-17), 7 of the 11 with a gap
+# to close closed half of it for grade and dilution with N = 4, 8 of 11 without (it mended
+# seeds 4 and 35, broke 1, 14 and 15; seed 12 failed either way), and `make test` took
+# 16 % longer with it
 RESELECT = 0
 
 

@@ -82,7 +82,7 @@ def _load(case_path: str, overrides: tuple[str, ...]):
     """The case with `overrides`, its tables read once per worker for every configuration
     that shares them (`_tables`): a diagnosis replays hundreds of configurations of one case,
     and reading a small sector's tables (0.18-0.27 s) took as long as a replay of it. The
-    configuration (a few milliseconds) is read every time, so an edited case file counts."""
+    configuration (about 1 ms) is read every time, so an edited case file counts."""
     from .case import CaseTables, assemble_case, read_config
 
     toml_path, config = read_config(case_path, list(overrides))

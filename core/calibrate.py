@@ -264,16 +264,17 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
         found, f_found = compass_search(params, evaluate, found, f_found, budget=polish_evaluations,
                                         step=sigma / 2, min_gain=polish_min_gain, log=log)
     if reselect > 1 and reselect_realisations > 0 and len(cache) > 1:
-        evaluate([found])  # a no-op: every value `found` can hold was evaluated, so it is a cache key
+        # every value `found` can hold was evaluated, so its configuration is a cache key
         found_conf = tuple(base_overrides) + overrides_for(params, found)
         # one configuration per objective value: values that give the same objective on K
         # replays give the same replays (a width cap between two rings of cells, an integer
         # rounded alike), and re-evaluating one of them is enough
-        elite, seen = [], []
+        elite: list[tuple[str, ...]] = []
         for conf in [found_conf] + sorted(cache, key=cache.get):
-            if len(elite) < reselect and all(abs(cache[conf] - f) > 1e-9 for f in seen):
+            if all(abs(cache[conf] - cache[e]) > 1e-9 for e in elite):
                 elite.append(conf)
-                seen.append(cache[conf])
+                if len(elite) == reselect:
+                    break
         fresh = reselect_elite(case_path, seed, reselect_realisations, executor, elite, objective, n_shifts, log=log)
         history += [{"overrides": list(c[len(base_overrides):]), "objective": f, "realisations": reselect_realisations,
                      "reselect": True} for c, f in zip(elite, fresh, strict=True)]

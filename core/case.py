@@ -251,21 +251,16 @@ class CaseTables:
         files = {}
         for name in sorted(config["tables"]):
             f = toml_path.parent / str(config["tables"][name])
-            files[name] = (str(f), *((st.st_size, st.st_mtime_ns) if (st := _stat(f)) else ()))
+            files[name] = (str(f), *((st.st_size, st.st_mtime_ns) if (st := f.stat() if f.is_file() else None)
+                                      else ()))
         inputs = {k: config[k] for k in TABLE_INPUTS} | {k: config["grid"][k] for k in GRID_TABLE_INPUTS}
         return json.dumps([str(toml_path), inputs, files], sort_keys=True, default=str)
 
 
-def _stat(path: Path):
-    try:
-        return path.stat()
-    except OSError:
-        return None
-
-
 def read_tables(toml_path: Path, config: dict[str, Any]) -> CaseTables:
     """Read the tables `config` names (relative to the case file) and check them against each
-    other and against the configuration's dilution materials."""
+    other: drawpoints inside the block model, schedule and recordings naming known drawpoints
+    (the dilution materials are checked by `assemble_case`, as they are configuration)."""
     folder = toml_path.parent
     cols = config["columns"]
     bm_path = folder / config["tables"]["block_model"]

@@ -24,12 +24,12 @@ random numbers, so configurations differ by their physics, not their luck):
    each fitted and the better fit kept (with `reselect`, the better on 2K fresh
    realisations): a scope list is first refined one drawpoint at a time (one added from its
    ring or one taken out, while that lowers the deviance by more than `SCOPE_MIN_GAIN`: the
-   drawpoints out of bounds are a mechanism's core, its edge often is not), then its `diagnosis_parameters` are fitted (`calibrate.search` from the best
-   probe, its first step the rule's `diagnosis_step`, ending at the minimum of a quadratic
-   fitted to the evaluations where one fits, polished by a compass search, and with
-   `reselect` re-selected among the best evaluations by their deviance on 2K fresh
-   realisations), and the scope refined again at the fitted values (`refine_scope`), all to
-   minimise the
+   drawpoints out of bounds are a mechanism's core, its edge often is not), then its
+   `diagnosis_parameters` are fitted (`calibrate.search` from the best probe, its first step
+   the rule's `diagnosis_step`, ending at the minimum of a quadratic fitted to the
+   evaluations where one fits, polished by a compass search, and with `reselect`
+   re-selected among the best evaluations by their deviance on 2K fresh realisations), and
+   the scope refined again at the fitted values (`refine_scope`), all to minimise the
    deviance D of the calibration bins: their chi-square on the baseline's scale (its spread
    and the recordings' noise, so every configuration is judged on one scale; on its own
    spread, K = 4 is too few to trust bins where the realisations agree). Its evidence is the

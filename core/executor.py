@@ -83,19 +83,20 @@ def _load(case_path: str, overrides: tuple[str, ...]):
     that shares them (`_tables`): a diagnosis replays hundreds of configurations of one case,
     and reading a small sector's tables (0.18-0.27 s) took as long as a replay of it. The
     configuration (about 1 ms) is read every time, so an edited case file counts."""
-    from .case import CaseTables, assemble_case, read_config
+    from .case import assemble_case, read_config
 
     toml_path, config = read_config(case_path, list(overrides))
-    return assemble_case(toml_path, config, _tables(CaseTables.key(toml_path, config), toml_path, config))
+    return assemble_case(toml_path, config, _tables(toml_path, config))
 
 
 _TABLES: dict[str, Any] = {}
 TABLES_KEPT = 2  # cases whose tables a worker keeps (a mine's block model is large)
 
 
-def _tables(key: str, toml_path, config):
-    from .case import read_tables
+def _tables(toml_path, config):
+    from .case import CaseTables, read_tables
 
+    key = CaseTables.key(toml_path, config)
     if key not in _TABLES:
         while len(_TABLES) >= TABLES_KEPT:
             _TABLES.pop(next(iter(_TABLES)))

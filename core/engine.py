@@ -21,6 +21,7 @@ At the end, `not_drawn` events give each shut drawpoint's scheduled tonnes it di
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -163,6 +164,40 @@ def interleave(counts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return _merge_by_time(counts, rng.random(len(counts)))
 
 
+def shift_rng(seed: int, shift: int) -> np.random.Generator:
+    """The random stream that orders one shift's draw (purpose STREAM_ORDER, see DESIGN)."""
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, STREAM_ORDER, shift])))
+
+
+# phase tables kept at most this large (values); larger schedules make their phases per shift
+PHASES_KEPT_MAX = 500_000
+
+
+def order_phases(seed: int, shifts: np.ndarray, n_dp: int) -> np.ndarray:
+    """Row k: the phases `interleave` draws for shift `shifts[k]` with `shift_rng(seed,
+    shifts[k])`, for n_dp drawpoints (read-only). A worker keeps the last few tables: a
+    diagnosis replays the same realisation seeds on one schedule under many configurations,
+    and seeding a stream (48 us) was 7 % of a 3 x 3 sector's replay."""
+    shifts = np.ascontiguousarray(shifts, np.int64)
+    if len(shifts) * n_dp > PHASES_KEPT_MAX:
+        return _phases(seed, shifts, n_dp)
+    return _kept_phases(int(seed), shifts.tobytes(), int(n_dp))
+
+
+@functools.lru_cache(maxsize=8)
+def _kept_phases(seed: int, shifts: bytes, n_dp: int) -> np.ndarray:
+    out = _phases(seed, np.frombuffer(shifts, np.int64), n_dp)
+    out.flags.writeable = False
+    return out
+
+
+def _phases(seed: int, shifts: np.ndarray, n_dp: int) -> np.ndarray:
+    out = np.empty((len(shifts), n_dp))
+    for k, shift in enumerate(shifts):
+        out[k] = shift_rng(seed, int(shift)).random(n_dp)
+    return out
+
+
 @numba.njit(cache=True)
 def _merge_by_time(counts, phase):
     """Draw d's m-th cell at time (m + phase[d]) / counts[d] in [0, 1), all ordered by time,
@@ -205,6 +240,36 @@ def _merge_by_time(counts, phase):
             t_out[q] = t
             a += 1
     return out
+
+
+@numba.njit(cache=True)
+def _tally_shift(d_log, o_log, mass, grade, material, is_dilution, ore_col, cum):
+    """Step 4 of the module docstring for one shift: from the drawpoint and in-situ origin of
+    each cell drawn, per drawpoint the tonnes (t), metal (t x grade), dilution tonnes (t),
+    whether it drew, its grade and dilution % (NaN where it drew nothing) and % of ore column
+    drawn; adds the tonnes to `cum` (t, in place). Sums in the order the cells were drawn,
+    in float64, as `np.bincount` summed them before this was compiled (bit-identical runs)."""
+    n_dp = cum.shape[0]
+    tonnes = np.zeros(n_dp)
+    metal = np.zeros(n_dp)
+    dil_t = np.zeros(n_dp)
+    for k in range(d_log.shape[0]):
+        d, o = d_log[k], o_log[k]
+        m = np.float64(mass[o])
+        tonnes[d] += m
+        metal[d] += m * np.float64(grade[o])
+        dil_t[d] += m * (1.0 if is_dilution[material[o]] else 0.0)
+    drew = tonnes > 0
+    shift_grade = np.full(n_dp, np.nan)
+    shift_dil = np.full(n_dp, np.nan)
+    pct = np.empty(n_dp)
+    for d in range(n_dp):
+        cum[d] += tonnes[d]
+        pct[d] = 100 * cum[d] / ore_col[d]
+        if drew[d]:
+            shift_grade[d] = metal[d] / tonnes[d]
+            shift_dil[d] = 100 * dil_t[d] / tonnes[d]
+    return drew, tonnes, metal, dil_t, shift_grade, shift_dil, pct
 
 
 def _call(rule: RuleSet, hook: str, *args: Any, timing: dict[str, float] | None = None) -> None:
@@ -289,6 +354,8 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     entered = np.zeros(n_dp, bool)
     not_drawn_after_shut = np.zeros(n_dp)
     window = DrawRules(config, n_dp)
+    entry_threshold = config["dilution_entry"]["threshold_pct"]
+    entry_window = config["dilution_entry"]["window_shifts"]
     even = config["draw_control"]["mode"] == "even"  # only even draw needs extracted heights
     dp_xy = case.drawpoints.set_index("id").loc[fp.ids]
     control = DrawControl(config["draw_control"], dp_xy["x"].to_numpy(float), dp_xy["y"].to_numpy(float),
@@ -297,6 +364,8 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     mass, grade, material = grid.insitu_mass, grid.insitu_grade, grid.insitu_material
     ore_col = np.where(fp.ore_column_t > 0, fp.ore_column_t, np.nan)
 
+    # no observer of shifts (a replay in a worker, a diagnosis): no tally is made for it
+    observed = bool(registry.manager.hook.caveflow_shift_finished.get_hookimpls())
     rows: list[dict[str, np.ndarray]] = []
     events = ctx.events
     ext_shift, ext_dp, ext_origin = [], [], []
@@ -304,7 +373,8 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     bar = None if progress is False else tqdm(total=len(starts), unit="shift", desc=case.name,
                                               leave=False, disable=None if progress is None else False)
 
-    for a, b in zip(starts, ends, strict=True):
+    phases = order_phases(seed, shifts[starts], n_dp)
+    for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
         shift = int(shifts[a])
         ctx.shift = shift
         for r in rules:
@@ -319,8 +389,8 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         asked = control.request(scheduled, listed, ~shut, cum)  # draw control (as scheduled by default)
         owed[~shut] += asked[~shut]
         want = np.where(~shut & (owed > 0), np.floor(owed / fp.nominal_cell_t + 0.5), 0)
-        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, STREAM_ORDER, shift])))
-        order = interleave(want.astype(np.int64), rng)
+        counts = want.astype(np.int64)
+        order = _merge_by_time(counts, phases[k]) if counts.sum() > 0 else np.zeros(0, np.int64)  # interleave
         releases = np.zeros(n_dp, np.int64)
         blocked = np.zeros(n_dp, np.uint8)
         t_walk = time.perf_counter()
@@ -331,42 +401,35 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         ext_dp.append(d_log)
         ext_origin.append(o_log)
 
-        m_log = mass[o_log].astype(np.float64)
-        tonnes = np.bincount(d_log, weights=m_log, minlength=n_dp)
-        metal = np.bincount(d_log, weights=m_log * grade[o_log], minlength=n_dp)
-        dil_t = np.bincount(d_log, weights=m_log * is_dilution[material[o_log]], minlength=n_dp)
-        drew = tonnes > 0
-        cum += tonnes  # in place: ctx.cum_tonnes
-        pct = 100 * cum / ore_col
-        shift_grade = np.divide(metal, tonnes, out=np.full(n_dp, np.nan), where=drew)
-        shift_dil = np.divide(100 * dil_t, tonnes, out=np.full(n_dp, np.nan), where=drew)
+        drew, tonnes, metal, dil_t, shift_grade, shift_dil, pct = _tally_shift(
+            d_log, o_log, mass, grade, material, is_dilution, ore_col, cum)  # cum in place: ctx.cum_tonnes
 
         hung = blocked == 1
-        for d in np.flatnonzero(hung):
-            events.append((shift, d, "hang_up", float(max(owed[d], 0.0)),
-                           "nothing drawable at the opening: tonnes not drawn this shift"))
-        owed[hung] = 0.0
-        for d in np.flatnonzero(releases > 0):
-            events.append((shift, d, "arch_broken", float(releases[d]),
-                           "opening bridged by stalled voids; arch released to draw"))
+        if hung.any():
+            for d in np.flatnonzero(hung):
+                events.append((shift, d, "hang_up", float(max(owed[d], 0.0)),
+                               "nothing drawable at the opening: tonnes not drawn this shift"))
+            owed[hung] = 0.0
+        if releases.any():
+            for d in np.flatnonzero(releases > 0):
+                events.append((shift, d, "arch_broken", float(releases[d]),
+                               "opening bridged by stalled voids; arch released to draw"))
 
-        window.update(drew, tonnes, metal, dil_t)
-        reached, dil_window = window.entry_reached()
-        new_entry = reached & ~entered & drew
-        for d in np.flatnonzero(new_entry):
-            events.append((shift, d, "dilution_entry", float(pct[d]),
-                           f"dilution {dil_window[d]:.1f} % >= {config['dilution_entry']['threshold_pct']:g} % "
-                           f"(window {config['dilution_entry']['window_shifts']} shifts)"))
-        entered |= new_entry
-        status[(status != SHUT) & entered] = DILUTING
-        decision = window.shut_off(status != SHUT, pct)
-        for d in np.flatnonzero(decision.shut):
-            events.append((shift, d, "shut_off", float(pct[d]), decision.reason[d]))
-            owed[d] = 0.0
+        decided = window.close_shift(drew, tonnes, metal, dil_t, pct, status, entered)  # status, entered in place
+        if decided.any_entry:
+            for d in np.flatnonzero(decided.new_entry):
+                events.append((shift, d, "dilution_entry", float(pct[d]),
+                               f"dilution {decided.entry_dilution[d]:.1f} % >= {entry_threshold:g} % "
+                               f"(window {entry_window} shifts)"))
         row_status = status.copy()
-        row_status[hung & (status != SHUT)] = HUNG_UP
-        status[decision.shut] = SHUT
-        row_status[decision.shut] = SHUT
+        if hung.any():
+            row_status[hung & (status != SHUT)] = HUNG_UP
+        if decided.any_shut:
+            for d in np.flatnonzero(decided.shut):
+                events.append((shift, d, "shut_off", float(pct[d]), window.reason(d, float(pct[d]))))
+                owed[d] = 0.0
+            status[decided.shut] = SHUT
+            row_status[decided.shut] = SHUT
 
         emit = listed | drew
         idx = np.flatnonzero(emit)
@@ -384,9 +447,10 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
             ctx.pending_wakes.clear()
             steps_total += drawer.wake(cells, len(cells), shift)
             timing["void_walk"] += time.perf_counter() - t_walk
-        registry.manager.hook.caveflow_shift_finished(
-            run=ctx, tally=ShiftTally(shift, scheduled, tonnes, shift_grade, shift_dil, cum.copy(),
-                                      pct, row_status))
+        if observed:
+            registry.manager.hook.caveflow_shift_finished(
+                run=ctx, tally=ShiftTally(shift, scheduled, tonnes, shift_grade, shift_dil, cum.copy(),
+                                          pct, row_status))
         if bar is not None:
             bar.update(1)
     if bar is not None:
@@ -401,9 +465,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
                        "scheduled tonnes after shut-off, not drawn"))
 
     draw = _draw_table(rows, fp, case)
-    ev = pd.DataFrame(events, columns=["shift", "dp", "kind", "value", "detail"])
-    ev.insert(1, "drawpoint", pd.Series([fp.ids[d] for d in ev["dp"]], dtype=object))
-    ev = ev.drop(columns="dp").astype({"shift": np.int64, "value": np.float64})
+    ev = _events_table(events, fp)
     extraction = pd.DataFrame({"shift": np.concatenate(ext_shift), "dp": np.concatenate(ext_dp),
                                "origin": np.concatenate(ext_origin)})
     info = [{"name": r.name, "origin": registry.origins.get(r.name, ""), "parameters": r.values, "options": r.option_values,
@@ -413,6 +475,17 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     result = RunResult(draw, ev, extraction, ctx, wall, steps_total, info, timing)
     registry.manager.hook.caveflow_run_finished(run=ctx, result=result)
     return result
+
+
+def _events_table(events: list[tuple[int, int, str, float, str]], fp: Footprint) -> pd.DataFrame:
+    """The contract's events table from (shift, drawpoint index, kind, value, detail) tuples,
+    built by column: 1.4 ms for 47 events, against 6.7 ms from the tuples with a cast after
+    (the same table, dtypes included: `str` columns, or object when there are no events)."""
+    shift, dp, kind, value, detail = zip(*events, strict=True) if events else ((),) * 5
+    return pd.DataFrame({"shift": np.array(shift, np.int64),
+                         "drawpoint": pd.Series([fp.ids[d] for d in dp], dtype=object),
+                         "kind": pd.Series(kind), "value": np.array(value, np.float64),  # str (object if none)
+                         "detail": pd.Series(detail)})
 
 
 def _draw_table(rows: list[dict[str, np.ndarray]], fp: Footprint, case: Case) -> pd.DataFrame:

@@ -132,3 +132,18 @@ def test_interleave_is_the_stable_sort_by_draw_time():
         assert np.array_equal(interleave(counts, np.random.default_rng(t)),
                               by_numpy(counts, np.random.default_rng(t).random(len(counts))))
         assert np.array_equal(_merge_by_time(counts, phase), by_numpy(counts, phase))
+
+
+def test_a_shifts_phases_are_its_own_stream_kept_or_not(monkeypatch):
+    """`order_phases` row k is what `interleave` draws from shift k's stream, whether the
+    table is kept for the next replay or (a schedule too large to keep) made afresh."""
+    from caveflow.core import engine
+
+    shifts = np.array([0, 3, 4, 9, 250])
+    want = np.array([engine.shift_rng(17, int(s)).random(6) for s in shifts])
+    kept = engine.order_phases(17, shifts, 6)
+    assert np.array_equal(kept, want) and not kept.flags.writeable
+    assert engine.order_phases(17, shifts, 6) is kept
+    monkeypatch.setattr(engine, "PHASES_KEPT_MAX", 10)
+    assert np.array_equal(engine.order_phases(17, shifts, 6), want)
+    assert not np.array_equal(engine.order_phases(18, shifts, 6), want)

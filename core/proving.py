@@ -124,13 +124,13 @@ def held_out_errors(models: dict[str, Ensemble], recorded: pd.DataFrame, held: n
     base = models["baseline"]
     base_held, ref_held = bin_residuals(base, rec_held, scale=bin_residuals(base, recorded)[0])
     held_dev = Deviance(rec_held, ref_held, base_held)
-    deviance = {name: held_dev.by_metric(e) for name, e in models.items()}
+    values = {name: held_dev.values(e) for name, e in models.items()}
+    deviance = {name: held_dev.score(v) for name, v in values.items()}
     rng = np.random.default_rng(seed)
     gaps: dict[str, list[float]] = {m: [] for m in deviance["baseline"]}
     for _ in range(resamples if base.k > 1 else 0):
         pick = rng.integers(0, base.k, base.k)
-        d = {n: held_dev.by_metric(Ensemble(e.case_path, e.overrides, [e.results[i] for i in pick]))
-             for n, e in models.items()}
+        d = {n: held_dev.score(v, pick) for n, v in values.items()}
         for m in gaps:
             g = _gap(d["baseline"][m], d["fitted"][m], d["true"][m])
             if g is not None:

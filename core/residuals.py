@@ -219,7 +219,12 @@ class Deviance:
     def by_metric(self, ensemble: Ensemble) -> dict[str, float]:
         """The chi-square of each metric's bins (grade, dilution, tonnes): their sum is the
         deviance."""
-        k = ensemble.k
+        return self.score(self.values(ensemble))
+
+    def values(self, ensemble: Ensemble) -> list[np.ndarray]:
+        """Per metric (in `parts` order), each realisation's value at each recorded row it
+        drew, (k, rows), NaN where it did not: what `score` needs of an ensemble, so a
+        bootstrap over its realisations looks up the draw tables once."""
         draws = [res.draw for res in ensemble.results]
         draw_keys = [self._keys(d["shift"].to_numpy(np.int64), d["drawpoint"]) for d in draws]
         size = 1 + max([int(p[2].max(initial=-1)) for p in self.parts] + [int(dk.max(initial=-1)) for dk in draw_keys])
@@ -230,13 +235,24 @@ class Deviance:
             ok = dk >= 0
             row_at[dk[ok]] = np.flatnonzero(ok)
             rows_of.append(row_at)
-        out = {}
-        for metric, col, keys, m, groups, var, noise in self.parts:
-            real = np.full((k, len(keys)), np.nan)
+        out = []
+        for _metric, col, keys, *_ in self.parts:
+            real = np.full((len(draws), len(keys)), np.nan)
             for i, (d, row_at) in enumerate(zip(draws, rows_of, strict=True)):
                 rows = row_at[keys]
                 drawn = rows >= 0
                 real[i, drawn] = d[col].to_numpy(float)[rows[drawn]]
+            out.append(real)
+        return out
+
+    def score(self, values: list[np.ndarray], pick: np.ndarray | None = None) -> dict[str, float]:
+        """`by_metric` from `values`; with `pick`, of the ensemble of those realisations
+        (indices, repeats allowed: a bootstrap resample), as if it had been built of them."""
+        out = {}
+        for (metric, _col, _keys, m, groups, var, noise), real in zip(self.parts, values, strict=True):
+            if pick is not None:
+                real = real[pick]
+            k = real.shape[0]
             finite = np.isfinite(real)
             present = finite.sum(axis=0)
             keep = present >= 2

@@ -16,7 +16,7 @@ import pytest
 
 from caveflow.core.case import load_case
 from caveflow.core.cli import main as caveflow
-from caveflow.core.ensemble import run_ensemble
+from caveflow.core.ensemble import Ensemble, run_ensemble
 from caveflow.core.executor import LocalExecutor
 from caveflow.core.layouts import caving_case
 from caveflow.core.locate import locate, morans_i, neighbours
@@ -281,6 +281,10 @@ def test_the_fast_deviance_equals_the_binned_chi_square(small_case):
             assert score(e) == pytest.approx(bin_residuals(e, rows, ref, scale)[0].chi2(), rel=1e-12)
             parts = score.by_metric(e)
             assert {"grade", "dilution"} <= set(parts) and sum(parts.values()) == pytest.approx(score(e))
+            # a bootstrap resample scored from the values looked up once is the resampled ensemble's
+            pick = np.array([2, 0, 2])
+            resampled = Ensemble(e.case_path, e.overrides, [e.results[i] for i in pick])
+            assert score.score(score.values(e), pick) == score.by_metric(resampled)
     assert Deviance(rec, ref_all, whole)(other) == pytest.approx(bin_residuals(other, rec, ref_all, whole)[0].chi2(),
                                                                  rel=1e-12)
 

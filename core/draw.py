@@ -35,6 +35,17 @@ STREAM_RULE_WAKE = 0x5E  # random-stream purpose: voids woken by rules between s
 MIN_BAND_CELLS = 64
 
 
+def read_only(a: np.ndarray) -> np.ndarray:
+    """A read-only view of `a` (no copy). numba compiles a function again for a writable and
+    a read-only array of the same type, and the in-situ arrays come either way as the case
+    was read (the one mass of a uniform density is a writable copy, a case's shared tables
+    are read-only, rules that rewrite them get writable copies): passed read-only always,
+    the walk compiles once (58 s a signature on the shared 2-core machine)."""
+    view = a.view()
+    view.flags.writeable = False
+    return view
+
+
 class VoidCounts:
     """The void counts the walk's arching rule reads (`kernel_template.void_counts`).
 
@@ -133,7 +144,7 @@ class ShiftDrawer:
         self.seed = seed
         # one mass for every cell (a block model with no density column) is kept as one number
         uniform = grid.insitu_mass.strides[0] == 0
-        self.mass = np.ascontiguousarray(grid.insitu_mass[:1]) if uniform else grid.insitu_mass
+        self.mass = read_only(np.ascontiguousarray(grid.insitu_mass[:1]) if uniform else grid.insitu_mass)
         self.mass_mask = 0 if uniform else -1
         self.queued = queue_bits(grid.geometry.n_cells if has_gates or self.threshold else 1)
         # columns whose pile top the walk may move (RunContext.touched_columns), or none kept

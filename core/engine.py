@@ -32,7 +32,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from .case import Case
-from .draw import ShiftDrawer
+from .draw import ShiftDrawer, read_only
 from .draw_control import DrawControl
 from .errors import CaseError, PluginError
 from .flow_probabilities import climb_probabilities
@@ -361,7 +361,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     control = DrawControl(config["draw_control"], dp_xy["x"].to_numpy(float), dp_xy["y"].to_numpy(float),
                           tonnes_per_metre(grid, fp.influence, fp.level) if even else np.ones(n_dp))
     # looked up per drawn cell, never copied whole: a mine's grid has hundreds of millions
-    mass, grade, material = grid.insitu_mass, grid.insitu_grade, grid.insitu_material
+    mass, grade, material = (read_only(a) for a in (grid.insitu_mass, grid.insitu_grade, grid.insitu_material))
     ore_col = np.where(fp.ore_column_t > 0, fp.ore_column_t, np.nan)
 
     # no observer of shifts (a replay in a worker, a diagnosis): no tally is made for it

@@ -41,11 +41,11 @@ from .grid import GridState
 from .kernel_builder import load_kernel
 from .registry import Registry, load_registry
 from .rules import RuleSet
-from .shutoff import DrawRules
+from .shutoff import OPEN, SHUT, DrawRules
 
 STREAM_ORDER = 1  # random-stream purposes, see DESIGN: one stream per purpose
-STATUS = ("open", "diluting", "shut", "hung_up")
-OPEN, DILUTING, SHUT, HUNG_UP = range(4)
+STATUS = ("open", "diluting", "shut", "hung_up")  # by code: shutoff.OPEN, DILUTING and SHUT (the rules set them), HUNG_UP
+HUNG_UP = 3
 
 
 @dataclass

@@ -26,7 +26,7 @@ import numpy as np
 
 # which test shut a drawpoint: bits of `ShiftRules.tests`, in the order their reasons are given
 GRADE_TEST, DILUTION_TEST, COLUMN_TEST, ECONOMIC_TEST = 1, 2, 4, 8
-OPEN, DILUTING, SHUT = 0, 1, 2  # engine.STATUS codes the rules read and set
+OPEN, DILUTING, SHUT = 0, 1, 2  # a drawpoint's status codes (engine.STATUS), which the rules read and set
 
 
 def shift_value(tonnes: np.ndarray, metal: np.ndarray, economics: dict) -> np.ndarray:
@@ -39,7 +39,8 @@ def shift_value(tonnes: np.ndarray, metal: np.ndarray, economics: dict) -> np.nd
 
 @dataclass
 class ShiftRules:
-    """What `DrawRules.close_shift` decided for one shift (arrays per drawpoint)."""
+    """What `DrawRules.close_shift` decided for one shift (arrays per drawpoint, the rules'
+    own: the next shift overwrites them)."""
 
     new_entry: np.ndarray      # bool: dilution entry this shift
     entry_dilution: np.ndarray  # windowed dilution % the entry rule saw

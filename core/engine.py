@@ -156,12 +156,13 @@ def instantiate_rules(case: Case, registry: Registry) -> list[RuleSet]:
     return active
 
 
-def interleave(counts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Drawpoint indices in draw order for one shift (see step 3 of the module docstring)."""
+def interleave(counts: np.ndarray, phase: np.ndarray) -> np.ndarray:
+    """Drawpoint indices in draw order for one shift (see step 3 of the module docstring):
+    `counts` cells of each drawpoint, `phase` its random phase in [0, 1) (`order_phases`)."""
     counts = np.asarray(counts, np.int64)
     if int(counts.sum()) == 0:
         return np.zeros(0, np.int64)
-    return _merge_by_time(counts, rng.random(len(counts)))
+    return _merge_by_time(counts, phase)
 
 
 def shift_rng(seed: int, shift: int) -> np.random.Generator:
@@ -174,8 +175,8 @@ PHASES_KEPT_MAX = 500_000
 
 
 def order_phases(seed: int, shifts: np.ndarray, n_dp: int) -> np.ndarray:
-    """Row k: the phases `interleave` draws for shift `shifts[k]` with `shift_rng(seed,
-    shifts[k])`, for n_dp drawpoints (read-only). A worker keeps the last few tables: a
+    """Row k: the phases `interleave` orders shift `shifts[k]` by, n_dp of them drawn from
+    `shift_rng(seed, shifts[k])` (read-only). A worker keeps the last few tables: a
     diagnosis replays the same realisation seeds on one schedule under many configurations,
     and seeding a stream (48 us) was 7 % of a 3 x 3 sector's replay."""
     shifts = np.ascontiguousarray(shifts, np.int64)
@@ -389,8 +390,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         asked = control.request(scheduled, listed, ~shut, cum)  # draw control (as scheduled by default)
         owed[~shut] += asked[~shut]
         want = np.where(~shut & (owed > 0), np.floor(owed / fp.nominal_cell_t + 0.5), 0)
-        counts = want.astype(np.int64)
-        order = _merge_by_time(counts, phases[k]) if counts.sum() > 0 else np.zeros(0, np.int64)  # interleave
+        order = interleave(want, phases[k])
         releases = np.zeros(n_dp, np.int64)
         blocked = np.zeros(n_dp, np.uint8)
         t_walk = time.perf_counter()
@@ -405,7 +405,8 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
             d_log, o_log, mass, grade, material, is_dilution, ore_col, cum)  # cum in place: ctx.cum_tonnes
 
         hung = blocked == 1
-        if hung.any():
+        any_hung = hung.any()
+        if any_hung:
             for d in np.flatnonzero(hung):
                 events.append((shift, d, "hang_up", float(max(owed[d], 0.0)),
                                "nothing drawable at the opening: tonnes not drawn this shift"))
@@ -422,7 +423,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
                                f"dilution {decided.entry_dilution[d]:.1f} % >= {entry_threshold:g} % "
                                f"(window {entry_window} shifts)"))
         row_status = status.copy()
-        if hung.any():
+        if any_hung:
             row_status[hung & (status != SHUT)] = HUNG_UP
         if decided.any_shut:
             for d in np.flatnonzero(decided.shut):

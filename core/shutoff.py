@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-# which test shut a drawpoint: bits of `ShiftRules.tests`, in the order their reasons are given
+# which test shut a drawpoint: bits of `DrawRules.tests`, in the order their reasons are given
 GRADE_TEST, DILUTION_TEST, COLUMN_TEST, ECONOMIC_TEST = 1, 2, 4, 8
 OPEN, DILUTING, SHUT = 0, 1, 2  # a drawpoint's status codes (engine.STATUS), which the rules read and set
 
@@ -45,7 +45,6 @@ class ShiftRules:
     new_entry: np.ndarray      # bool: dilution entry this shift
     entry_dilution: np.ndarray  # windowed dilution % the entry rule saw
     shut: np.ndarray           # bool: shut after this shift
-    tests: np.ndarray          # uint8: bits of the shut-off tests that hit (GRADE_TEST ...)
     any_entry: bool
     any_shut: bool
 
@@ -58,7 +57,7 @@ class DrawRules:
     sums are taken in ring order as numpy's `sum(axis=1)` took them before this was compiled
     (sequentially; pairwise with one drawpoint), so runs are bit-identical with earlier
     versions. Compiled (numba): the numpy version's ~30 calls on arrays of a few dozen
-    drawpoints were a fifth of a small sector's replay."""
+    drawpoints were a sixth of a 3 x 3 sector's replay (cProfile, 10 replays)."""
 
     def __init__(self, config: dict, n_dp: int) -> None:
         self.entry_cfg = config["dilution_entry"]
@@ -75,8 +74,8 @@ class DrawRules:
         self.dilution_pct = np.zeros(n_dp)
         self.entry_dilution = np.zeros(n_dp)
         self.new_entry = np.zeros(n_dp, np.bool_)
-        self.tests = np.zeros(n_dp, np.uint8)
-        c, e = self.shut_cfg, self.economics
+        self.tests = np.zeros(n_dp, np.uint8)  # bits of the shut-off tests that hit (GRADE_TEST ...)
+        c = self.shut_cfg
         unset = np.nan
         # one float array for the compiled rules; NaN marks a test that is off
         self.limits = np.array([
@@ -85,9 +84,7 @@ class DrawRules:
             unset if c["dilution_limit_pct"] is None else float(c["dilution_limit_pct"]),
             unset if c["max_pct_column"] is None else float(c["max_pct_column"]),
             float(c["min_pct_column"]),
-            float(c["tolerance_shifts"]) if c["economic"] else unset,
-            float(e["metal_per_grade_unit"]), float(e["metallurgical_recovery"]),
-            float(e["metal_price"]), float(e["cost_per_t"])])
+            float(c["tolerance_shifts"]) if c["economic"] else unset])
 
     def close_shift(self, drew: np.ndarray, tonnes: np.ndarray, metal: np.ndarray, dilution_t: np.ndarray,
                     pct_column: np.ndarray, status: np.ndarray, entered: np.ndarray) -> ShiftRules:
@@ -96,12 +93,13 @@ class DrawRules:
         open `status` becomes DILUTING, in place); then the shut-off tests on every
         drawpoint not shut. `metal`: tonnes x grade (grade units); `dilution_t`: tonnes of
         dilution; `pct_column`: % of ore column drawn."""
+        if self.shut_cfg["economic"]:
+            self.value[:] = shift_value(tonnes, metal, self.economics)
         flags = _close_shift(drew, tonnes, metal, dilution_t, pct_column, status, entered,
                              self.entry_buf, self.entry_pos, self.shut_buf, self.shut_pos, self.shut_count,
                              self.losing, self.value, self.limits, self.entry_dilution, self.grade,
                              self.dilution_pct, self.new_entry, self.tests)
-        return ShiftRules(self.new_entry, self.entry_dilution, self.tests > 0, self.tests,
-                          bool(flags & 1), bool(flags & 2))
+        return ShiftRules(self.new_entry, self.entry_dilution, self.tests > 0, bool(flags & 1), bool(flags & 2))
 
     def reason(self, d: int, pct_column: float) -> str:
         """Why drawpoint d was shut: the first test that hit, in the order of the module doc."""
@@ -117,11 +115,6 @@ class DrawRules:
         return (f"shift value {self.value[d]:,.0f} $ negative for {cfg['tolerance_shifts']} shifts of draw "
                 f"in a row (price {e['metal_price']:g} $/t, recovery {e['metallurgical_recovery']:g}, "
                 f"cost {e['cost_per_t']:g} $/t)")
-
-
-@numba.njit(cache=True)
-def _push(buf, pos, d, k, value):
-    buf[k, pos[d], d] = value
 
 
 @numba.njit(cache=True)
@@ -196,25 +189,22 @@ def _pairwise(a, lo, n):
 def _close_shift(drew, tonnes, metal, dil_t, pct_column, status, entered, entry_buf, entry_pos,
                  shut_buf, shut_pos, shut_count, losing, value, limits, entry_dil, grade, dil_pct,
                  new_entry, tests):
-    """DrawRules.close_shift compiled; returns bit 1 if any drawpoint entered, bit 2 if any shut."""
+    """DrawRules.close_shift compiled (`value`: the shift's value, when the economic rule is
+    on); returns bit 1 if any drawpoint entered, bit 2 if any shut."""
     n_dp = drew.shape[0]
     entry_len, shut_len = entry_buf.shape[1], shut_buf.shape[1]
     threshold, cutoff, dil_limit, max_pct = limits[0], limits[1], limits[2], limits[3]
     min_pct, tolerance = limits[4], limits[5]
     for d in range(n_dp):
         if drew[d]:
-            _push(entry_buf, entry_pos, d, 0, tonnes[d])
-            _push(entry_buf, entry_pos, d, 1, dil_t[d])
-            entry_pos[d] = (entry_pos[d] + 1) % entry_len
-            _push(shut_buf, shut_pos, d, 0, tonnes[d])
-            _push(shut_buf, shut_pos, d, 1, metal[d])
-            _push(shut_buf, shut_pos, d, 2, dil_t[d])
-            shut_pos[d] = (shut_pos[d] + 1) % shut_len
+            q = entry_pos[d]
+            entry_buf[0, q, d], entry_buf[1, q, d] = tonnes[d], dil_t[d]
+            entry_pos[d] = (q + 1) % entry_len
+            q = shut_pos[d]
+            shut_buf[0, q, d], shut_buf[1, q, d], shut_buf[2, q, d] = tonnes[d], metal[d], dil_t[d]
+            shut_pos[d] = (q + 1) % shut_len
             shut_count[d] += 1
-    if not np.isnan(tolerance):  # the shift's value (shift_value, same order of operations)
-        for d in range(n_dp):
-            value[d] = metal[d] * limits[6] * limits[7] * limits[8] - tonnes[d] * limits[9]
-            if drew[d]:
+            if not np.isnan(tolerance):
                 losing[d] = losing[d] + 1 if value[d] < 0 else 0
     flags = 0
     for d in range(n_dp):

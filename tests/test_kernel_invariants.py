@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from caveflow.core.case import load_case
-from caveflow.core.engine import _merge_by_time, interleave, simulate
+from caveflow.core.engine import interleave, simulate
 from caveflow.core.grid import GRANULAR
 from conftest import write_case
 
@@ -68,8 +68,7 @@ def test_same_seed_same_result_other_seed_differs(tiny_case):
 
 
 def test_interleave_spreads_each_drawpoint_over_the_shift():
-    rng = np.random.default_rng(0)
-    order = interleave(np.array([8, 2, 0, 4]), rng)
+    order = interleave(np.array([8, 2, 0, 4]), np.random.default_rng(0).random(4))
     assert np.bincount(order, minlength=4).tolist() == [8, 2, 0, 4]
     pos = {d: np.flatnonzero(order == d) / len(order) for d in (0, 1, 3)}
     # each drawpoint's draws are spread evenly: mean position near the middle of the shift
@@ -129,13 +128,11 @@ def test_interleave_is_the_stable_sort_by_draw_time():
         if counts.sum() == 0:
             continue
         phase = r.random(len(counts)) if t % 7 else np.zeros(len(counts))
-        assert np.array_equal(interleave(counts, np.random.default_rng(t)),
-                              by_numpy(counts, np.random.default_rng(t).random(len(counts))))
-        assert np.array_equal(_merge_by_time(counts, phase), by_numpy(counts, phase))
+        assert np.array_equal(interleave(counts, phase), by_numpy(counts, phase))
 
 
 def test_a_shifts_phases_are_its_own_stream_kept_or_not(monkeypatch):
-    """`order_phases` row k is what `interleave` draws from shift k's stream, whether the
+    """`order_phases` row k is drawn from shift k's own stream (`shift_rng`), whether the
     table is kept for the next replay or (a schedule too large to keep) made afresh."""
     from caveflow.core import engine
 

@@ -237,18 +237,18 @@ class ShiftDrawer:
         self.counts.refresh()
         t0 = time.perf_counter()
         s = np.uint64(self.kernel.stream_state(self.seed, STREAM_RULE_WAKE, key))
-        steps = self.kernel.wake_changed(self.grid.state, self.grid.origin, self.weights, self.rule_params,
-                                         self.queued, changed, n_changed, self.counts.counts, self.threshold,
-                                         self.touched, s, -FAR, FAR)
+        steps = self.kernel.wake_changed(self.grid.state, self.grid.origin, self.mass, self.weights,
+                                         self.rule_params, self.queued, changed, n_changed, self.counts.counts,
+                                         self.threshold, self.touched, s, -FAR, FAR)
         self.counts.walked()
         self.seconds["rule_wakes"] += time.perf_counter() - t0
         return int(steps)
 
     def _resume(self, batch: tuple, walks: np.ndarray, lo: int, hi: int) -> tuple[int, tuple | None]:
         entries, meta, _ = batch
-        st, e, m, n = self.kernel.resume_parked(self.grid.state, self.grid.origin, self.weights, self.rule_params,
-                                                self.queued, entries, meta, walks, self.counts.counts,
-                                                self.threshold, self.touched, lo, hi)
+        st, e, m, n = self.kernel.resume_parked(self.grid.state, self.grid.origin, self.mass, self.weights,
+                                                self.rule_params, self.queued, entries, meta, walks,
+                                                self.counts.counts, self.threshold, self.touched, lo, hi)
         return st, ((e, m, n) if n else None)
 
     def _finish_parked(self, batches: list[tuple]) -> int:

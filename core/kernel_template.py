@@ -666,11 +666,16 @@ def draw_shift(state, origin, insitu_mass, weights, openings, order, owed, draw_
 
 
 @numba.njit(cache=True, nogil=True)
-def resume_parked(state, origin, weights, rule_params, queued, entries, meta, walks, void_count,
+def resume_parked(state, origin, insitu_mass, weights, rule_params, queued, entries, meta, walks, void_count,
                   arch_threshold, touched, lo, hi):
     """Finish the parked walks `walks` (indices into meta, see `draw_shift`) in that order,
     voids acting in columns lo..hi (as in `draw_shift`); return (steps, walks parked again:
-    entries, meta, count)."""
+    entries, meta, count).
+
+    Nothing is drawn here, so `insitu_mass` is never read: it is the array `draw_shift` was
+    given (read-only, `draw.read_only`), passed so that one compiled `_walk` serves both. An
+    array made here would be writable, a second signature of `_walk`: a second compile of the
+    largest function (about 30 s on a cold cache)."""
     tab, ftab = walk_tables(weights, state.shape[1], state.shape[2])
     stack = np.empty(1024, np.int64)
     park = (np.empty(64, np.int64), np.empty(30, np.int64), np.int64(0), np.int64(0))
@@ -680,7 +685,6 @@ def resume_parked(state, origin, weights, rule_params, queued, entries, meta, wa
     cur[C_RELEASED] = -1
     no_dp = np.zeros(0, np.int64)
     none_f = np.zeros(0)
-    none_f32 = np.zeros(1, np.float32)  # the types draw_shift passes: one compiled _walk serves both
     none_u8 = np.zeros(0, np.uint8)
     no_open = np.zeros((0, 1), np.int64)
     no_log = np.zeros(0, np.int32)
@@ -694,7 +698,7 @@ def resume_parked(state, origin, weights, rule_params, queued, entries, meta, wa
         stack[:count] = entries[start:start + count]
         sp = count
         while True:
-            sp, s, st, status = _walk(state, origin, none_f32, tab, ftab, no_open, no_dp, none_f, no_dp,
+            sp, s, st, status = _walk(state, origin, insitu_mass, tab, ftab, no_open, no_dp, none_f, no_dp,
                                       np.uint64(0), rule_params, queued, stack, sp, s, no_log, no_log, no_dp,
                                       none_u8, void_count, arch_threshold, none_u8, lo, hi, np.int64(0), touched,
                                       cur, none_u8)
@@ -710,7 +714,7 @@ def resume_parked(state, origin, weights, rule_params, queued, entries, meta, wa
 
 
 @numba.njit(cache=True, nogil=True)
-def wake_changed(state, origin, weights, rule_params, queued, changed, n_changed, void_count,
+def wake_changed(state, origin, insitu_mass, weights, rule_params, queued, changed, n_changed, void_count,
                  arch_threshold, touched, s, lo, hi):
     """Climb the stalled voids that a rule acting between shifts may have freed.
 
@@ -720,7 +724,7 @@ def wake_changed(state, origin, weights, rule_params, queued, changed, n_changed
     level and at the level below; one that became rock lets the voids just below it fall (as
     `_wake` says for a move of the walk). Those voids are queued and climb as after a draw,
     with random state `s`, in columns lo..hi (the caller passes the whole grid: nothing may
-    park). Returns the void steps taken."""
+    park). `insitu_mass` is never read (see `resume_parked`). Returns the void steps taken."""
     nx, ny, nz = state.shape
     sflat = state.reshape(-1)
     thr = np.int64(arch_threshold)
@@ -742,5 +746,5 @@ def wake_changed(state, origin, weights, rule_params, queued, changed, n_changed
     meta[0] = 0
     meta[1] = sp
     meta[2] = np.int64(s)
-    return resume_parked(state, origin, weights, rule_params, queued, stack[:sp], meta, np.zeros(1, np.int64),
+    return resume_parked(state, origin, insitu_mass, weights, rule_params, queued, stack[:sp], meta, np.zeros(1, np.int64),
                          void_count, arch_threshold, touched, lo, hi)[0]

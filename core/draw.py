@@ -27,12 +27,13 @@ import numpy as np
 
 from .footprint import Footprint
 from .grid import GridState
-from .kernel_builder import queue_bits
+from .kernel_builder import compile_lock, queue_bits
 
 FAR = 1 << 40
 STREAM_RULE_WAKE = 0x5E  # random-stream purpose: voids woken by rules between shifts
 # a band is at least this many cells wide along x; grids narrower than two bands draw serially
 MIN_BAND_CELLS = 64
+_compiled: set[str] = set()  # kernel modules whose entry points this process has compiled or loaded
 
 
 def read_only(a: np.ndarray) -> np.ndarray:
@@ -160,6 +161,35 @@ class ShiftDrawer:
         workers = min(len(self.regions), threads or os.cpu_count() or 1)
         self.pool = ThreadPoolExecutor(workers) if len(self.regions) > 1 and workers > 1 else None
         self.band_seconds = np.zeros(len(self.regions))  # each band's wall time last shift (s)
+        self._compile(fp.openings.shape[0])
+
+    def _compile(self, n_dp: int) -> None:
+        """Compile (or load from numba's cache) the kernel's three entry points for this
+        drawer's argument types, once a process, holding the kernel's compile lock
+        (`kernel_builder.compile_lock`), so that processes starting together compile a kernel
+        once between them, not once each.
+
+        Each call is one that does nothing: no drawpoint mined and an empty order, no parked
+        walk, no changed cell; every array is a scratch one except the grid, the counts and the
+        marks, which nothing writes when nothing moves."""
+        name = self.kernel.__name__
+        if name in _compiled:
+            return
+        with compile_lock(name):
+            none = np.zeros(0, np.int64)
+            log = np.empty(1, np.int32)
+            self.kernel.draw_shift(self.grid.state, self.grid.origin, self.mass, self.weights, self.fp.openings,
+                                   none, np.zeros(n_dp), np.zeros(n_dp, np.int64), self.seed, self.rule_params,
+                                   self.queued, log, log, np.zeros(n_dp, np.int64), np.zeros(n_dp, np.uint8),
+                                   self.counts.counts, self.threshold, np.zeros(n_dp, np.uint8), -FAR, FAR,
+                                   self.mass_mask, self.touched)
+            self.kernel.resume_parked(self.grid.state, self.grid.origin, self.mass, self.weights, self.rule_params,
+                                      self.queued, none, none, none, self.counts.counts, self.threshold,
+                                      self.touched, -FAR, FAR)
+            self.kernel.wake_changed(self.grid.state, self.grid.origin, self.mass, self.weights, self.rule_params,
+                                     self.queued, none, 0, self.counts.counts, self.threshold, self.touched,
+                                     np.uint64(0), -FAR, FAR)
+        _compiled.add(name)
 
     def _draw_region(self, region: Region, order: np.ndarray, owed: np.ndarray, draw_count: np.ndarray,
                      releases: np.ndarray, blocked: np.ndarray) -> tuple[list, list, int, list]:

@@ -19,8 +19,15 @@ import inspect
 import os
 import sys
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - Windows: no lock, each process compiles alone
+    fcntl = None  # type: ignore[assignment]
 
 import numba
 import numpy as np
@@ -83,6 +90,26 @@ def composed_source(gates: list[str], releasable: list[bool] | None = None) -> s
     lines += _gate_function("hard_gate", "The gates a forced release must obey.",
                             [r for r in range(len(gates)) if not releasable[r]])
     return src + "\n".join(lines) + "\n"
+
+
+@contextmanager
+def compile_lock(name: str) -> Iterator[None]:
+    """Hold the cache folder's lock for kernel module `name` (an exclusive `flock`, released
+    when the block ends or the process dies).
+
+    Compiling a kernel takes tens of seconds of one core; processes that start together (the
+    workers of an ensemble, of pytest-xdist) would each compile the same module at once, on
+    cores they share. Under this lock the first compiles and writes numba's cache; the others
+    wait and then load it (about a second)."""
+    if fcntl is None:  # pragma: no cover
+        yield
+        return
+    with open(cache_dir() / f"{name}.lock", "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def queue_bits(n_cells: int) -> np.ndarray:

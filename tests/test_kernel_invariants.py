@@ -3,6 +3,9 @@ follow the schedule within half a cell, voids and rock never share a cell, runs 
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -10,6 +13,7 @@ import pytest
 from caveflow.core.case import load_case
 from caveflow.core.engine import interleave, simulate
 from caveflow.core.grid import GRANULAR
+from caveflow.core.kernel_builder import compile_lock
 from conftest import write_case
 
 CELL_T = 1.0 * 1.0 * 0.5 * 2.0  # cell volume x density of the tiny case
@@ -144,3 +148,34 @@ def test_a_shifts_phases_are_its_own_stream_kept_or_not(monkeypatch):
     monkeypatch.setattr(engine, "PHASES_KEPT_MAX", 10)
     assert np.array_equal(engine.order_phases(17, shifts, 6), want)
     assert not np.array_equal(engine.order_phases(18, shifts, 6), want)
+
+
+def test_a_kernel_compiling_holds_its_lock_against_other_processes(tmp_path, monkeypatch):
+    """While one process compiles a kernel module (holds its lock), another cannot take the
+    same lock and so waits for the cache instead of compiling too; afterwards it can."""
+    monkeypatch.setenv("CAVEFLOW_CACHE_DIR", str(tmp_path))
+    take = ("import fcntl, sys\n"
+            "with open(sys.argv[1], 'a') as f:\n"
+            "    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)\n")
+    lock = str(tmp_path / "kernels" / "caveflow_kernel_x.lock")
+    with compile_lock("caveflow_kernel_x"):
+        held = subprocess.run([sys.executable, "-c", take, lock], capture_output=True, text=True)
+    free = subprocess.run([sys.executable, "-c", take, lock], capture_output=True, text=True)
+    assert held.returncode != 0 and "BlockingIOError" in held.stderr
+    assert free.returncode == 0, free.stderr
+
+
+def test_the_drawers_compile_call_draws_nothing(tmp_path):
+    """The drawer's first, compiling calls of the kernel (`ShiftDrawer._compile`, made in
+    this test's process afresh) leave the grid as it was: a schedule of no tonnes replays to
+    no void, no draw and no moved cell."""
+    from caveflow.core import draw
+
+    case = load_case(write_case(tmp_path / "c", tonnes=0.0, shifts=3))
+    draw._compiled.clear()
+    r = simulate(case)
+    assert draw._compiled  # the compiling calls were made
+    assert len(r.extraction) == 0
+    state = r.context.grid.state
+    assert (state == GRANULAR).all()
+    assert (r.context.grid.origin.reshape(-1) == np.arange(state.size)).all()

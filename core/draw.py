@@ -33,7 +33,7 @@ FAR = 1 << 40
 STREAM_RULE_WAKE = 0x5E  # random-stream purpose: voids woken by rules between shifts
 # a band is at least this many cells wide along x; grids narrower than two bands draw serially
 MIN_BAND_CELLS = 64
-_compiled: set[str] = set()  # kernel modules whose entry points this process has compiled or loaded
+_compiled: set[tuple[str, str]] = set()  # (kernel module, entry point) compiled or loaded in this process
 
 
 def read_only(a: np.ndarray) -> np.ndarray:
@@ -135,7 +135,7 @@ class ShiftDrawer:
     def __init__(self, kernel: Any, grid: GridState, fp: Footprint, weights: np.ndarray,
                  rule_params: tuple, arch_threshold: int, seed: np.uint64, *,
                  rules_write_state: bool, has_gates: bool, threads: int | None = None,
-                 touched: np.ndarray | None = None) -> None:
+                 touched: np.ndarray | None = None, rule_wakes: bool = True) -> None:
         self.kernel = kernel
         self.grid = grid
         self.fp = fp
@@ -161,19 +161,23 @@ class ShiftDrawer:
         workers = min(len(self.regions), threads or os.cpu_count() or 1)
         self.pool = ThreadPoolExecutor(workers) if len(self.regions) > 1 and workers > 1 else None
         self.band_seconds = np.zeros(len(self.regions))  # each band's wall time last shift (s)
-        self._compile(fp.openings.shape[0])
+        self._compile(fp.openings.shape[0], rule_wakes)
 
-    def _compile(self, n_dp: int) -> None:
-        """Compile (or load from numba's cache) the kernel's three entry points for this
-        drawer's argument types, once a process, holding the kernel's compile lock
+    def _compile(self, n_dp: int, rule_wakes: bool) -> None:
+        """Compile (or load from numba's cache) the kernel's entry points this drawer can call,
+        for its argument types, once a process, holding the kernel's compile lock
         (`kernel_builder.compile_lock`), so that processes starting together compile a kernel
-        once between them, not once each.
+        once between them, not once each: `draw_shift`; `resume_parked` when the grid is drawn
+        in bands; `wake_changed` when voids can stall and rules change the grid between shifts
+        (`rule_wakes`). Another entry point, if ever called, compiles then, without the lock.
 
         Each call is one that does nothing: no drawpoint mined and an empty order, no parked
         walk, no changed cell; every array is a scratch one except the grid, the counts and the
         marks, which nothing writes when nothing moves."""
         name = self.kernel.__name__
-        if name in _compiled:
+        calls = ("draw_shift",) + (("resume_parked",) if len(self.regions) > 1 else ()) \
+            + (("wake_changed",) if self.stalls and rule_wakes else ())
+        if all((name, c) in _compiled for c in calls):
             return
         with compile_lock(name):
             none = np.zeros(0, np.int64)
@@ -183,13 +187,15 @@ class ShiftDrawer:
                                    self.queued, log, log, np.zeros(n_dp, np.int64), np.zeros(n_dp, np.uint8),
                                    self.counts.counts, self.threshold, np.zeros(n_dp, np.uint8), -FAR, FAR,
                                    self.mass_mask, self.touched)
-            self.kernel.resume_parked(self.grid.state, self.grid.origin, self.mass, self.weights, self.rule_params,
-                                      self.queued, none, none, none, self.counts.counts, self.threshold,
-                                      self.touched, -FAR, FAR)
-            self.kernel.wake_changed(self.grid.state, self.grid.origin, self.mass, self.weights, self.rule_params,
-                                     self.queued, none, 0, self.counts.counts, self.threshold, self.touched,
-                                     np.uint64(0), -FAR, FAR)
-        _compiled.add(name)
+            if "resume_parked" in calls:
+                self.kernel.resume_parked(self.grid.state, self.grid.origin, self.mass, self.weights,
+                                          self.rule_params, self.queued, none, none, none, self.counts.counts,
+                                          self.threshold, self.touched, -FAR, FAR)
+            if "wake_changed" in calls:
+                self.kernel.wake_changed(self.grid.state, self.grid.origin, self.mass, self.weights,
+                                         self.rule_params, self.queued, none, 0, self.counts.counts,
+                                         self.threshold, self.touched, np.uint64(0), -FAR, FAR)
+        _compiled.update((name, c) for c in calls)
 
     def _draw_region(self, region: Region, order: np.ndarray, owed: np.ndarray, draw_count: np.ndarray,
                      releases: np.ndarray, blocked: np.ndarray) -> tuple[list, list, int, list]:

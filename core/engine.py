@@ -329,7 +329,8 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     ctx.rules_keep_void_counts = bool(arch_threshold) and all(r.keeps_void_counts for r in writers)
     drawer = ShiftDrawer(kernel, grid, fp, weights, rule_params, arch_threshold, np.uint64(seed),
                          rules_write_state=bool(writers) and not ctx.rules_keep_void_counts,
-                         has_gates=bool(gates), threads=threads, touched=ctx.touched_columns)
+                         has_gates=bool(gates), threads=threads, touched=ctx.touched_columns,
+                         rule_wakes=bool(writers))
     ctx.void_counts = drawer.counts.counts if arch_threshold else None
     ctx.voids_stall = drawer.stalls
     timing: dict[str, float] = {"setup": time.perf_counter() - t0, "void_walk": 0.0}

@@ -17,7 +17,7 @@ import pytest
 from caveflow.core.case import load_case
 from caveflow.core.cli import main as caveflow
 from caveflow.core.ensemble import Ensemble, run_ensemble
-from caveflow.core.executor import LocalExecutor
+from caveflow.core.executor import LocalExecutor, SerialExecutor
 from caveflow.core.layouts import caving_case
 from caveflow.core.locate import locate, morans_i, neighbours
 from caveflow.core.proving import CLASSES, confusion, run_trial
@@ -220,33 +220,38 @@ def test_a_mismatch_that_a_refit_removes_is_miscalibration(tmp_path):
     assert dev["before"] - dev["after"] > r["holdout_deviance_min_gain"]
 
 
-def test_fast_confusion_one_blind_trial_per_class(tmp_path):
+@pytest.mark.parametrize("concealed", CLASSES)
+def test_fast_confusion_one_blind_trial_per_class(tmp_path, concealed):
     """Each of the five classes concealed once, at random, on its own small sector; the
-    diagnosis runs blind. On pure noise the verdict is none; at least four of five are right,
-    and a wrong one may only be a miss (none), never the wrong mechanism: this 3 x 3 sector
-    with 3 realisations, 6 evaluations a fit and one alternative fitted per candidate (CI's
-    time; the default fits two) is smaller than any a mine would diagnose (the full matrix,
-    5 trials a class on the 4 x 4 sector with the defaults, is in the README from
-    benchmarks/confusion.py)."""
-    ex = LocalExecutor(2)
-    try:
-        # the held-out gap is not asserted here: 2 evaluation realisations (the least) of each model
-        trials = [run_trial(cls, 1, tmp_path / cls, ex, realisations=3, max_evaluations=6, case_kw=TINY, fit_top=1,
-                            eval_realisations=2)
-                  for cls in CLASSES]
-    finally:
-        ex.close()
-    m = confusion(trials)
-    print(m)
-    for t in trials:
-        print(t.concealed, t.verdict, t.evidence, t.true_settings, t.fitted, t.gap_closed_grade, t.gap_closed_dilution)
-    assert np.trace(m.to_numpy()) >= len(CLASSES) - 1, m
-    for t in trials:
-        assert t.correct or t.verdict == "none", (t.concealed, t.verdict)
-        if t.concealed == "none":
-            assert t.verdict == "none"
-        elif t.correct:
-            assert t.overlap()
+    diagnosis runs blind and names it (on pure noise: none), and the drawpoints it explains
+    overlap the true ones. This 3 x 3 sector with 3 realisations, 6 evaluations a fit and one
+    alternative fitted per candidate (CI's time; the default fits two) is smaller than any a
+    mine would diagnose (the full matrix, 5 trials a class on the 4 x 4 sector with the
+    defaults, is in the README from benchmarks/confusion.py).
+
+    One trial a test, its replays in the test's own process (the same numbers as on worker
+    processes, `executor`): pytest-xdist spreads the five over its workers, with nothing
+    else started."""
+    # the held-out gap is not asserted here: 2 evaluation realisations (the least) of each model
+    t = run_trial(concealed, 1, tmp_path / concealed, SerialExecutor(), realisations=3, max_evaluations=6,
+                  case_kw=TINY, fit_top=1, eval_realisations=2)
+    print(t.concealed, t.verdict, t.evidence, t.true_settings, t.fitted, t.gap_closed_grade, t.gap_closed_dilution)
+    assert t.verdict == concealed, (t.verdict, t.evidence)
+    if concealed != "none":
+        assert t.overlap(), (t.true_drawpoints, t.explained)
+
+
+def test_confusion_counts_verdicts_by_concealed_class():
+    class T:
+        def __init__(self, concealed, verdict):
+            self.concealed, self.verdict = concealed, verdict
+
+    m = confusion([T("brow_wear", "brow_wear"), T("brow_wear", "none"), T("none", "none"),
+                   T("cave_direction", "lateral_dilution")])
+    assert list(m.index) == list(m.columns) == list(CLASSES)
+    assert m.loc["brow_wear", "brow_wear"] == 1 and m.loc["brow_wear", "none"] == 1
+    assert m.loc["cave_direction", "lateral_dilution"] == 1 and m.loc["none", "none"] == 1
+    assert m.to_numpy().sum() == 4 and np.trace(m.to_numpy()) == 2
 
 
 def test_make_demo_case_script_makes_the_shipped_case(tmp_path):

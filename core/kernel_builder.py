@@ -104,7 +104,9 @@ def compile_lock(name: str) -> Iterator[None]:
     if fcntl is None:  # pragma: no cover
         yield
         return
-    with open(cache_dir() / f"{name}.lock", "a") as handle:
+    folder = cache_dir()
+    folder.mkdir(parents=True, exist_ok=True)  # the temp folder's fallback is made on first use
+    with open(folder / f"{name}.lock", "a") as handle:
         fcntl.flock(handle, fcntl.LOCK_EX)
         try:
             yield

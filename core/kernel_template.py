@@ -675,7 +675,7 @@ def resume_parked(state, origin, insitu_mass, weights, rule_params, queued, entr
     Nothing is drawn here, so `insitu_mass` is never read: it is the array `draw_shift` was
     given (read-only, `draw.read_only`), passed so that one compiled `_walk` serves both. An
     array made here would be writable, a second signature of `_walk`: a second compile of the
-    largest function (about 30 s on a cold cache)."""
+    largest function (10-30 s of a core on this machine)."""
     tab, ftab = walk_tables(weights, state.shape[1], state.shape[2])
     stack = np.empty(1024, np.int64)
     park = (np.empty(64, np.int64), np.empty(30, np.int64), np.int64(0), np.int64(0))

@@ -41,7 +41,8 @@ def read_only(a: np.ndarray) -> np.ndarray:
     a read-only array of the same type, and the in-situ arrays come either way as the case
     was read (the one mass of a uniform density is a writable copy, a case's shared tables
     are read-only, rules that rewrite them get writable copies): passed read-only always,
-    the walk compiles once (58 s a signature on the shared 2-core machine)."""
+    the walk compiles once (35-58 s of a core a signature, measured on the shared 2-core
+    machine on quiet and busy days)."""
     view = a.view()
     view.flags.writeable = False
     return view
@@ -135,7 +136,7 @@ class ShiftDrawer:
     def __init__(self, kernel: Any, grid: GridState, fp: Footprint, weights: np.ndarray,
                  rule_params: tuple, arch_threshold: int, seed: np.uint64, *,
                  rules_write_state: bool, has_gates: bool, threads: int | None = None,
-                 touched: np.ndarray | None = None, rule_wakes: bool = True) -> None:
+                 touched: np.ndarray | None = None, rule_wakes: bool) -> None:
         self.kernel = kernel
         self.grid = grid
         self.fp = fp
@@ -161,9 +162,9 @@ class ShiftDrawer:
         workers = min(len(self.regions), threads or os.cpu_count() or 1)
         self.pool = ThreadPoolExecutor(workers) if len(self.regions) > 1 and workers > 1 else None
         self.band_seconds = np.zeros(len(self.regions))  # each band's wall time last shift (s)
-        self._compile(fp.openings.shape[0], rule_wakes)
+        self._compile(rule_wakes)
 
-    def _compile(self, n_dp: int, rule_wakes: bool) -> None:
+    def _compile(self, rule_wakes: bool) -> None:
         """Compile (or load from numba's cache) the kernel's entry points this drawer can call,
         for its argument types, once a process, holding the kernel's compile lock
         (`kernel_builder.compile_lock`), so that processes starting together compile a kernel
@@ -171,31 +172,25 @@ class ShiftDrawer:
         in bands; `wake_changed` when voids can stall and rules change the grid between shifts
         (`rule_wakes`). Another entry point, if ever called, compiles then, without the lock.
 
-        Each call is one that does nothing: no drawpoint mined and an empty order, no parked
-        walk, no changed cell; every array is a scratch one except the grid, the counts and the
-        marks, which nothing writes when nothing moves."""
+        Each is called through the drawer's own call of it, with nothing to do: no drawpoint
+        mined and an empty order, no parked walk, no changed cell (scratch arrays but for the
+        grid, the counts and the marks, which nothing writes when nothing moves)."""
+        n_dp, none = self.fp.n, np.zeros(0, np.int64)
+        calls = {"draw_shift": lambda: self._draw_region(
+            Region(-FAR, FAR, np.zeros(n_dp, np.uint8)), none, np.zeros(n_dp), np.zeros(n_dp, np.int64),
+            np.zeros(n_dp, np.int64), np.zeros(n_dp, np.uint8))}
+        if len(self.regions) > 1:
+            calls["resume_parked"] = lambda: self._resume((none, none, 0), none, -FAR, FAR)
+        if self.stalls and rule_wakes:
+            calls["wake_changed"] = lambda: self._wake_changed(none, 0, np.uint64(0))
         name = self.kernel.__name__
-        calls = ("draw_shift",) + (("resume_parked",) if len(self.regions) > 1 else ()) \
-            + (("wake_changed",) if self.stalls and rule_wakes else ())
-        if all((name, c) in _compiled for c in calls):
+        todo = [c for c in calls if (name, c) not in _compiled]
+        if not todo:
             return
         with compile_lock(name):
-            none = np.zeros(0, np.int64)
-            log = np.empty(1, np.int32)
-            self.kernel.draw_shift(self.grid.state, self.grid.origin, self.mass, self.weights, self.fp.openings,
-                                   none, np.zeros(n_dp), np.zeros(n_dp, np.int64), self.seed, self.rule_params,
-                                   self.queued, log, log, np.zeros(n_dp, np.int64), np.zeros(n_dp, np.uint8),
-                                   self.counts.counts, self.threshold, np.zeros(n_dp, np.uint8), -FAR, FAR,
-                                   self.mass_mask, self.touched)
-            if "resume_parked" in calls:
-                self.kernel.resume_parked(self.grid.state, self.grid.origin, self.mass, self.weights,
-                                          self.rule_params, self.queued, none, none, none, self.counts.counts,
-                                          self.threshold, self.touched, -FAR, FAR)
-            if "wake_changed" in calls:
-                self.kernel.wake_changed(self.grid.state, self.grid.origin, self.mass, self.weights,
-                                         self.rule_params, self.queued, none, 0, self.counts.counts,
-                                         self.threshold, self.touched, np.uint64(0), -FAR, FAR)
-        _compiled.update((name, c) for c in calls)
+            for c in todo:
+                calls[c]()
+        _compiled.update((name, c) for c in todo)
 
     def _draw_region(self, region: Region, order: np.ndarray, owed: np.ndarray, draw_count: np.ndarray,
                      releases: np.ndarray, blocked: np.ndarray) -> tuple[list, list, int, list]:
@@ -273,12 +268,15 @@ class ShiftDrawer:
         self.counts.refresh()
         t0 = time.perf_counter()
         s = np.uint64(self.kernel.stream_state(self.seed, STREAM_RULE_WAKE, key))
-        steps = self.kernel.wake_changed(self.grid.state, self.grid.origin, self.mass, self.weights,
-                                         self.rule_params, self.queued, changed, n_changed, self.counts.counts,
-                                         self.threshold, self.touched, s, -FAR, FAR)
+        steps = self._wake_changed(changed, n_changed, s)
         self.counts.walked()
         self.seconds["rule_wakes"] += time.perf_counter() - t0
         return int(steps)
+
+    def _wake_changed(self, changed: np.ndarray, n_changed: int, s: np.uint64) -> int:
+        return self.kernel.wake_changed(self.grid.state, self.grid.origin, self.mass, self.weights,
+                                        self.rule_params, self.queued, changed, n_changed, self.counts.counts,
+                                        self.threshold, self.touched, s, -FAR, FAR)
 
     def _resume(self, batch: tuple, walks: np.ndarray, lo: int, hi: int) -> tuple[int, tuple | None]:
         entries, meta, _ = batch

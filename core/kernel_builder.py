@@ -39,7 +39,8 @@ _loaded: dict[str, ModuleType] = {}
 
 
 def cache_dir() -> Path:
-    """`$CAVEFLOW_CACHE_DIR/kernels`, else `~/.cache/caveflow/kernels`, else the temp folder."""
+    """`$CAVEFLOW_CACHE_DIR/kernels`, else `~/.cache/caveflow/kernels`, else a folder in the
+    temp folder: the first of them that is, or can be made, writable (made here)."""
     root = os.environ.get("CAVEFLOW_CACHE_DIR") or Path.home() / ".cache" / "caveflow"
     folder = Path(root) / "kernels"
     try:
@@ -48,7 +49,9 @@ def cache_dir() -> Path:
             return folder
     except OSError:
         pass
-    return Path(tempfile.gettempdir()) / f"caveflow-kernels-{os.getuid()}"
+    folder = Path(tempfile.gettempdir()) / f"caveflow-kernels-{os.getuid()}"
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
 
 
 def _module_source(obj: object) -> str:
@@ -100,13 +103,12 @@ def compile_lock(name: str) -> Iterator[None]:
     Compiling a kernel takes tens of seconds of one core; processes that start together (the
     workers of an ensemble, of pytest-xdist) would each compile the same module at once, on
     cores they share. Under this lock the first compiles and writes numba's cache; the others
-    wait and then load it (about a second)."""
+    wait and then load it (0.1 s for the default kernel in a fresh process, against tens of
+    seconds to compile it)."""
     if fcntl is None:  # pragma: no cover
         yield
         return
-    folder = cache_dir()
-    folder.mkdir(parents=True, exist_ok=True)  # the temp folder's fallback is made on first use
-    with open(folder / f"{name}.lock", "a") as handle:
+    with open(cache_dir() / f"{name}.lock", "a") as handle:
         fcntl.flock(handle, fcntl.LOCK_EX)
         try:
             yield
@@ -128,9 +130,7 @@ def load_kernel(gates: list[str], releasable: list[bool] | None = None) -> Modul
     name = f"caveflow_kernel_{digest}"
     if name in _loaded:
         return _loaded[name]
-    folder = cache_dir()
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{name}.py"
+    path = cache_dir() / f"{name}.py"
     if not path.exists():
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text(source)

@@ -206,7 +206,15 @@ def walk_tables(weights, ny, nz):
             if a < -1 or a > 1 or b < -1 or b > 1:
                 tab[T_FAR + 9 * mv + tab[T_NFAR + mv]] = tab[T_LAT9 + c]
                 tab[T_NFAR + mv] += 1
-    order = np.argsort(-ftab[F_W9:F_W9 + 9], kind="mergesort")
+    # the moves by decreasing weight, ties in move order: a stable insertion sort (numpy's
+    # mergesort gave the same order and took 6 s of the kernel's compile)
+    order = np.empty(9, np.int64)
+    for c in range(9):
+        q = c
+        while q > 0 and ftab[F_W9 + order[q - 1]] < ftab[F_W9 + c]:
+            order[q] = order[q - 1]
+            q -= 1
+        order[q] = c
     acc = 0.0
     for r in range(9):
         tab[T_PERM + r] = order[r]
@@ -546,10 +554,40 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
                                 stack[sp] = q * 2
                                 sp += 1
                 else:
+                    # near the grid's sides: the same counts and wakes as `_count_add` and
+                    # `_wake`, with bounds, written out for the reason above (a call per step
+                    # near the sides cost a small sector's walk a quarter of its time)
                     if counted:
-                        _count_add(void_count, nx, ny, nz, i, j, k, -1)
-                        _count_add(void_count, nx, ny, nz, pi, pj, k + 1, 1)
-                    sp = _wake(sflat, queued, stack, sp, nx, ny, nz, i, j, k, pi, pj, void_count, thr)
+                        for ii in range(max(i - 1, 0), min(i + 2, nx)):
+                            for jj in range(max(j - 1, 0), min(j + 2, ny)):
+                                q = (ii * ny + jj) * nz + k
+                                void_count[q] = void_count[q] - 1
+                        for ii in range(max(pi - 1, 0), min(pi + 2, nx)):
+                            for jj in range(max(pj - 1, 0), min(pj + 2, ny)):
+                                q = (ii * ny + jj) * nz + k + 1
+                                void_count[q] = void_count[q] + 1
+                    for lvl in range(3):
+                        # _wake's three levels: round Y at k + 1, round Y but not X at k, round X at k - 1
+                        kk, ci, cj, ei, ej = k + 1, pi, pj, NONE, NONE
+                        if lvl == 1:
+                            kk, ei, ej = k, i, j
+                        elif lvl == 2:
+                            kk, ci, cj, ei, ej = k - 1, i, j, NONE, NONE
+                        if kk < 0 or kk >= nz:
+                            continue
+                        for ii in range(max(ci - 1, 0), min(ci + 2, nx)):
+                            far_i = ii < ei - 1 or ii > ei + 1
+                            for jj in range(max(cj - 1, 0), min(cj + 2, ny)):
+                                if far_i or jj < ej - 1 or jj > ej + 1:
+                                    q = (ii * ny + jj) * nz + kk
+                                    if q != g and sflat[q] == VOID and (
+                                            thr == 0 or _arch_count(void_count, nz, q, kk) >= thr):
+                                        byte = q >> 3
+                                        bit = np.uint8(1 << (q & 7))
+                                        if (queued[byte] & bit) == 0:
+                                            queued[byte] |= bit
+                                            stack[sp] = q * 2
+                                            sp += 1
             f = g
             i = pi
             j = pj

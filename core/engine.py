@@ -36,7 +36,7 @@ from .draw import ShiftDrawer, read_only
 from .draw_control import DrawControl
 from .errors import CaseError, PluginError
 from .flow_probabilities import climb_probabilities
-from .footprint import Footprint, build_footprint, ore_columns, tonnes_per_metre
+from .footprint import Footprint, footprint_of, ore_columns, tonnes_per_metre
 from .grid import GridState
 from .kernel_builder import load_kernel
 from .registry import Registry, load_registry
@@ -300,7 +300,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     rewrites_insitu = any(set(r.writes) & {"insitu_material", "insitu_grade", "insitu_mass"} for r in rules)
     grid = GridState.from_block_model(case.block_model, copy_insitu=rewrites_insitu)
     dilution_codes = np.array([grid.material_code(m) for m in config["dilution_materials"]], np.int64)
-    fp = build_footprint(case, grid, dilution_codes)
+    fp = footprint_of(case, grid, dilution_codes)
     ctx = RunContext(case, config, grid, fp, seed, rules, dilution_codes, cum_tonnes=np.zeros(fp.n),
                      touched_columns=np.zeros(grid.geometry.shape[0] * grid.geometry.shape[1], np.uint8))
     is_dilution = ctx.dilution_by_code()
@@ -359,8 +359,8 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     entry_threshold = config["dilution_entry"]["threshold_pct"]
     entry_window = config["dilution_entry"]["window_shifts"]
     even = config["draw_control"]["mode"] == "even"  # only even draw needs extracted heights
-    dp_xy = case.drawpoints.set_index("id").loc[fp.ids]
-    control = DrawControl(config["draw_control"], dp_xy["x"].to_numpy(float), dp_xy["y"].to_numpy(float),
+    dps = case.drawpoints  # in footprint order (fp.ids is its id column)
+    control = DrawControl(config["draw_control"], dps["x"].to_numpy(float), dps["y"].to_numpy(float),
                           tonnes_per_metre(grid, fp.influence, fp.level) if even else np.ones(n_dp))
     # looked up per drawn cell, never copied whole: a mine's grid has hundreds of millions
     mass, grade, material = (read_only(a) for a in (grid.insitu_mass, grid.insitu_grade, grid.insitu_material))

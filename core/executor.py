@@ -114,6 +114,23 @@ def replay_registry():
     return load_registry()
 
 
+_FIRST: list[tuple[pd.DataFrame, int, pd.DataFrame]] = []  # (schedule, n, its first n shifts)
+
+
+def _first_shifts(schedule: pd.DataFrame, n: int) -> pd.DataFrame:
+    """The rows of `schedule`'s first `n` shifts, kept for the last few (schedule, n): the
+    schedule is a worker's shared table (`_tables`), and a diagnosis replays its calibration
+    shifts hundreds of times (cutting them took 3-4 ms of an 11 ms replay of one shift)."""
+    for kept, k, rows in _FIRST:
+        if kept is schedule and k == n:
+            return rows
+    first = np.sort(schedule["shift"].unique())[:n]
+    rows = schedule[schedule["shift"] <= first[-1]].reset_index(drop=True)
+    _FIRST.insert(0, (schedule, n, rows))
+    del _FIRST[2 * TABLES_KEPT:]
+    return rows
+
+
 def run_task(task: RunTask) -> TaskResult:
     """Replay `task` (in whatever process this runs in) and return its compact result."""
     import copy
@@ -123,13 +140,11 @@ def run_task(task: RunTask) -> TaskResult:
     case = _load(task.case_path, task.overrides)
     if task.shifts is not None:
         case = copy.copy(case)
-        first = np.sort(case.schedule["shift"].unique())[: task.shifts]
-        case.schedule = case.schedule[case.schedule["shift"] <= first[-1]].reset_index(drop=True)
+        case.schedule = _first_shifts(case.schedule, task.shifts)
     result = simulate(case, seed=task.seed, threads=1, registry=replay_registry())
-    draw = result.draw[TASK_COLUMNS].copy()
     ev = result.events
     entries = ev.loc[ev["kind"] == "dilution_entry", ["shift", "drawpoint", "value"]].reset_index(drop=True)
-    out = TaskResult(task, draw.reset_index(drop=True), entries, result.wall_s)
+    out = TaskResult(task, result.draw[TASK_COLUMNS], entries, result.wall_s)  # draw: a fresh table, RangeIndex
     if task.recovery:
         from .recovery import achieved_recovery
 

@@ -13,7 +13,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -72,6 +72,35 @@ def build_footprint(case: Case, grid: GridState, dilution_codes: np.ndarray) -> 
     clusters = dps["cluster"].tolist() if "cluster" in dps else [""] * n_dp
     return Footprint(dps["id"].tolist(), clusters, level, openings, influence, ore_column,
                      nominal.astype(np.float64), widths.astype(np.float64))
+
+
+# the last few cases' footprints: ((block model, drawpoints as read, settings), footprint)
+_KEPT: list[tuple[tuple, Footprint]] = []
+FOOTPRINTS_KEPT = 2
+
+
+def footprint_of(case: Case, grid: GridState, dilution_codes: np.ndarray) -> Footprint:
+    """`build_footprint` for a run's fresh grid of `case` (its in-situ rock, nothing drawn),
+    kept for the last `FOOTPRINTS_KEPT` cases: a diagnosis replays one case's tables hundreds
+    of times, and building a 3 x 3 sector's footprint took 4.6 ms of a 22 ms replay of one
+    shift. The block model is matched by identity (a worker's `executor._tables` hands every
+    configuration of a case the same one; change a block model by making a new one, as
+    `load_case` does), the drawpoints and settings by value. Each call returns its own copy:
+    rules change a run's footprint in place (brow wear widens openings)."""
+    flow = case.config["flow"]
+    settings = (flow["drawpoint_width"], flow["influence_radius"], tuple(int(c) for c in dilution_codes))
+    fp = next((kept for (block_model, drawpoints, kept_settings), kept in _KEPT
+               if block_model is case.block_model and kept_settings == settings
+               and drawpoints.equals(case.drawpoints)), None)
+    if fp is None:
+        fp = build_footprint(case, grid, dilution_codes)
+        _KEPT.insert(0, ((case.block_model, case.drawpoints.copy(), settings), fp))
+        del _KEPT[FOOTPRINTS_KEPT:]
+    return Footprint(**{f.name: _copy(getattr(fp, f.name)) for f in fields(Footprint)})
+
+
+def _copy(value):
+    return value.copy() if isinstance(value, np.ndarray) else list(value)
 
 
 def opening_cells(geom, x: float, y: float, width: float, level: int) -> np.ndarray:

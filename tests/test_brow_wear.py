@@ -7,7 +7,8 @@ import pandas as pd
 
 from caveflow.core.case import load_case
 from caveflow.core.engine import simulate
-from caveflow.core.grid import GRANULAR
+from caveflow.core.footprint import build_footprint, footprint_of
+from caveflow.core.grid import GRANULAR, GridState
 from conftest import run_cli, write_case
 
 WEAR = '[rules.brow_wear]\nenabled = true\nrate_m_per_kt = 10.0\nmax_width_m = 4.0\nscope = ["DP1"]\n'
@@ -53,3 +54,28 @@ def test_unknown_drawpoint_in_scope_is_a_case_error(tmp_path):
     p = run_cli("run", str(folder), "--out", str(tmp_path / "out"))
     assert p.returncode == 2
     assert "rules.brow_wear.scope" in p.stderr and "DP9" in p.stderr
+
+
+def test_a_widened_opening_does_not_carry_into_the_next_run_of_the_case(tmp_path):
+    """Runs of one case share its footprint as built (`footprint.footprint_of`), each on its
+    own copy: the first run's worn openings are not the second run's starting ones."""
+    case = load_case(write_case(tmp_path / "c", rules=WEAR, shifts=80))
+    first, second = simulate(case), simulate(case)
+    assert first.context.footprint.width[0] == 4.0 and second.context.footprint.width[0] == 4.0
+    pd.testing.assert_frame_equal(first.draw, second.draw, check_exact=True)
+    pd.testing.assert_frame_equal(first.extraction, second.extraction, check_exact=True)
+    grid = GridState.from_block_model(case.block_model)
+    codes = np.array([grid.material_code("waste")], np.int64)
+    fresh = footprint_of(case, grid, codes)
+    assert fresh.width[0] == 2.0 and (fresh.openings[0] >= 0).sum() == 4
+
+
+def test_drawpoints_edited_in_place_get_their_own_footprint(tmp_path):
+    case = load_case(write_case(tmp_path / "c"))
+    grid = GridState.from_block_model(case.block_model)
+    codes = np.array([grid.material_code("waste")], np.int64)
+    assert (footprint_of(case, grid, codes).openings[0] >= 0).sum() == 4
+    case.drawpoints.loc[0, "width"] = 4.0
+    fp = footprint_of(case, grid, codes)
+    np.testing.assert_array_equal(fp.openings, build_footprint(case, grid, codes).openings)
+    assert (fp.openings[0] >= 0).sum() == 16

@@ -6,10 +6,16 @@ CASE := schedules/teniente_30x15
 
 .PHONY: demo test lint bench bench-quick confusion validate clean
 
+# Byte code: pip does not compile the ~7,300 modules it installs (95 s of a 2.6-minute
+# install here); Python compiles the ~2,500 that caveflow and its tests import, on first
+# import (13 s), and keeps them, for which the commands below must be allowed to write them
+# (some machines set PYTHONDONTWRITEBYTECODE: then every process compiled its imports again).
+unexport PYTHONDONTWRITEBYTECODE
+
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	$(BIN)/python -m pip install --quiet --no-compile -e ".[dev]"
 	touch $@
 
 demo: $(BIN)/.installed
@@ -17,8 +23,8 @@ demo: $(BIN)/.installed
 	$(BIN)/caveflow compare schedules/salvador_55 --out out/salvador_55 --realisations 4
 	$(BIN)/caveflow diagnose schedules/concealed_demo --out out/concealed_demo --quiet
 
-test: $(BIN)/.installed          # two workers (pytest-xdist): the longest tests start first, see tests/conftest.py
-	$(BIN)/python -m pytest -q -n 2
+test: $(BIN)/.installed          # two workers (pytest-xdist), one test handed out at a time: the longest start first, see tests/conftest.py
+	$(BIN)/python -m pytest -q -n 2 --maxschedchunk 1
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check core plugins tests benchmarks schedules examples

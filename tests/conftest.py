@@ -73,9 +73,12 @@ def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
 # ---- the validation suite's record of measured vs published values (tests/validation) ----
 VALIDATION = "caveflow_validation"
 
-# the longest tests, started first so that with `pytest -n 2` (make test) the workers share
-# them out before the many short ones fill the gaps; longest first (the five blind trials,
-# 68-85 s each on one core, then 83-93, 14-20 and 20-26 s in the --durations of one run)
+# the longest tests, started first so that with `pytest -n 2 --maxschedchunk 1` (make test)
+# the workers share them out before the many short ones fill the gaps; longest first (the
+# five blind trials, 65-180 s each on one core, then 63, 17 and 17 s in the --durations of a
+# fresh clone). Without --maxschedchunk 1, xdist's load scheduling hands each worker a first
+# chunk of consecutive tests (a quarter of its share, 28 here): one worker got all six of the
+# longest and ran 159 s after the other had finished (576 s in pytest on 2026-12-17)
 LONGEST = ("test_fast_confusion_one_blind_trial_per_class",
            "test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract",
            "test_committed_tables_and_recordings_are_what_the_script_makes",

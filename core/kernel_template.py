@@ -145,21 +145,12 @@ def _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk, ci, cj, ei, ej, skip, 
     return sp
 
 
-@numba.njit(cache=True, nogil=True)
-def _wake(sflat, queued, stack, sp, nx, ny, nz, i, j, k, ni, nj, void_count, thr):
-    """Queue the stalled voids a move (i, j, k) -> (ni, nj, k + 1) may have freed.
-
-    The move fills X = (i, j, k) with rock and opens Y = (ni, nj, k + 1). A stalled void's
-    3 x 3 x 2 block (its level and the one above) holds one more void only if it contains Y
-    but not X: the voids at level k + 1 round Y, and those at level k round Y but not round X.
-    A void waiting under voids can fall only if rock arrived above it: the voids at level
-    k - 1 round X. No other stalled void's neighbourhood changed. The caller reserves
-    WAKE_MAX free places; returns the new stack pointer."""
-    y = (ni * ny + nj) * nz + k + 1
-    sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k + 1, ni, nj, NONE, NONE, y, void_count, thr)
-    sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k, ni, nj, i, j, y, void_count, thr)
-    sp = _wake_level(sflat, queued, stack, sp, nx, ny, nz, k - 1, i, j, NONE, NONE, y, void_count, thr)
-    return sp
+# The wake of a move (i, j, k) -> (ni, nj, k + 1), which the walk writes out in `_walk`:
+# the move fills X = (i, j, k) with rock and opens Y = (ni, nj, k + 1). A stalled void's
+# 3 x 3 x 2 block (its level and the one above) holds one more void only if it contains Y
+# but not X: the voids at level k + 1 round Y, and those at level k round Y but not round X.
+# A void waiting under voids can fall only if rock arrived above it: the voids at level
+# k - 1 round X. No other stalled void's neighbourhood changed. At most WAKE_MAX are queued.
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -514,8 +505,9 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
             if wakes:
                 if k >= 1 and k + 2 < nz and i > 1 and i < nx - 2 and j > 1 and j < ny - 2:
                     # no bounds to check: every cell round X and Y is in the grid. The voids
-                    # to wake (see _wake): round Y at level k + 1, round Y but not X at level
-                    # k, round X at level k - 1; the counts say where there are none
+                    # to wake (the wake of a move, above): round Y at level k + 1, round Y
+                    # but not X at level k, round X at level k - 1; the counts say where
+                    # there are none
                     scan_up = True
                     scan_mid = True
                     scan_low = True
@@ -554,9 +546,10 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
                                 stack[sp] = q * 2
                                 sp += 1
                 else:
-                    # near the grid's sides: the same counts and wakes as `_count_add` and
-                    # `_wake`, with bounds, written out for the reason above (a call per step
-                    # near the sides cost a small sector's walk a quarter of its time)
+                    # near the grid's sides: the same counts as `_count_add` and the same
+                    # wake as three `_wake_level`s, with bounds, written out for the reason
+                    # above (the calls, one step in three on a 3 x 3 sector, cost its walk
+                    # about a tenth of its time)
                     if counted:
                         for ii in range(max(i - 1, 0), min(i + 2, nx)):
                             for jj in range(max(j - 1, 0), min(j + 2, ny)):
@@ -567,7 +560,7 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
                                 q = (ii * ny + jj) * nz + k + 1
                                 void_count[q] = void_count[q] + 1
                     for lvl in range(3):
-                        # _wake's three levels: round Y at k + 1, round Y but not X at k, round X at k - 1
+                        # the three levels: round Y at k + 1, round Y but not X at k, round X at k - 1
                         kk, ci, cj, ei, ej = k + 1, pi, pj, NONE, NONE
                         if lvl == 1:
                             kk, ei, ej = k, i, j
@@ -760,7 +753,7 @@ def wake_changed(state, origin, insitu_mass, weights, rule_params, queued, chang
     that became rock (a slide landed on it) and + 0 for one that became air (a slide left it).
     A cell that became air adds a void to the 3 x 3 x 2 blocks of the voids round it at its
     level and at the level below; one that became rock lets the voids just below it fall (as
-    `_wake` says for a move of the walk). Those voids are queued and climb as after a draw,
+    the wake of a move of the walk says). Those voids are queued and climb as after a draw,
     with random state `s`, in columns lo..hi (the caller passes the whole grid: nothing may
     park). `insitu_mass` is never read (see `resume_parked`). Returns the void steps taken."""
     nx, ny, nz = state.shape

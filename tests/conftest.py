@@ -83,11 +83,20 @@ LONGEST = ("test_fast_confusion_one_blind_trial_per_class",
            "test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract",
            "test_committed_tables_and_recordings_are_what_the_script_makes",
            "test_flow_zone_is_2_7_to_3_drawpoint_widths_with_the_default_n_and_threshold")
+# The third test of the run: xdist gives each worker two tests to start with (the first two
+# to one, the next two to the other), so this one starts the second worker. On a cold cache
+# the first worker compiles the default kernel (30-60 s of a core) while the others wait for
+# its lock; this test first compiles a kernel of its own meanwhile. Before, the second worker's
+# first trial waited out the compile: 137-156 s against 56-79 s for a trial started later.
+SECOND_WORKER_FIRST = "test_inline_custom_rule_changes_a_run_inside_the_kernel"
 
 
 def pytest_collection_modifyitems(config, items):
     rank = {name: n for n, name in enumerate(LONGEST)}
     items.sort(key=lambda item: rank.get(item.originalname or item.name, len(LONGEST)))
+    second = [i for i, item in enumerate(items) if item.name == SECOND_WORKER_FIRST]
+    if second and len(items) > 3:
+        items.insert(2, items.pop(second[0]))
 
 
 @pytest.fixture

@@ -107,8 +107,9 @@ class CountShiftsPlugin:
 
 
 def test_inline_custom_rule_changes_a_run_inside_the_kernel(tmp_path):
+    # the run with the rule first: it compiles a kernel of its own, which on a cold cache
+    # overlaps another worker's compile of the default kernel (tests/conftest.py)
     folder = write_case(tmp_path / "c", shifts=30)
-    base = simulate(load_case(folder), registry=load_registry(entry_point_plugins=False))
     reg = load_registry(entry_point_plugins=False)
     reg.register(caveflow_cave_back, name="cave-back")
     reg.register(CountShiftsPlugin(), name="count-shifts")
@@ -119,6 +120,8 @@ def test_inline_custom_rule_changes_a_run_inside_the_kernel(tmp_path):
         r = simulate(load_case(folder), registry=reg)
     finally:
         reg.unregister("cave-back")
+    base = simulate(load_case(write_case(tmp_path / "base", shifts=30)),
+                    registry=load_registry(entry_point_plugins=False))
     nz = r.context.grid.geometry.shape[2]
     # no rock above level 6 has moved, so no void got higher
     assert (r.context.grid.state[:, :, 7:] == 0).all()

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -74,7 +75,8 @@ def build_footprint(case: Case, grid: GridState, dilution_codes: np.ndarray) -> 
                      nominal.astype(np.float64), widths.astype(np.float64))
 
 
-# the last few cases' footprints: ((block model, drawpoints as read, settings), footprint)
+# the last few cases' footprints: ((weak reference to the block model, drawpoints as read,
+# settings), footprint); a mine's block model is gigabytes, and this never keeps one alive
 _KEPT: list[tuple[tuple, Footprint]] = []
 FOOTPRINTS_KEPT = 2
 
@@ -90,11 +92,11 @@ def footprint_of(case: Case, grid: GridState, dilution_codes: np.ndarray) -> Foo
     flow = case.config["flow"]
     settings = (flow["drawpoint_width"], flow["influence_radius"], tuple(int(c) for c in dilution_codes))
     fp = next((kept for (block_model, drawpoints, kept_settings), kept in _KEPT
-               if block_model is case.block_model and kept_settings == settings
+               if block_model() is case.block_model and kept_settings == settings
                and drawpoints.equals(case.drawpoints)), None)
     if fp is None:
         fp = build_footprint(case, grid, dilution_codes)
-        _KEPT.insert(0, ((case.block_model, case.drawpoints.copy(), settings), fp))
+        _KEPT.insert(0, ((weakref.ref(case.block_model), case.drawpoints.copy(), settings), fp))
         del _KEPT[FOOTPRINTS_KEPT:]
     return Footprint(**{f.name: _copy(getattr(fp, f.name)) for f in fields(Footprint)})
 

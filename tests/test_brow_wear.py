@@ -79,3 +79,15 @@ def test_drawpoints_edited_in_place_get_their_own_footprint(tmp_path):
     fp = footprint_of(case, grid, codes)
     np.testing.assert_array_equal(fp.openings, build_footprint(case, grid, codes).openings)
     assert (fp.openings[0] >= 0).sum() == 16
+
+
+def test_the_kept_footprints_keep_no_block_model_alive(tmp_path):
+    import gc
+    import weakref
+
+    case = load_case(write_case(tmp_path / "c"))
+    simulate(case)
+    gone = weakref.ref(case.block_model)
+    del case
+    gc.collect()
+    assert gone() is None

@@ -145,6 +145,11 @@ def _wake_level(sflat, queued, stack, sp, nx, ny, nz, kk, ci, cj, ei, ej, skip, 
     return sp
 
 
+# the two as the walk compiles them into its loop near the grid's sides (the same source)
+_count_add_inlined = numba.njit(nogil=True, inline="always")(_count_add.py_func)
+_wake_level_inlined = numba.njit(nogil=True, inline="always")(_wake_level.py_func)
+
+
 # The wake of a move (i, j, k) -> (ni, nj, k + 1), which the walk writes out in `_walk`:
 # the move fills X = (i, j, k) with rock and opens Y = (ni, nj, k + 1). A stalled void's
 # 3 x 3 x 2 block (its level and the one above) holds one more void only if it contains Y
@@ -546,41 +551,21 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
                                 stack[sp] = q * 2
                                 sp += 1
                 else:
-                    # near the grid's sides: the same counts as `_count_add` and the same
-                    # wake as three `_wake_level`s, with bounds, written out for the reason
-                    # above (the calls, one step in three on a 3 x 3 sector, cost its walk
-                    # about a tenth of its time)
+                    # near the grid's sides: `_count_add` and three `_wake_level`s, with
+                    # bounds, compiled into the walk (`_inlined`), not called (the calls, one
+                    # step in three on a 3 x 3 sector, cost its walk about a tenth of its time)
                     if counted:
-                        for ii in range(max(i - 1, 0), min(i + 2, nx)):
-                            for jj in range(max(j - 1, 0), min(j + 2, ny)):
-                                q = (ii * ny + jj) * nz + k
-                                void_count[q] = void_count[q] - 1
-                        for ii in range(max(pi - 1, 0), min(pi + 2, nx)):
-                            for jj in range(max(pj - 1, 0), min(pj + 2, ny)):
-                                q = (ii * ny + jj) * nz + k + 1
-                                void_count[q] = void_count[q] + 1
+                        _count_add_inlined(void_count, nx, ny, nz, i, j, k, -1)
+                        _count_add_inlined(void_count, nx, ny, nz, pi, pj, k + 1, 1)
                     for lvl in range(3):
-                        # the three levels: round Y at k + 1, round Y but not X at k, round X at k - 1
+                        # round Y at k + 1, round Y but not X at k, round X at k - 1
                         kk, ci, cj, ei, ej = k + 1, pi, pj, NONE, NONE
                         if lvl == 1:
                             kk, ei, ej = k, i, j
                         elif lvl == 2:
-                            kk, ci, cj, ei, ej = k - 1, i, j, NONE, NONE
-                        if kk < 0 or kk >= nz:
-                            continue
-                        for ii in range(max(ci - 1, 0), min(ci + 2, nx)):
-                            far_i = ii < ei - 1 or ii > ei + 1
-                            for jj in range(max(cj - 1, 0), min(cj + 2, ny)):
-                                if far_i or jj < ej - 1 or jj > ej + 1:
-                                    q = (ii * ny + jj) * nz + kk
-                                    if q != g and sflat[q] == VOID and (
-                                            thr == 0 or _arch_count(void_count, nz, q, kk) >= thr):
-                                        byte = q >> 3
-                                        bit = np.uint8(1 << (q & 7))
-                                        if (queued[byte] & bit) == 0:
-                                            queued[byte] |= bit
-                                            stack[sp] = q * 2
-                                            sp += 1
+                            kk, ci, cj = k - 1, i, j
+                        sp = _wake_level_inlined(sflat, queued, stack, sp, nx, ny, nz, kk, ci, cj, ei, ej, g,
+                                                 void_count, thr)
             f = g
             i = pi
             j = pj

@@ -46,10 +46,11 @@ random numbers, so configurations differ by their physics, not their luck):
 6. **Show the fit**: the replays of step 5 of the baseline and the selected model; grade
    and dilution RMSE on the calibration and the held-out shifts, and the residual map
    before and after.
-7. **Say what the fit did not fix** (`acted.never_acted`): the selected model replayed with
-   each fitted parameter at the ends of its range; a parameter whose replays stay the same
-   to the bit did not act there (brow wear's cap, where no opening reaches it), and the
-   warnings, the summary and the fragment say so instead of quoting its value as fitted.
+7. **Say what the fit did not fix** (`identifiability.unfixed`): the selected model replayed
+   with each fitted parameter at the ends of its range; where the replays stay the same to
+   the bit (brow wear's cap, where no opening reaches it or between two rings of cells), the
+   stretch that replays alike is found by halving, and the warnings, the summary and the
+   fragment give it instead of quoting the value alone as fitted.
 
 Outputs (`write_diagnosis`): `diagnosis.json` (../shared/CONTRACT.md, with more keys), a
 case fragment `diagnosis_case.toml` that switches the mechanism on with its fitted values,
@@ -69,7 +70,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .acted import describe, never_acted, parameters_text
 from .calibrate import (
     FitParameter,
     errors_of,
@@ -84,6 +84,7 @@ from .case import Case
 from .compare import measured_scales
 from .ensemble import Ensemble, run_ensembles
 from .executor import Executor, SerialExecutor
+from .identifiability import describe, parameters_text, unfixed
 from .locate import locate, nearest
 from .residuals import Deviance, bin_residuals
 
@@ -143,8 +144,8 @@ class Candidate:
     drawpoints: list[str] | str = "all"
     evaluations: int = 0
     alternatives: list[dict[str, Any]] = field(default_factory=list)
-    # fitted parameters that did not act in the selected model's replays (`acted.never_acted`)
-    never_acted: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # fitted parameters the selected model's replays do not fix (`identifiability.unfixed`)
+    unfixed: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def row(self) -> dict[str, Any]:
         return {"mechanism": self.mechanism, "drawpoints": self.drawpoints, "parameters": self.parameters,
@@ -152,7 +153,7 @@ class Candidate:
                 "fitted_parameters": self.k, "deviance_holdout": None if self.holdout_chi2 is None else
                 round(self.holdout_chi2, 2), "misfit_holdout": None if self.holdout_misfit is None else
                 round(self.holdout_misfit, 4), "evaluations": self.evaluations,
-                "alternatives": self.alternatives, "never_acted": self.never_acted}
+                "alternatives": self.alternatives, "unfixed": self.unfixed}
 
 
 @dataclass
@@ -327,7 +328,7 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
             parts.append("No candidate mechanism explains the residual better than noise does: verdict none.")
     else:
         where = "everywhere" if sel.drawpoints == "all" else f"at {_span(sel.drawpoints)}"
-        values = parameters_text(sel.parameters, sel.never_acted, " = ")
+        values = parameters_text(sel.parameters, sel.unfixed, " = ")
         opts = ", ".join(f"{k} = {v}" for k, v in sel.options.items() if k != "scope")
         g, d = fit["holdout"], fit["dilution_rmse"]["holdout"]
         parts.append(f"{verdict.replace('_', ' ').capitalize()} explains it best ({where}; {values}"
@@ -546,12 +547,13 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             base_overrides = refit_overrides
     held_after = chi2_held(sel_ens) if sel_ens is not None else chi_held_base
     if sel is not None:
-        # a fitted value that never acted is not a measurement: say so (`acted`)
+        # a fitted value the replays do not tell from its neighbours is not a measurement:
+        # say so, with the stretch that replays alike (`identifiability`)
         params = fit_parameters(registry.rule_sets[sel.mechanism])
-        sel.never_acted, n_runs = never_acted(path, seed, K, executor, _option_overrides(sel.mechanism, sel.options),
-                                              params, [sel.parameters[p.key] for p in params], sel_ens)
+        sel.unfixed, n_runs = unfixed(path, seed, K, executor, _option_overrides(sel.mechanism, sel.options),
+                                      params, [sel.parameters[p.key] for p in params], sel_ens)
         runs += n_runs
-        warnings += [describe(key, f) for key, f in sel.never_acted.items()]
+        warnings += [describe(key, f) for key, f in sel.unfixed.items()]
 
     # 6. the fit, before and after, both on the KH realisations of step 5
     after = sel_ens or base_full
@@ -606,9 +608,10 @@ def _fragment(base_overrides: tuple[str, ...], sel: Candidate | None) -> str:
         sections.setdefault(section, []).append(f"{name} = {value}")
     lines = ["# written by caveflow diagnose: the baseline's refitted parameters and the mechanism it found",
              f"# verdict: {sel.mechanism if sel else 'none'} (evidence and held-out errors in diagnosis.json)"]
-    for key in sel.never_acted if sel else ():
-        lines.append(f"# {key.split('.')[-1]} did not act in the replays: its value is where the fit stopped "
-                     "(diagnosis.json, warnings)")
+    for key, f in (sel.unfixed if sel else {}).items():
+        lo, hi = f["same_over"]
+        lines.append(f"# {key.split('.')[-1]}: any value from {lo:g} to {hi:g} replays alike; the value below is "
+                     "where the fit stopped (diagnosis.json, warnings)")
     for s, kv in sections.items():
         lines += ["", f"[{s}]"] + kv
     return "\n".join(lines) + "\n"

@@ -11,8 +11,8 @@ from typing import TextIO
 import numpy as np
 import pandas as pd
 
-from .acted import parameters_text
 from .diagnose import Diagnosis
+from .identifiability import parameters_text
 from .report import MEASURED, SIMULATED, figure, footprint_map, page, png, table_html
 
 BASELINE = "#888888"
@@ -70,7 +70,7 @@ def html_report(d: Diagnosis, case_name: str) -> str:
     cands = pd.DataFrame([{"mechanism": e["mechanism"], "selected": "yes" if e["selected"] else "",
                            "evidence": e["evidence"], "deviance calibration": e["deviance_calibration"],
                            "deviance held out": e["deviance_holdout"], "fitted": e["fitted_parameters"],
-                           "parameters": parameters_text(e["parameters"], e.get("never_acted") or {}),
+                           "parameters": parameters_text(e["parameters"], e.get("unfixed") or {}),
                            "options": ", ".join(f"{k}={v}" for k, v in e["options"].items()),
                            "drawpoints": e["drawpoints"] if isinstance(e["drawpoints"], str)
                            else ", ".join(e["drawpoints"])} for e in r["explanations"]])
@@ -155,7 +155,7 @@ def print_diagnosis(d: Diagnosis, stream: TextIO) -> None:
     for e in r["explanations"]:
         mark = "*" if e["selected"] else " "
         held = "-" if e["deviance_holdout"] is None else f"{e['deviance_holdout']:.1f}"
-        params = parameters_text(e["parameters"], e.get("never_acted") or {})
+        params = parameters_text(e["parameters"], e.get("unfixed") or {})
         opts = ", ".join(f"{k}={v}" for k, v in e["options"].items())
         print(f"{mark}{e['mechanism']:>17} {e['evidence']:9.1f} {e['deviance_calibration']:9.1f} {held:>9}  {params}"
               f"{'; ' + opts if opts else ''}", file=stream)

@@ -1,11 +1,11 @@
-"""acted: a fitted parameter whose value never changed the replays is reported as such."""
+"""identifiability: the stretch of a fitted parameter's values that replays alike is reported."""
 
 from __future__ import annotations
 
-from caveflow.core.acted import describe, never_acted, same_replays
 from caveflow.core.calibrate import overrides_for
 from caveflow.core.diagnose import fit_parameters
 from caveflow.core.ensemble import run_ensembles
+from caveflow.core.identifiability import describe, same_replays, unfixed
 from caveflow.plugins.brow_wear import BrowWear
 from conftest import write_case
 
@@ -16,10 +16,10 @@ def _check(folder, rate: float, cap: float):
     params = fit_parameters(BrowWear)  # rate 0.2-8 m/kt (log), cap 3-12 m
     values = [rate, cap]
     (ref,) = run_ensembles(str(folder), 7, 2, [SCOPE + overrides_for(params, values)])
-    return never_acted(str(folder), 7, 2, None, SCOPE, params, values, ref)
+    return unfixed(str(folder), 7, 2, None, SCOPE, params, values, ref)
 
 
-def test_a_cap_no_opening_reaches_did_not_act_and_a_binding_one_did(tmp_path):
+def test_a_cap_no_opening_reaches_did_not_act(tmp_path):
     # DP1 draws 3 t a shift, 450 t in all: at 0.2 m/kt its 2 m opening reaches 2.09 m and gains
     # no ring of cells (the next comes past 3 m), so no cap from 3 to 12 m ever acts
     folder = write_case(tmp_path / "c", shifts=150)
@@ -28,10 +28,10 @@ def test_a_cap_no_opening_reaches_did_not_act_and_a_binding_one_did(tmp_path):
     assert sorted(found["rules.brow_wear.max_width_m"]["same_at"]) == [3.0, 12.0]
     assert runs == 2 * 3  # the rate is at its lower end already: its upper end, and both of the cap's
     assert found["rules.brow_wear.max_width_m"]["same_over"] == [3.0, 12.0]
-    assert "do not fix it at all" in describe("rules.brow_wear.max_width_m", found["rules.brow_wear.max_width_m"])
+    assert "did not act" in describe("rules.brow_wear.max_width_m", found["rules.brow_wear.max_width_m"])
 
 
-def test_a_cap_acts_only_on_the_side_where_it_moves_a_ring(tmp_path):
+def test_a_cap_is_fixed_only_to_the_stretch_between_rings_of_cells(tmp_path):
     # at 8 m/kt DP1's opening would reach 5.6 m; its rings of cells come at 3 and 5 m
     folder = write_case(tmp_path / "c", shifts=150)
     # a cap of 5.5 m lets it gain both, as 12 m does; 3 m holds it to the first
@@ -43,13 +43,13 @@ def test_a_cap_acts_only_on_the_side_where_it_moves_a_ring(tmp_path):
     lo, hi = cap["same_over"]
     assert 5.0 <= lo < 5.5 and hi == 12.0
     text = describe("rules.brow_wear.max_width_m", cap)
-    assert f"anywhere from {lo:g} to 12" in text and "not a measurement" in text
+    assert f"anywhere from {lo:g} to 12" in text and f"at least about {lo:g}" in text and "not a measurement" in text
     # a cap of 4 m holds it to the first ring, as 3 m does; 12 m lets it gain the second
     cap = _check(folder, 8.0, 4.0)[0]["rules.brow_wear.max_width_m"]
     assert cap["same_at"] == [3.0]
     lo, hi = cap["same_over"]
     assert lo == 3.0 and 4.0 < hi < 5.0
-    assert f"do not fix it below {hi:g}" in describe("rules.brow_wear.max_width_m", cap)
+    assert f"at most about {hi:g}" in describe("rules.brow_wear.max_width_m", cap)
 
 
 def test_same_replays_tells_a_changed_draw_from_the_same(tmp_path):
@@ -60,16 +60,16 @@ def test_same_replays_tells_a_changed_draw_from_the_same(tmp_path):
     assert same_replays(a, b) and not same_replays(a, c)
 
 
-def test_the_fragment_and_the_summary_say_which_value_did_not_act():
+def test_the_fragment_and_the_summary_give_the_stretch_that_replays_alike():
     from caveflow.core.diagnose import Candidate, _fragment, _narrative
 
-    quiet = {"rules.brow_wear.max_width_m": {"fitted": 9.3655, "same_at": [12.0], "same_over": [5.3871, 12.0]}}
+    loose = {"rules.brow_wear.max_width_m": {"fitted": 9.3655, "same_at": [12.0], "same_over": [5.3871, 12.0]}}
     sel = Candidate("brow_wear", {"scope": ["P00"]}, {"rules.brow_wear.rate_m_per_kt": 2.5798,
                                                      "rules.brow_wear.max_width_m": 9.3655},
                     ("rules.brow_wear.enabled=true", "rules.brow_wear.rate_m_per_kt=2.5798",
-                     "rules.brow_wear.max_width_m=9.3655"), 300.0, 3, 56.2, drawpoints=["P00"], never_acted=quiet)
+                     "rules.brow_wear.max_width_m=9.3655"), 300.0, 3, 56.2, drawpoints=["P00"], unfixed=loose)
     frag = _fragment((), sel)
-    assert "# max_width_m did not act" in frag and "max_width_m = 9.3655" in frag
+    assert "# max_width_m: any value from 5.3871 to 12 replays alike" in frag and "max_width_m = 9.3655" in frag
     fit = {"holdout": {"before": 0.212, "after": 0.202}, "dilution_rmse": {"holdout": {"before": 23.4, "after": 23.4}}}
     text = _narrative("brow_wear", {"mismatches": []}, sel, fit, None, [])
-    assert "rate_m_per_kt = 2.5798, max_width_m = 9.3655 (did not act)" in text
+    assert "rate_m_per_kt = 2.5798, max_width_m = 9.3655 (any of 5.3871-12 replays alike)" in text

@@ -1,21 +1,22 @@
-"""Which fitted parameters the replays actually fix: a parameter that never acted.
+"""How far the replays fix each fitted parameter: the stretch of values that replay alike.
 
-A fit reports a value for every parameter it searched, but some only act under conditions
-the replayed draw never meets. Brow wear's width cap (`max_width_m`) limits an opening only
-once w0 + rate x kt drawn reaches it; at a low fitted wear rate no opening gets there in the
-whole schedule, and any cap above the widest opening replays exactly alike. Blind brow-wear
-seed 12 (README, Diagnose) was fitted at 2.58 m/kt and a cap of 9.37 m: at that rate no
-opening reached the ring of cells at 7 m, so the replays with the truth's 6.6 m were the
-same to the bit. A planner reading "9.37 m" would take it for a measurement; it is only the
-search's stopping point.
+A fit reports one value for every parameter it searched, but the replays may not tell that
+value from its neighbours. Brow wear's width cap (`max_width_m`) limits an opening only once
+w0 + rate x kt drawn reaches it, and then only through the ring of cells it lets the opening
+gain: on 1 m cells a 2 m opening gains rings at 3, 5, 7 and 9 m, so every cap between two
+rings replays alike, and at a low fitted wear rate no opening reaches the cap at all, so
+every cap above the widest opening replays alike. Blind brow-wear seed 12 (README, Diagnose)
+was fitted at 2.58 m/kt and a cap of 9.37 m: at that rate the widest opening reached 6.99 m,
+and any cap from 5 m up gave the same replays to the bit, the truth's 6.6 m among them. A
+planner reading "9.37 m" would take it for a measurement; it is where the search stopped.
 
-The test (`never_acted`): the selected model is replayed with one fitted parameter moved to
-an end of its search range, the others as fitted, on the same seeds (common random numbers:
-the realisations are paired, so a parameter with no effect gives the same draw table to
-the bit). Where the draw tables are identical, the parameter did not act between its fitted
-value and that end: the recordings bound it only on the other side, and the report says so
-rather than quoting the value as fitted. The converse does not hold: a parameter that acted
-may still be poorly fixed (see the candidates' evidence).
+The test (`unfixed`): the selected model is replayed with one fitted parameter moved to an
+end of its search range, the others as fitted, on the same seeds (common random numbers:
+the realisations are paired, so a change with no effect gives the same draw table to the
+bit). Where one end replays alike, the edge of the stretch that does is found by halving
+towards the other end; where both do, the parameter did not act at all. The report then
+gives the stretch, not the value alone. The converse does not hold: a parameter whose
+replays change may still be poorly fixed by noisy recordings (see the candidates' evidence).
 """
 
 from __future__ import annotations
@@ -37,11 +38,11 @@ def same_replays(a: Ensemble, b: Ensemble) -> bool:
 BISECTIONS = 4  # halvings of the interval between the fitted value and an end where the replays differ
 
 
-def never_acted(case_path: str, seed: int, realisations: int, executor: Executor, fixed: tuple[str, ...],
+def unfixed(case_path: str, seed: int, realisations: int, executor: Executor, fixed: tuple[str, ...],
                 params: list[FitParameter], values: list[float],
                 reference: Ensemble) -> tuple[dict[str, dict[str, Any]], int]:
-    """The fitted `params` (at `values`, with the option overrides `fixed`) that did not act
-    towards an end of their search range, and the replays run. `reference` is the fitted
+    """The fitted `params` (at `values`, with the option overrides `fixed`) whose replays stay
+    the same to the bit towards an end of their search range, and the replays run. `reference` is the fitted
     model replayed in full on the case seed `seed` (its first `realisations` are compared).
 
     Each parameter is replayed at each end of its range not at its fitted value
@@ -90,20 +91,26 @@ def never_acted(case_path: str, seed: int, realisations: int, executor: Executor
 
 
 def describe(key: str, finding: dict[str, Any]) -> str:
-    """A sentence for the report: what the recordings do and do not say of the parameter."""
+    """A sentence for the report: what the replays do and do not fix of the parameter."""
     name = key.split(".")[-1]
     fitted, ends = finding["fitted"], sorted(finding["same_at"])
-    if len(ends) == 2:
-        return (f"{name} = {fitted:g} did not act: with it at {ends[0]:g} or at {ends[1]:g} (the ends of its search "
-                f"range) the replays are the same to the bit, so the recordings do not fix it at all")
     lo, hi = finding["same_over"]
-    side = "above" if ends[0] > fitted else "below"
-    return (f"{name} = {fitted:g} did not act: the replays are the same to the bit with it anywhere from {lo:g} to "
-            f"{hi:g} (tested at that stretch's ends and by halving), so the recordings do not fix it {side} "
-            f"{lo if side == 'above' else hi:g}; {fitted:g} is where the search stopped, not a measurement")
+    if len(ends) == 2:
+        return (f"{name} = {fitted:g} did not act: with it anywhere in its search range, {lo:g} to {hi:g}, the "
+                f"replays are the same to the bit, so the recordings do not fix it")
+    bound = f"at least about {lo:g}" if ends[0] > fitted else f"at most about {hi:g}"
+    return (f"{name} = {fitted:g} is not fixed: the replays are the same to the bit with it anywhere from {lo:g} to "
+            f"{hi:g} ({ends[0]:g} is the end of its search range), so the recordings say only that it is {bound}; "
+            f"{fitted:g} is where the search stopped, not a measurement")
 
 
-def parameters_text(parameters: dict[str, float], quiet: dict[str, Any], sep: str = "=") -> str:
-    """Fitted parameters as `name=value, ...`, those in `quiet` (`never_acted`) marked."""
-    return ", ".join(f"{k.split('.')[-1]}{sep}{v:g}" + (" (did not act)" if k in quiet else "")
-                     for k, v in parameters.items())
+def parameters_text(parameters: dict[str, float], loose: dict[str, Any], sep: str = "=") -> str:
+    """Fitted parameters as `name=value, ...`, each in `loose` (`unfixed`) with the stretch
+    of values that replays alike."""
+    def text(k: str, v: float) -> str:
+        if k not in loose:
+            return f"{k.split('.')[-1]}{sep}{v:g}"
+        lo, hi = loose[k]["same_over"]
+        return f"{k.split('.')[-1]}{sep}{v:g} (any of {lo:g}-{hi:g} replays alike)"
+
+    return ", ".join(text(k, v) for k, v in parameters.items())

@@ -39,11 +39,12 @@ BISECTIONS = 4  # halvings of the interval between the fitted value and an end w
 
 
 def unfixed(case_path: str, seed: int, realisations: int, executor: Executor, fixed: tuple[str, ...],
-                params: list[FitParameter], values: list[float],
-                reference: Ensemble) -> tuple[dict[str, dict[str, Any]], int]:
+            params: list[FitParameter], values: list[float],
+            reference: Ensemble) -> tuple[dict[str, dict[str, Any]], int]:
     """The fitted `params` (at `values`, with the option overrides `fixed`) whose replays stay
-    the same to the bit towards an end of their search range, and the replays run. `reference` is the fitted
-    model replayed in full on the case seed `seed` (its first `realisations` are compared).
+    the same to the bit towards an end of their search range, and the replays run.
+    `reference` is the fitted model replayed in full on the case seed `seed` (its first
+    `realisations` are compared).
 
     Each parameter is replayed at each end of its range not at its fitted value
     (`realisations` replays an end). Where exactly one end replays like the fitted model, the

@@ -54,10 +54,8 @@ def unfixed(case_path: str, seed: int, realisations: int, executor: Executor, fi
     threshold, as a cap's do (an opening gains its next ring or not). Returns {key:
     {"fitted": value, "same_at": [the ends that replay alike], "same_over": [low, high], the
     stretch found to replay alike}} for the parameters with such an end."""
-    def conf(i: int, v: float) -> tuple[str, ...]:
-        moved = list(values)
-        moved[i] = float(round(v)) if params[i].integer else v
-        return tuple(fixed) + overrides_for(params, moved)
+    def conf(i: int, v: float) -> tuple[str, ...]:  # an integer's ends and halvings come rounded (`from_unit`)
+        return tuple(fixed) + overrides_for(params, values[:i] + [v] + values[i + 1:])
 
     ref = Ensemble(reference.case_path, reference.overrides, reference.results[:realisations])
     runs = 0
@@ -65,8 +63,7 @@ def unfixed(case_path: str, seed: int, realisations: int, executor: Executor, fi
     def alike(confs: list[tuple[str, ...]]) -> list[bool]:
         nonlocal runs
         runs += realisations * len(confs)
-        return [same_replays(e, ref) for e in run_ensembles(case_path, seed, realisations, confs, executor)] \
-            if confs else []
+        return [same_replays(e, ref) for e in run_ensembles(case_path, seed, realisations, confs, executor)]
 
     ends = [(i, end) for i, p in enumerate(params) for end in (p.lower, p.upper)
             if abs(end - values[i]) > 1e-9 * max(1.0, abs(end))]

@@ -29,11 +29,18 @@ import numpy as np
 
 from caveflow.core.cli import interrupt_on_sigterm
 from caveflow.core.executor import LocalExecutor
-from caveflow.core.proving import CLASSES, confusion, markdown, run_trial, trial_record
+from caveflow.core.proving import (
+    BAR,
+    BAR_METRICS,
+    CLASSES,
+    confusion,
+    markdown,
+    run_trial,
+    trial_record,
+)
 
 QUICK = {"realisations": 3, "max_evaluations": 6, "case_kw": {"nx_dp": 3, "ny_dp": 3, "contact_m": 14, "column_m": 22}}
 FULL = {"realisations": 4, "max_evaluations": 12, "case_kw": {}}
-BAR_METRICS = ("grade", "dilution")  # the bar: half the held-out gap closed for each
 
 
 def summarise(trials) -> dict:
@@ -57,12 +64,12 @@ def summarise(trials) -> dict:
         measurable = [t for t in ts if t.correct and any(t.gap_closed_deviance_by_metric.get(m) is not None
                                                           for m in BAR_METRICS)]
         half = [t for t in measurable if all(t.gap_closed_deviance_by_metric.get(m) is None
-                                             or t.gap_closed_deviance_by_metric[m] >= 0.5 for m in BAR_METRICS)]
+                                             or t.gap_closed_deviance_by_metric[m] >= BAR for m in BAR_METRICS)]
         # the misses that are clear of the bar: below half by more than the gap's own
         # bootstrap spread (`proving.held_out_errors`) in grade or in dilution
         clear_miss = [t for t in measurable if t not in half and any(
             (g := t.gap_closed_deviance_by_metric.get(m)) is not None
-            and g + (t.gap_closed_se.get(m) or 0.0) < 0.5 for m in BAR_METRICS)]
+            and g + (t.gap_closed_se.get(m) or 0.0) < BAR for m in BAR_METRICS)]
         per[cls] = {"correct": sum(t.correct for t in ts), "of": len(ts),
                     "located_overlap": f"{sum(ov)} of {len(ov)}" if ov else None,
                     "median_gap_closed_grade": float(np.median(g)) if g else None,

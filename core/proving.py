@@ -58,6 +58,9 @@ FIT_FRACTION = 0.7  # the diagnosis's default split
 EVAL_REALISATIONS = 16
 EVAL_SEED_OFFSET = 1  # realisation seeds step by a large odd number: case seed + 1 starts a disjoint set
 BOOTSTRAP = 200       # resamples of the realisations for the measured gap's spread
+# the issue's bar for a trial: the fitted model closes this share of the held-out gap, for each metric
+BAR = 0.5
+BAR_METRICS = ("grade", "dilution")
 
 
 @dataclass
@@ -150,6 +153,16 @@ def _gap(before: float | None, after: float | None, floor: float | None, min_gap
     return float((before - after) / (before - floor))
 
 
+def blind_case(mechanism: str, seed: int, folder: Path, case_kw: dict[str, Any] | None = None):
+    """The case and concealment of blind trial `seed` (module docstring), made in `folder`:
+    the generated sector, `mechanism` concealed with random parameters and location, its
+    recordings synthesised; returns (the case with its recordings, the concealment)."""
+    case_dir = caving_case(folder / "case", seed=1000 + seed, **(case_kw or {}))
+    conc = random_concealment(case_dir, mechanism, np.random.default_rng(seed))
+    synthesize(case_dir, conc, case_dir / "recorded.csv", folder / "truth", noise_seed=seed)
+    return load_case(case_dir, ['tables.recorded="recorded.csv"']), conc
+
+
 def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, realisations: int = 4,
               max_evaluations: int = 12, case_kw: dict[str, Any] | None = None, fit_top: int = FIT_TOP,
               eval_realisations: int = EVAL_REALISATIONS, reselect: int = RESELECT) -> Trial:
@@ -160,10 +173,7 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
         raise ValueError(f"eval_realisations: {eval_realisations}; expected 2 or more (the gap's spread "
                          "is a bootstrap over them)")
     t0 = time.perf_counter()
-    case_dir = caving_case(folder / "case", seed=1000 + seed, **(case_kw or {}))
-    conc = random_concealment(case_dir, mechanism, np.random.default_rng(seed))
-    synthesize(case_dir, conc, case_dir / "recorded.csv", folder / "truth", noise_seed=seed)
-    case = load_case(case_dir, ['tables.recorded="recorded.csv"'])
+    case, conc = blind_case(mechanism, seed, folder, case_kw)
     rec = case.recorded
     d = diagnose(case, rec, realisations=realisations, executor=executor, max_evaluations=max_evaluations,
                  fit_fraction=FIT_FRACTION, fit_top=fit_top, reselect=reselect)

@@ -26,8 +26,9 @@ random numbers, so configurations differ by their physics, not their luck):
    ring or one taken out, while that lowers the deviance by more than `SCOPE_MIN_GAIN`: the
    drawpoints out of bounds are a mechanism's core, its edge often is not), then its
    `diagnosis_parameters` are fitted (`calibrate.search` from the best probe, its first step
-   the rule's `diagnosis_step`, ending at the minimum of a quadratic fitted to the
-   evaluations where one fits, polished by a compass search, and with `reselect`
+   the rule's `diagnosis_step`, `max_evaluations` times its `diagnosis_effort`, ending at
+   the minimum of a quadratic fitted to the evaluations where one fits, polished by a
+   compass search of as many evaluations, and with `reselect`
    re-selected among the best evaluations by their deviance on 2K fresh realisations), and
    the scope refined again at the fitted values (`refine_scope`), all to minimise the
    deviance D of the calibration bins: their chi-square on the baseline's scale (its spread
@@ -454,10 +455,11 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             n_choices, evals, runs = n_choices + tried, evals + tried, runs + n_runs
             say(f"candidate {cls.name}: {len(alts)} alternative(s); fitting {chosen or 'defaults'}: "
                 f"{', '.join(p.key.split('.')[-1] for p in params)}")
+            budget = max_evaluations * cls.diagnosis_effort
             values, chi, h = search(path, seed, K, executor, params, chi2_cal, n_shifts=n_fit,
                                     base_overrides=_option_overrides(cls.name, chosen),
-                                    max_evaluations=max_evaluations, start=start, sigma=cls.diagnosis_step,
-                                    smooth=SMOOTH, polish_evaluations=max_evaluations,
+                                    max_evaluations=budget, start=start, sigma=cls.diagnosis_step,
+                                    smooth=SMOOTH, polish_evaluations=budget,
                                     polish_min_gain=POLISH_MIN_GAIN, reselect=reselect,
                                     reselect_realisations=2 * K, log=say)
             runs += sum(e["realisations"] for e in h)

@@ -129,6 +129,11 @@ class RuleSet:
     # cells are 1/rate, so 0.2-1.5 m/kt, where they move most, is a sixth of a linear range
     # of 0.2-8). Their range must be positive
     diagnosis_log_scale: ClassVar[tuple[str, ...]] = ()
+    # the fit's evaluations, and its polish's, as a multiple of the diagnosis's
+    # `max_evaluations`: more for a rule whose objective is rough at the scale of its whole
+    # effect, so that the search's few evaluations miss points much better on its own
+    # realisations (brow wear, see plugins/brow_wear.py)
+    diagnosis_effort: ClassVar[int] = 1
 
     def __init__(self, values: Mapping[str, Any] | None = None) -> None:
         values = dict(values or {})
@@ -229,6 +234,9 @@ def check_rule_set(cls: Any) -> RuleCheck:
     step = cls.diagnosis_step
     if isinstance(step, bool) or not isinstance(step, (int, float)) or not 0 < step <= 1:
         p.append(f"diagnosis_step {step!r} must be a number in (0, 1]: a share of each parameter's range")
+    effort = cls.diagnosis_effort
+    if isinstance(effort, bool) or not isinstance(effort, int) or effort < 1:
+        p.append(f"diagnosis_effort {effort!r} must be a whole number of 1 or more: a multiple of the fit's evaluations")
     ranges = cls.diagnosis_parameters or {q.name: (q.lower, q.upper) for q in cls.parameters if q.fittable}
     for name in cls.diagnosis_log_scale:
         if name not in ranges:

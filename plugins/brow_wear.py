@@ -52,6 +52,12 @@ class BrowWear(RuleSet):
     # the fits of blind seeds 12 and 14 ended at 5.55 and 4.1 m/kt for true 3.87 and 2.4; on
     # the log scale at 3.18 and 2.34 (benchmarks/confusion.py, README)
     diagnosis_log_scale = ("rate_m_per_kt",)
+    # three times the diagnosis's evaluations a fit: its objective is rough at the scale of its
+    # whole effect, and with the default budget the fits of blind seeds 4 and 12 ended 18 above
+    # the truth's deviance on their own 4 realisations (181.7 against 164.1, 303.6 against
+    # 285.3); with three times as many they close half the held-out gap, as seed 35 does
+    # (benchmarks/confusion.py --classes brow_wear, docs/diagnosis-notes.md)
+    diagnosis_effort = 3
     reads = ("state",)
     writes = ("state",)
 

@@ -180,6 +180,15 @@ def test_a_diagnosis_step_outside_0_1_breaks_the_contract(step, ok):
     assert ok or "diagnosis_step" in problems[0]
 
 
+@pytest.mark.parametrize("effort, ok", [(1, True), (3, True), (0, False), (1.5, False), (True, False)])
+def test_a_diagnosis_effort_is_a_whole_multiple(effort, ok):
+    """`diagnosis_effort` multiplies the fit's evaluations: a whole number, 1 or more."""
+    cls = type("Effortful", (caveflow_cave_back.CaveBack,), {"diagnosis_effort": effort, "__doc__": "x"})
+    problems = check_rule_set(cls).problems
+    assert (problems == []) is ok, problems
+    assert ok or "diagnosis_effort" in problems[0]
+
+
 @pytest.mark.parametrize("names, ranges, problem", [(("level",), None, None), (("depth",), None, "does not fit"),
                                                     (("level",), {"level": (0.0, 90.0)}, "must be positive")])
 def test_a_log_scale_names_a_positive_fitted_parameter(names, ranges, problem):

@@ -33,13 +33,14 @@ from caveflow.core.proving import (
     BAR,
     BAR_METRICS,
     CLASSES,
+    SMALL_SECTOR,
     confusion,
     markdown,
     run_trial,
     trial_record,
 )
 
-QUICK = {"realisations": 3, "max_evaluations": 6, "case_kw": {"nx_dp": 3, "ny_dp": 3, "contact_m": 14, "column_m": 22}}
+QUICK = {"realisations": 3, "max_evaluations": 6, "case_kw": SMALL_SECTOR}
 FULL = {"realisations": 4, "max_evaluations": 12, "case_kw": {}}
 
 

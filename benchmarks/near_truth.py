@@ -26,10 +26,8 @@ from pathlib import Path
 from caveflow.core.cli import interrupt_on_sigterm
 from caveflow.core.executor import LocalExecutor
 from caveflow.core.near_truth import near_truth, summarise
-from caveflow.core.proving import EVAL_REALISATIONS
+from caveflow.core.proving import EVAL_REALISATIONS, SMALL_SECTOR
 from caveflow.core.synth import MECHANISMS
-
-QUICK_CASE = {"nx_dp": 3, "ny_dp": 3, "contact_m": 14, "column_m": 22}
 
 
 def main() -> None:
@@ -48,7 +46,7 @@ def main() -> None:
     factors = tuple(float(f) for f in a.factors.split(",") if f)
     kw = {"realisations": a.realisations}
     if a.quick:
-        seeds, factors, kw = seeds[:1], (0.9, 1.1), {"realisations": 4, "case_kw": QUICK_CASE}
+        seeds, factors, kw = seeds[:1], (0.9, 1.1), {"realisations": 4, "case_kw": SMALL_SECTOR}
     interrupt_on_sigterm()  # killed, it still closes its worker pool (`finally` below)
     ex = LocalExecutor(a.workers)
     t0 = time.perf_counter()

@@ -20,13 +20,13 @@ from caveflow.core.ensemble import Ensemble, run_ensemble
 from caveflow.core.executor import LocalExecutor, SerialExecutor
 from caveflow.core.layouts import caving_case
 from caveflow.core.locate import locate, morans_i, neighbours
-from caveflow.core.proving import CLASSES, confusion, run_trial
+from caveflow.core.proving import CLASSES, SMALL_SECTOR, confusion, run_trial
 from caveflow.core.residuals import bin_residuals
 from caveflow.core.synth import Concealment, random_concealment, read_truth, synthesize
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = {"nx_dp": 4, "ny_dp": 3}
-TINY = {"nx_dp": 3, "ny_dp": 3, "contact_m": 14, "column_m": 22}  # the CI size of benchmarks/confusion.py
+TINY = SMALL_SECTOR  # the CI size of benchmarks/confusion.py
 
 
 @pytest.fixture(scope="module")

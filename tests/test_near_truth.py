@@ -7,6 +7,7 @@ import pytest
 
 from caveflow.core.executor import SerialExecutor
 from caveflow.core.near_truth import near_truth, paired_difference, scaled_variants, summarise
+from caveflow.core.proving import SMALL_SECTOR
 from caveflow.core.synth import Concealment
 
 
@@ -51,8 +52,7 @@ def test_a_near_truth_study_runs_on_a_small_blind_trial(tmp_path):
     """On the CI's small sector with brow wear concealed: every variant has its calibration
     difference, its spread and its held-out gap, and meets the bar exactly where every gap
     measured is half closed; the summary counts them."""
-    kw = {"nx_dp": 3, "ny_dp": 3, "contact_m": 14, "column_m": 22}
-    study = near_truth("brow_wear", 1, tmp_path, SerialExecutor(), (0.5,), realisations=2, case_kw=kw)
+    study = near_truth("brow_wear", 1, tmp_path, SerialExecutor(), (0.5,), realisations=2, case_kw=SMALL_SECTOR)
     assert sorted(study["variants"]) == ["max_width_m x0.5", "rate_m_per_kt x0.5"]
     for v in study["variants"].values():
         assert math.isfinite(v["calibration_minus_true"]) and v["se"] >= 0

@@ -89,13 +89,13 @@ def near_truth(mechanism: str, seed: int, folder: Path, executor: Executor, fact
     case, conc = blind_case(mechanism, seed, folder, case_kw)
     rec = case.recorded
     fit_shifts, held = split_shifts(rec, FIT_FRACTION)
-    scales = measured_scales(rec[rec["shift"].isin(fit_shifts)])
+    rec_cal = rec[rec["shift"].isin(fit_shifts)]
+    scales = measured_scales(rec_cal)
     variants = scaled_variants(conc, factors)
     confs = [(), tuple(conc.overrides())] + [tuple(v.overrides()) for v in variants.values()]
     case_seed = int(case.config["seed"])
     judged = run_ensembles(str(case.path), case_seed + EVAL_SEED_OFFSET, realisations, confs, executor)
     fitted_on = run_ensembles(str(case.path), case_seed, realisations, confs, executor)
-    rec_cal = rec[rec["shift"].isin(fit_shifts)]
     base_cal, ref_cal = bin_residuals(fitted_on[0], rec_cal)
     cal = Deviance(rec_cal, ref_cal, base_cal)
     cal_values = [cal.values(e) for e in fitted_on]

@@ -60,9 +60,9 @@ EVAL_SEED_OFFSET = 1  # realisation seeds step by a large odd number: case seed 
 BOOTSTRAP = 200       # resamples of the realisations for the measured gap's spread
 # the bar for a trial: the fitted model closes this share of the held-out gap, for each metric
 BAR = 0.5
+BAR_METRICS = ("grade", "dilution")
 # the CI-sized sector of the quick blind trials (`layouts.caving_case` keywords)
 SMALL_SECTOR = {"nx_dp": 3, "ny_dp": 3, "contact_m": 14, "column_m": 22}
-BAR_METRICS = ("grade", "dilution")
 
 
 @dataclass

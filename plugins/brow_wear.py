@@ -55,8 +55,9 @@ class BrowWear(RuleSet):
     # three times the diagnosis's evaluations a fit: its objective is rough at the scale of its
     # whole effect, and with the default budget the fits of blind seeds 4 and 12 ended 18 above
     # the truth's deviance on their own 4 realisations (181.7 against 164.1, 303.6 against
-    # 285.3); with three times as many they close half the held-out gap, as seed 35 does
-    # (benchmarks/confusion.py --classes brow_wear, docs/diagnosis-notes.md)
+    # 285.3); with three times as many they and seed 35 close half the held-out gap, seeds 3
+    # and 15 no longer do, 9 of 11 against 8 (benchmarks/confusion.py --classes brow_wear,
+    # docs/diagnosis-notes.md)
     diagnosis_effort = 3
     reads = ("state",)
     writes = ("state",)

@@ -26,7 +26,6 @@ from caveflow.core.synth import Concealment, random_concealment, read_truth, syn
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = {"nx_dp": 4, "ny_dp": 3}
-TINY = SMALL_SECTOR  # the CI size of benchmarks/confusion.py
 
 
 @pytest.fixture(scope="module")
@@ -154,7 +153,7 @@ def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp
     """The CLI, end to end, on a concealed strip of waste to the east: verdict, located
     drawpoints on that side, diagnosis.json as in CONTRACT.md, a fragment that loads, the
     held-out error lower, and a self-contained report."""
-    folder = caving_case(tmp_path / "case", seed=9, **TINY)
+    folder = caving_case(tmp_path / "case", seed=9, **SMALL_SECTOR)
     synthesize(folder, Concealment("lateral_dilution", {"side": "east", "reach_m": 5.0}, ["P20", "P21", "P22"]),
                folder / "recorded.csv", tmp_path / "truth", noise_seed=4)
     out = tmp_path / "dg"
@@ -200,7 +199,7 @@ def test_a_mismatch_that_a_refit_removes_is_miscalibration(tmp_path):
     the held-out deviance lowered by more than the margin. (Not necessarily to 7: the refit
     fits n and the threshold together, and on 2026-12-15 it found n 1.375 with threshold 5,
     calibration deviance 276 -> 186.)"""
-    folder = caving_case(tmp_path / "case", seed=12, **TINY)
+    folder = caving_case(tmp_path / "case", seed=12, **SMALL_SECTOR)
     synthesize(folder, Concealment("none"), folder / "recorded.csv", tmp_path / "truth", noise_seed=6,
                overrides=("rules.arching.threshold=7",))
     case = load_case(folder, ['tables.recorded="recorded.csv"'])
@@ -234,7 +233,7 @@ def test_fast_confusion_one_blind_trial_per_class(tmp_path, concealed):
     else started."""
     # the held-out gap is not asserted here: 2 evaluation realisations (the least) of each model
     t = run_trial(concealed, 1, tmp_path / concealed, SerialExecutor(), realisations=3, max_evaluations=6,
-                  case_kw=TINY, fit_top=1, eval_realisations=2)
+                  case_kw=SMALL_SECTOR, fit_top=1, eval_realisations=2)
     print(t.concealed, t.verdict, t.evidence, t.true_settings, t.fitted, t.gap_closed_grade, t.gap_closed_dilution)
     assert t.verdict == concealed, (t.verdict, t.evidence)
     if concealed != "none":

@@ -136,7 +136,9 @@ def bin_residuals(ensemble: Ensemble, recorded: pd.DataFrame, reference: dict[st
             r[f"u{c}"] = loo[:, c]
         if scale is None:
             # measurement noise: the recorded residuals' short-range variance beyond the model's
-            u_rice = np.nanmean([_rice(r.assign(_u=dev[:, c]), "_u") for c in range(real.shape[1])])
+            # (none where too few successive shifts are recorded: `_rice` is then NaN)
+            rices = [v for v in (_rice(r.assign(_u=dev[:, c]), "_u") for c in range(real.shape[1])) if np.isfinite(v)]
+            u_rice = float(np.mean(rices)) if rices else np.nan
             model_short = u_rice * (1 + 1 / k) / max(1e-9, 1 - 1 / k)
             noise[metric] = float(max(0.0, _rice(r, "e") - model_short)) if np.isfinite(u_rice) else 0.0
             # and at least the reading's error where the model is sure of 0 (`_certain_zero`)

@@ -18,7 +18,8 @@ random numbers, so configurations differ by their physics, not their luck):
 4. **Attribute**: every registered rule set that the case leaves off and that declares
    fittable parameters is a candidate (a user's plugin competes like the built-in ones).
    Its discrete alternatives (`RuleSet.diagnosis_options`, and for a scoped rule the
-   located drawpoints and the neighbourhoods of the drawpoints furthest out of bounds) are
+   located drawpoints and the neighbourhoods, of 4 and of 5 drawpoints (`SCOPE_SIZES`), of
+   the drawpoints furthest out of bounds) are
    tried at the same few points spread over its parameters' ranges (`halton`: three for one
    parameter, two a parameter for more). The best `FIT_TOP` alternatives at those points are
    each fitted and the better fit kept (with `reselect`, the better on 2K fresh
@@ -105,6 +106,15 @@ BASE_RULES = ("arching", "surface_flow")  # in the baseline; their parameters ar
 # closed in neither grade nor dilution, 0.33 / 0.38; at 3 units 0.64 / 0.69)
 SCOPE_ROUNDS = 4
 SCOPE_MIN_GAIN = 6.0
+# the neighbourhoods a scoped candidate is first tried on, around each drawpoint furthest out
+# of bounds: the drawpoint and its 3 nearest, and its 4 nearest. With the 4 alone, blind
+# brow-wear seed 3 (five worn drawpoints in a corner) fitted its best two alternatives at
+# 272 and 282 (calibration deviance; the truth 255) and missed the held-out bar; the
+# neighbourhood of 5 about P10 ranks second at the probes and fits to 218, four of the five
+# worn drawpoints and one more, at 2.12 m/kt for 2.09: the held-out dilution gap closed rose
+# from -0.49 to 0.52, grade's from -0.20 to -0.14 (the fit beats the truth on 16 fresh
+# realisations of the calibration shifts too, 234 against 239: they cannot tell P12 from P02)
+SCOPE_SIZES = (4, 5)
 FIT_TOP = 2  # alternatives fitted per candidate (the best at the probes)
 # realisations of the held-out check's replays, and of the before and after shown (step 5)
 HOLDOUT_REALISATIONS = 12
@@ -201,14 +211,15 @@ def fit_parameters(cls) -> list[FitParameter]:
 
 
 def scope_alternatives(scores: pd.DataFrame, drawpoints: pd.DataFrame, located: list[str],
-                       seeds: int = 3, size: int = 4) -> list[list[str]]:
+                       seeds: int = 3, sizes: tuple[int, ...] = SCOPE_SIZES) -> list[list[str]]:
     """Parts of the footprint a scoped mechanism is tried on: the located drawpoints, and the
-    neighbourhoods (the drawpoint and its `size` - 1 nearest) of the `seeds` drawpoints
-    furthest out of bounds (grade and dilution Z combined)."""
+    neighbourhoods (the drawpoint and its `size` - 1 nearest, for each of `sizes`) of the
+    `seeds` drawpoints furthest out of bounds (grade and dilution Z combined); each once."""
     ids = [str(i) for i in drawpoints["id"]]
     comb = scores.assign(z2=scores["Z"] ** 2).groupby("drawpoint")["z2"].sum().reindex(ids).fillna(0.0)
     out = [sorted(located)] if located and len(located) < len(ids) else []
-    out += [nearest(drawpoints, ids.index(dp), size) for dp in comb.sort_values(ascending=False).index[:seeds]]
+    out += [nearest(drawpoints, ids.index(dp), size) for dp in comb.sort_values(ascending=False).index[:seeds]
+            for size in sizes]
     unique = []
     for s in out:
         if s not in unique:

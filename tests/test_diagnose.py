@@ -337,6 +337,29 @@ def test_scope_moves_add_the_ring_and_take_out_members():
     assert scope_moves(["D11"], dps) and all(len(mv) == 2 for mv in scope_moves(["D11"], dps))  # one member stays
 
 
+def test_scope_alternatives_are_the_located_set_and_two_sizes_of_neighbourhood():
+    """On a 4 x 4 grid at 15 m with D11 and then D22 furthest out of bounds: the located set
+    first, then D11 with its 3 nearest and with its 4 nearest, then the same about D22; no
+    alternative twice, and none about a drawpoint beyond the `seeds` furthest out."""
+    from caveflow.core.diagnose import SCOPE_SIZES, scope_alternatives
+
+    dps = pd.DataFrame([(f"D{i}{j}", 15.0 * i, 15.0 * j) for i in range(4) for j in range(4)], columns=["id", "x", "y"])
+    z = {"D11": 6.0, "D22": 5.0, "D33": 4.0}
+    scores = pd.DataFrame([(m, d, z.get(d, 0.1)) for m in ("grade_residual", "dilution_residual") for d in dps["id"]],
+                          columns=["metric", "drawpoint", "Z"])
+    alts = scope_alternatives(scores, dps, ["D22", "D11"], seeds=2)
+    assert SCOPE_SIZES == (4, 5)
+    assert alts[0] == ["D11", "D22"]
+    assert [len(a) for a in alts[1:]] == [4, 5, 4, 5]
+    # four drawpoints are 15 m from D11: the nearest are taken in the table's order
+    assert alts[1] == ["D01", "D10", "D11", "D12"] and alts[2] == ["D01", "D10", "D11", "D12", "D21"]
+    assert alts[3] == ["D12", "D21", "D22", "D23"] and alts[4] == ["D12", "D21", "D22", "D23", "D32"]
+    assert not any("D33" in a for a in alts)
+    assert len({tuple(a) for a in alts}) == len(alts)
+    # one size gives the neighbourhoods of that size alone (as before SCOPE_SIZES)
+    assert [len(a) for a in scope_alternatives(scores, dps, [], seeds=3, sizes=(4,))] == [4, 4, 4]
+
+
 def test_probe_points_spread_over_every_parameter():
     """The probes of a candidate's alternatives: 1/4, 1/2, 3/4 of one parameter's range; for
     three parameters six points inside their ranges, each range covered in both halves, no

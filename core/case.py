@@ -10,7 +10,7 @@ The keys of `case.toml` (all optional except `[tables]`)::
 
     name, description, seed
     dilution_materials = ["waste"]         # materials that count as dilution
-    [tables]      block_model, drawpoints, schedule, recorded   (relative paths)
+    [tables]      block_model, drawpoints, schedule, recorded   (relative paths; recorded may be a list)
     [columns.block_model]  x = "XC", grade = "CU", ...           (contract name = file column)
     [grid]        cell_size = [dx, dy, dz] (m), default_density (t/m3)
     [flow]        n (exponent of the climb weights), drawpoint_width (m), influence_radius (m)
@@ -45,7 +45,7 @@ from .tables import (
     ROW,
     check_references,
     read_drawpoints,
-    read_recorded,
+    read_recordings,
     read_schedule,
     source_column,
 )
@@ -150,6 +150,15 @@ def resolve_config(path: Path, raw: Mapping[str, Any]) -> dict[str, Any]:
         if not config["tables"].get(key):
             raise CaseError(path, f"[tables] must name the {key} file, e.g. {key} = \"{key}.csv\"",
                             column=f"tables.{key}")
+    for key in REQUIRED_TABLES:
+        if not isinstance(config["tables"][key], str):
+            raise CaseError(path, f"tables.{key} must name one file, got {config['tables'][key]!r}",
+                            column=f"tables.{key}")
+    rec = config["tables"]["recorded"]
+    if rec is not None and not (isinstance(rec, str) or (isinstance(rec, list) and rec
+                                                         and all(isinstance(n, str) and n for n in rec))):
+        raise CaseError(path, f"tables.recorded must name a file or a list of files, got {rec!r}",
+                        column="tables.recorded")
 
     def number(section: str, key: str, lo: float | None = None, hi: float | None = None,
                optional: bool = False, integer: bool = False) -> None:
@@ -250,9 +259,11 @@ class CaseTables:
         size and modification time (so an edited file is read again)."""
         files = {}
         for name in sorted(config["tables"]):
-            f = toml_path.parent / str(config["tables"][name])
-            files[name] = (str(f), *((st.st_size, st.st_mtime_ns) if (st := f.stat() if f.is_file() else None)
-                                      else ()))
+            named = config["tables"][name]
+            for i, n in enumerate(named if isinstance(named, list) else [named]):
+                f = toml_path.parent / str(n)
+                files[f"{name}.{i}"] = (str(f), *((st.st_size, st.st_mtime_ns)
+                                                  if (st := f.stat() if f.is_file() else None) else ()))
         inputs = {k: config[k] for k in TABLE_INPUTS} | {k: config["grid"][k] for k in GRID_TABLE_INPUTS}
         return json.dumps([str(toml_path), inputs, files], sort_keys=True, default=str)
 
@@ -277,9 +288,9 @@ def read_tables(toml_path: Path, config: dict[str, Any]) -> CaseTables:
 
     recorded = None
     if config["tables"].get("recorded"):
-        rec_path = folder / config["tables"]["recorded"]
-        recorded = read_recorded(rec_path, cols["recorded"])
-        check_references(rec_path, recorded, "drawpoint", set(dps["id"]), "drawpoint")
+        named = config["tables"]["recorded"]
+        recorded = read_recordings([folder / str(n) for n in (named if isinstance(named, list) else [named])],
+                                   cols["recorded"], set(dps["id"]))
     return CaseTables(bm, dps, schedule, recorded)
 
 

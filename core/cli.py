@@ -159,23 +159,25 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
-def _recorded(case, path: str | None):
-    """The recordings named by --recorded, else the case's own `tables.recorded`."""
-    from .tables import check_references, read_recorded
+def _recorded(case, paths: list[str] | None):
+    """The recordings named by --recorded (one or more files, merged), else the case's own
+    `tables.recorded`."""
+    from .tables import read_recordings
 
-    if path is None:
+    if not paths:
         if case.recorded is None:
             raise CaseError(case.path, "no recordings: give --recorded FILE or set tables.recorded in case.toml",
                             column="tables.recorded")
-        return case.recorded, str(case.folder / case.config["tables"]["recorded"])
-    p = Path(path)
-    if not p.is_file():
-        raise CaseError(p, "--recorded: no such file")
-    rec = read_recorded(p, case.config["columns"]["recorded"])
-    check_references(p, rec, "drawpoint", set(case.drawpoints["id"]), "drawpoint")
+        named = case.config["tables"]["recorded"]
+        return case.recorded, ", ".join(str(case.folder / n) for n in (named if isinstance(named, list) else [named]))
+    files = [Path(p) for p in paths]
+    for p in files:
+        if not p.is_file():
+            raise CaseError(p, "--recorded: no such file")
+    rec = read_recordings(files, case.config["columns"]["recorded"], set(case.drawpoints["id"]))
     if not ({"grade", "dilution_pct"} & set(rec.columns)):
-        raise CaseError(p, "recordings need a grade or a dilution_pct column to compare with")
-    return rec, str(p)
+        raise CaseError(files[0], "recordings need a grade or a dilution_pct column to compare with")
+    return rec, ", ".join(str(p) for p in files)
 
 
 def _executor(args: argparse.Namespace):
@@ -493,7 +495,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compare", help="replay an ensemble and compare it with the mine's recordings")
     case_args(p)
-    p.add_argument("--recorded", default=None, metavar="FILE", help="recordings CSV/Parquet (default: the case's)")
+    p.add_argument("--recorded", action="append", default=None, metavar="FILE",
+                   help="recordings CSV/Parquet (default: the case's); give it again for more files "
+                        "(e.g. assays and dilution readings), merged by shift and drawpoint")
     p.add_argument("--out", required=True, help="output folder")
     many_args(p)
     p.set_defaults(func=cmd_compare)
@@ -528,7 +532,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("calibrate", help="fit the base model's parameters to the recordings, judged on later shifts")
     case_args(p)
-    p.add_argument("--recorded", default=None, metavar="FILE", help="recordings CSV/Parquet (default: the case's)")
+    p.add_argument("--recorded", action="append", default=None, metavar="FILE",
+                   help="recordings CSV/Parquet (default: the case's); give it again for more files "
+                        "(e.g. assays and dilution readings), merged by shift and drawpoint")
     p.add_argument("--out", required=True, help="output folder (calibration.json, calibrated.toml)")
     p.add_argument("--params", default=None, help="comma-separated keys to fit (default: flow.n and the "
                    "fittable parameters of the rules in use), e.g. flow.n,rules.arching.threshold")
@@ -542,7 +548,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("diagnose", help="locate the mismatch with the recordings, name the left-out mechanism, "
                        "fit it and show the held-out error fall")
     case_args(p)
-    p.add_argument("--recorded", default=None, metavar="FILE", help="recordings CSV/Parquet (default: the case's)")
+    p.add_argument("--recorded", action="append", default=None, metavar="FILE",
+                   help="recordings CSV/Parquet (default: the case's); give it again for more files "
+                        "(e.g. assays and dilution readings), merged by shift and drawpoint")
     p.add_argument("--out", required=True, help="output folder (diagnosis.json, diagnosis_case.toml, report.html)")
     p.add_argument("--fit-fraction", type=float, default=0.7,
                    help="fraction of the recorded shifts, earliest first, to fit on; the rest are held out")

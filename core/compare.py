@@ -49,9 +49,11 @@ def align(summary: pd.DataFrame, recorded: pd.DataFrame) -> tuple[pd.DataFrame, 
     """Recorded rows joined with the ensemble summary on (shift, drawpoint); also the number
     of recorded rows whose shift the simulation did not draw (e.g. shut off earlier)."""
     rec = recorded.drop(columns=[c for c in recorded.columns if c.startswith("_")], errors="ignore")
-    keep = ["shift", "drawpoint"] + [c for c in ("grade", "dilution_pct") if c in rec]
-    rec = rec[keep].rename(columns={"grade": "grade_measured", "dilution_pct": "dilution_measured"})
-    sim = summary.rename(columns={"grade": "grade_simulated", "dilution_pct": "dilution_simulated"})
+    keep = ["shift", "drawpoint"] + [c for c in ("grade", "dilution_pct", "tonnes") if c in rec]
+    rec = rec[keep].rename(columns={"grade": "grade_measured", "dilution_pct": "dilution_measured",
+                                    "tonnes": "tonnes_measured"})
+    sim = summary.rename(columns={"grade": "grade_simulated", "dilution_pct": "dilution_simulated",
+                                  "tonnes": "tonnes_simulated"})
     merged = rec.merge(sim, on=["shift", "drawpoint"], how="left", validate="many_to_one")
     drawn = merged["n_real"].notna()
     return merged[drawn].reset_index(drop=True), int((~drawn).sum())
@@ -155,22 +157,31 @@ def _per_group(errors: pd.DataFrame, aligned: pd.DataFrame, key: str) -> pd.Data
 
 
 def misfit(aligned: pd.DataFrame, scales: dict[str, float]) -> float:
-    """One number for calibration: grade RMSE and dilution RMSE, each over its scale (the
-    measured values' standard deviation), summed over what was recorded."""
+    """One number for calibration: grade RMSE, dilution RMSE and tonnes RMSE, each over its
+    scale (`measured_scales`), summed over what was recorded. The tonnes term is what keeps a
+    replay that stops drawing from fitting better: its undrawn rows have no grade to be wrong
+    about, but every one of them is a tonnes error (`drawn`)."""
     total = 0.0
-    if "grade_measured" in aligned and scales.get("grade"):
-        total += _rmse(aligned["grade_simulated"], aligned["grade_measured"]) / scales["grade"]
-    if "dilution_measured" in aligned and scales.get("dilution"):
-        total += _rmse(aligned["dilution_simulated"], aligned["dilution_measured"]) / scales["dilution"]
+    for name, sim, meas in (("grade", "grade_simulated", "grade_measured"),
+                            ("dilution", "dilution_simulated", "dilution_measured"),
+                            ("tonnes", "tonnes_simulated", "tonnes_measured")):
+        if meas in aligned and scales.get(name):
+            v = _rmse(aligned[sim], aligned[meas])
+            total += v / scales[name] if np.isfinite(v) else 0.0
     return float(total)
 
 
 def measured_scales(recorded: pd.DataFrame) -> dict[str, float]:
+    """The scale of each measured quantity in `misfit`: the standard deviation of grade and of
+    dilution %, and the mean of tonnes (a schedule may draw the same tonnes every shift, so
+    their spread says nothing of how much a shift's tonnes matter)."""
     out = {}
-    if "grade" in recorded:
+    if "grade" in recorded and recorded["grade"].notna().sum() > 1:
         out["grade"] = float(recorded["grade"].std(ddof=1) or 1.0)
-    if "dilution_pct" in recorded:
+    if "dilution_pct" in recorded and recorded["dilution_pct"].notna().sum() > 1:
         out["dilution"] = float(recorded["dilution_pct"].std(ddof=1) or 1.0)
+    if "tonnes" in recorded and recorded["tonnes"].notna().any():
+        out["tonnes"] = float(recorded["tonnes"].mean() or 1.0)
     return out
 
 
@@ -195,6 +206,12 @@ def compare(ensemble: Ensemble, recorded: pd.DataFrame, drawpoints: pd.DataFrame
                             in_period.get("grade_measured", pd.Series(dtype=float))),
         "dilution_rmse": (_rmse(in_period["dilution_simulated"], in_period["dilution_measured"])
                           if "dilution_measured" in in_period else None),
+        # recorded tonnes, where the mine reported them, against what the replays drew
+        "tonnes_rmse": (_rmse(in_period["tonnes_simulated"], in_period["tonnes_measured"])
+                        if "tonnes_measured" in in_period else None),
+        "tonnes_recorded_t": (float(in_period["tonnes_measured"].sum()) if "tonnes_measured" in in_period else None),
+        "tonnes_simulated_t": (float(in_period.loc[in_period["tonnes_measured"].notna(), "tonnes_simulated"].sum())
+                               if "tonnes_measured" in in_period else None),
         "ped": ped_statistics(ped),
         "mean_rel_error_pct": float(errors["rel_error_pct"].mean()) if len(errors) else None,
         # the mean is the seed's statistic; shifts of low measured grade (waste) weigh heavily in it

@@ -24,11 +24,17 @@ ROW = "_row"
 
 @dataclass(frozen=True)
 class ColumnSpec:
-    """A contract column: its name, kind (`float`, `int`, `str`, `date`) and whether required."""
+    """A contract column: its name, kind (`float`, `int`, `str`, `date`), whether required,
+    and whether a cell may be empty (`missing`: the value was not measured that row, NaN)."""
 
     name: str
     kind: str
     required: bool = True
+    missing: bool = False
+
+
+# what a spreadsheet, a database export or pandas writes for "no value" in a numeric cell
+MISSING_TEXT = frozenset({"", "na", "n/a", "nan", "null", "none", "-"})
 
 
 BLOCK_MODEL_COLUMNS = (
@@ -53,12 +59,13 @@ SCHEDULE_COLUMNS = (
     ColumnSpec("tonnes", "float"),
     ColumnSpec("date", "date", required=False),
 )
+# a mine assays some shifts and reads dilution on every shift: a value left empty in a row was
+# not measured there (NaN), which is not bad input
+RECORDED_VALUES = ("grade", "dilution_pct", "tonnes")
 RECORDED_COLUMNS = (
     ColumnSpec("shift", "int"),
     ColumnSpec("drawpoint", "str"),
-    ColumnSpec("grade", "float", required=False),
-    ColumnSpec("dilution_pct", "float", required=False),
-    ColumnSpec("tonnes", "float", required=False),
+    *(ColumnSpec(name, "float", required=False, missing=True) for name in RECORDED_VALUES),
 )
 
 
@@ -142,6 +149,9 @@ def _coerce(path: Path, raw: pd.Series, spec: ColumnSpec, shown: str) -> pd.Seri
     text = raw.astype(str).str.strip() if raw.dtype == object else raw
     values = pd.to_numeric(text, errors="coerce")
     bad = values.isna().to_numpy()
+    if spec.missing:
+        absent = raw.isna().to_numpy() | text.astype(str).str.strip().str.lower().isin(MISSING_TEXT).to_numpy()
+        bad = bad & ~absent
     if bad.any():
         i = _first_bad(bad)
         shown_value = raw.iloc[i]
@@ -243,14 +253,68 @@ def read_schedule(path: Path, mapping: Mapping[str, str] | None = None) -> pd.Da
 
 
 def read_recorded(path: Path, mapping: Mapping[str, str] | None = None) -> pd.DataFrame:
-    """Recordings: sparse measured grade / dilution % / tonnes per (shift, drawpoint)."""
+    """Recordings: sparse measured grade / dilution % / tonnes per (shift, drawpoint).
+
+    An empty cell (`""`, `NA`, `nan`, ...) is a value not measured that row. Rows of one
+    (shift, drawpoint) are merged, so grade and dilution kept on rows of their own (different
+    cadences in one file) read as one record; two different values of one measurement for
+    the same (shift, drawpoint) are an error naming the later row."""
     df = read_table(path, RECORDED_COLUMNS, mapping, what="recordings")
+    present = [c for c in RECORDED_VALUES if c in df]
+    if not present:
+        raise CaseError(path, f"the recordings have none of the measured columns {list(RECORDED_VALUES)}; "
+                        f"found {[c for c in df.columns if c != ROW]}")
+    for c in present:
+        fail_at(path, df, np.isinf(df[c].to_numpy(float)), c, c + " {value}: expected a finite number or an empty cell")
+    fail_at(path, df, df["shift"].to_numpy() < 0, "shift", "shift {value} is negative: expected an index >= 0")
     if "dilution_pct" in df:
         d = df["dilution_pct"].to_numpy()
         fail_at(path, df, (d < 0) | (d > 100), "dilution_pct", "dilution {value} %: expected 0 to 100")
     if "grade" in df:
         fail_at(path, df, df["grade"].to_numpy() < 0, "grade", "grade {value}: expected >= 0")
-    return df
+    if "tonnes" in df:
+        fail_at(path, df, df["tonnes"].to_numpy() < 0, "tonnes", "tonnes {value}: expected >= 0")
+    return merge_recordings([(path, df)])
+
+
+def read_recordings(paths: list[Path], mapping: Mapping[str, str] | None, drawpoint_ids: set[str]) -> pd.DataFrame:
+    """The recordings of one or more files (e.g. assays in one, dilution readings in another),
+    each read by `read_recorded`, its drawpoints checked against `drawpoint_ids`, then merged
+    (`merge_recordings`)."""
+    tables = []
+    for p in paths:
+        df = read_recorded(p, mapping)
+        check_references(p, df, "drawpoint", drawpoint_ids, "drawpoint")
+        tables.append((p, df))
+    return tables[0][1] if len(tables) == 1 else merge_recordings(tables)
+
+
+def merge_recordings(tables: list[tuple[Path, pd.DataFrame]]) -> pd.DataFrame:
+    """One recordings table from several (each `(path, table)` as `read_recorded` reads it):
+    the rows of a (shift, drawpoint) merged, each measurement taken from whichever row has
+    it; sorted by shift (stable). Two rows that give one measurement two different values are
+    an error naming the file and row of the later."""
+    keys = ["shift", "drawpoint"]
+    frames = [df.assign(_file=i) for i, (_p, df) in enumerate(tables)]
+    df = pd.concat(frames, ignore_index=True) if len(frames) > 1 else frames[0]
+    if not df.duplicated(keys).any():
+        return df.drop(columns="_file").sort_values("shift", kind="stable").reset_index(drop=True)
+    for c in RECORDED_VALUES:
+        if c not in df:
+            continue
+        measured = df.dropna(subset=[c])
+        clash = measured.groupby(keys, sort=False)[c].transform("nunique").to_numpy() > 1
+        if clash.any():
+            later = measured[clash & measured.duplicated(keys).to_numpy()].iloc[0]
+            first = measured[(measured["shift"] == later["shift"]) & (measured["drawpoint"] == later["drawpoint"])].iloc[0]
+            path = tables[int(later["_file"])][0]
+            where = "" if first["_file"] == later["_file"] else f" of {tables[int(first['_file'])][0].name}"
+            raise CaseError(path, f"{c} {later[c]:g} for drawpoint '{later['drawpoint']}' in shift {later['shift']} "
+                            f"differs from {first[c]:g} in row {int(first[ROW])}{where}: one measurement per "
+                            "(shift, drawpoint) is expected", row=int(later[ROW]),
+                            column=source_column(tables[int(later["_file"])][1], c))
+    merged = df.groupby(keys, sort=False, as_index=False).first()  # the first value each column has
+    return merged.drop(columns="_file").sort_values("shift", kind="stable").reset_index(drop=True)
 
 
 def check_references(path: Path, df: pd.DataFrame, column: str, known: set[str], what: str) -> None:

@@ -10,8 +10,9 @@ did not see.
   period; the later ones are held out. Candidates are replayed only up to the end of the
   calibration period.
 * The objective (`compare.misfit`): grade RMSE and dilution RMSE over the calibration
-  shifts, each divided by the measured values' standard deviation, of the ensemble mean of
-  K realisations. Every candidate uses the same K seeds (common random numbers), so two
+  shifts, each divided by the measured values' standard deviation, and tonnes RMSE over the
+  mean tonnes (the recorded tonnes, else the schedule's: `drawn`, so a replay that stops
+  drawing pays for every row it leaves undrawn), of the ensemble mean of K realisations. Every candidate uses the same K seeds (common random numbers), so two
   candidates differ by their parameters, not by their luck, and the noise of the objective
   is a smooth function of the parameters rather than a fresh draw per evaluation.
 * The search: CMA-ES (`cma`, Hansen's maintained implementation), on parameters scaled to
@@ -37,6 +38,7 @@ import pandas as pd
 
 from .case import Case
 from .compare import _rmse, align, measured_scales, misfit
+from .drawn import with_scheduled_tonnes
 from .ensemble import Ensemble, run_ensembles
 from .executor import Executor, SerialExecutor
 
@@ -151,7 +153,8 @@ def errors_of(ensemble: Ensemble, recorded: pd.DataFrame, shifts: np.ndarray, sc
     aligned, _ = align(ensemble.summary(), recorded[recorded["shift"].isin(shifts)])
     out = {"misfit": misfit(aligned, scales)}
     for name, sim, meas in (("grade_rmse", "grade_simulated", "grade_measured"),
-                            ("dilution_rmse", "dilution_simulated", "dilution_measured")):
+                            ("dilution_rmse", "dilution_simulated", "dilution_measured"),
+                            ("tonnes_rmse", "tonnes_simulated", "tonnes_measured")):
         if meas in aligned:
             v = _rmse(aligned[sim], aligned[meas])
             out[name] = v if np.isfinite(v) else None  # JSON has no NaN
@@ -392,6 +395,7 @@ def calibrate(case: Case, recorded: pd.DataFrame, params: list[FitParameter], *,
     """Fit `params` to `recorded` (see the module docstring)."""
     executor = executor or SerialExecutor()
     seed = int(case.config["seed"] if seed is None else seed)
+    recorded = with_scheduled_tonnes(recorded, case.schedule)  # the schedule is history (`drawn`)
     fit_shifts, held_shifts = split_shifts(recorded, fit_fraction)
     sched_shifts = np.sort(case.schedule["shift"].unique())
     n_fit_shifts = int(np.searchsorted(sched_shifts, fit_shifts[-1], side="right"))

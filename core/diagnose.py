@@ -38,13 +38,18 @@ random numbers, so configurations differ by their physics, not their luck):
    log-likelihood gained over the baseline less a BIC penalty, (D_base - D) / 2 - k ln(N) / 2,
    with k the parameters fitted plus one for a discrete choice and N the calibration bins,
    less ln A for the choice among A alternatives (the scope moves tried count among them).
-5. **Select**: the candidate of highest evidence, if that exceeds `EVIDENCE_MIN` and, on the
-   held-out shifts, its full replay lowers the bins' deviance (on the baseline's scale, as
-   in 4) by more than `HOLDOUT_MIN`; otherwise `none`. The baseline and the leaders are
-   replayed for this on `HOLDOUT_REALISATIONS` realisations (the fit's K and more): the
-   check is a decision, and on K = 4 a weak effect's held-out gain is Monte Carlo noise.
-   Candidates within `CONFOUND_MARGIN` of the best are reported as confounded with it: the
-   data cannot tell them apart.
+5. **Select**: the candidate of highest evidence, if that exceeds `EVIDENCE_MIN` and it
+   passes the held-out checks (`_rejection`) on full replays of `HOLDOUT_REALISATIONS`
+   realisations (the fit's K and more: the check is a decision, and on K = 4 a weak
+   effect's held-out gain is Monte Carlo noise): its replays draw the schedule (what the
+   mine drew) up to the grid's rounding (`drawn`); the held-out bins' deviance (on the
+   baseline's scale, as in 4) falls by more than `HOLDOUT_MIN`; and neither the grade nor
+   the dilution RMSE of the held-out shifts, the figures the summary shows, rises beyond its
+   Monte Carlo spread (`rmse_check`). Candidates within `CONFOUND_MARGIN` of the best are
+   reported as confounded with it: the data cannot tell them apart. If no candidate passes:
+   `none` where nothing was located (the residual is noise), `unexplained` where a mismatch
+   was located (where, when, what was tried and why each was rejected, in the report's
+   `unexplained`): a mismatch no rule tried explains.
 6. **Show the fit**: the replays of step 5 of the baseline and the selected model; grade
    and dilution RMSE on the calibration and the held-out shifts, and the residual map
    before and after.
@@ -53,6 +58,10 @@ random numbers, so configurations differ by their physics, not their luck):
    the bit (brow wear's cap, where no opening reaches it or between two rings of cells), the
    stretch that replays alike is found by halving, and the warnings, the summary and the
    fragment give it instead of quoting the value alone as fitted.
+
+Every recorded row counts: tonnes are compared at every recorded row, the recorded ones or
+else the schedule's (`drawn.with_scheduled_tonnes`), so a configuration that stops drawing
+cannot lower its deviance by losing the rows it cannot explain.
 
 Outputs (`write_diagnosis`): `diagnosis.json` (../shared/CONTRACT.md, with more keys), a
 case fragment `diagnosis_case.toml` that switches the mechanism on with its fitted values,
@@ -84,11 +93,13 @@ from .calibrate import (
 )
 from .case import Case
 from .compare import measured_scales
+from .drawn import falls_short, shortfall, with_scheduled_tonnes
 from .ensemble import Ensemble, run_ensembles
 from .executor import Executor, SerialExecutor
 from .identifiability import describe, parameters_text, unfixed
 from .locate import locate, nearest
 from .residuals import Deviance, bin_residuals
+from .rmse_check import WORSE_SE, rmse_change
 
 EVIDENCE_MIN = 10.0    # log-evidence a candidate needs over the baseline (Kass & Raftery: > 5 is very strong)
 CONFOUND_MARGIN = 3.0  # candidates this close in log-evidence to the best are not told apart
@@ -157,6 +168,11 @@ class Candidate:
     alternatives: list[dict[str, Any]] = field(default_factory=list)
     # fitted parameters the selected model's replays do not fix (`identifiability.unfixed`)
     unfixed: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # the held-out replays' tonnes left undrawn (`drawn.shortfall`) and RMSE against the
+    # baseline's (`rmse_check.rmse_change`); why the candidate was not selected, if it was not
+    shortfall: dict[str, Any] | None = None
+    rmse_holdout: dict[str, dict[str, Any]] | None = None
+    rejected: str | None = None
 
     def row(self) -> dict[str, Any]:
         return {"mechanism": self.mechanism, "drawpoints": self.drawpoints, "parameters": self.parameters,
@@ -164,7 +180,8 @@ class Candidate:
                 "fitted_parameters": self.k, "deviance_holdout": None if self.holdout_chi2 is None else
                 round(self.holdout_chi2, 2), "misfit_holdout": None if self.holdout_misfit is None else
                 round(self.holdout_misfit, 4), "evaluations": self.evaluations,
-                "alternatives": self.alternatives, "unfixed": self.unfixed}
+                "alternatives": self.alternatives, "unfixed": self.unfixed, "shortfall": self.shortfall,
+                "rmse_holdout": self.rmse_holdout, "rejected": self.rejected}
 
 
 @dataclass
@@ -299,6 +316,34 @@ def _option_overrides(mechanism: str, options: dict[str, Any]) -> tuple[str, ...
                                                        for k, v in options.items())
 
 
+def _rejection(short: dict[str, Any], base_short: dict[str, Any], held: dict[str, float], held_base: dict[str, float],
+               rmse: dict[str, dict[str, Any]]) -> str | None:
+    """Why a fitted model fails the held-out checks (None if it passes). `held`, `held_base`:
+    the held-out bins' deviance by metric (`Deviance.by_metric`) of the model and of the
+    baseline. It fails if its replays leave more of the schedule undrawn than the baseline's
+    beyond the grid's rounding (`drawn`) while the tonnes the mine recorded (the schedule's,
+    where it recorded none) contradict that (their held-out deviance rises by more than
+    HOLDOUT_MIN): a mine whose drawpoints hung up shows it in its tonnes, and then a model
+    that hangs up there is right; if it does not lower the held-out deviance by more than
+    HOLDOUT_MIN; or if a held-out RMSE rises beyond its Monte Carlo spread (`rmse_check`)."""
+    tonnes_rise = held.get("tonnes", 0.0) - held_base.get("tonnes", 0.0)
+    if falls_short(short, base_short) and tonnes_rise > HOLDOUT_MIN:
+        return (f"its replays leave {short['short_t']:,.0f} t ({short['short_pct']:.1f} %) of the schedule undrawn, "
+                f"against {max(0.0, base_short['short_t']):,.0f} t for the baseline and the grid's rounding of "
+                f"{short['rounding_t']:,.0f} t, and the recorded tonnes contradict it (their held-out deviance "
+                f"{held_base.get('tonnes', 0.0):.1f} -> {held.get('tonnes', 0.0):.1f}): a replay that cannot draw what "
+                "the mine drew")
+    total, total_base = sum(held.values()), sum(held_base.values())
+    if total_base - total <= HOLDOUT_MIN:
+        return (f"did not lower the held-out deviance by more than {HOLDOUT_MIN:g} ({total:.1f} vs "
+                f"{total_base:.1f})")
+    worse = [f"{m} RMSE {v['before']:g} -> {v['after']:g} (s.e. {v['se']:g})" for m, v in rmse.items() if v["worse"]]
+    if worse:
+        return (f"made the held-out {' and '.join(worse)} worse by more than {WORSE_SE:g} standard errors of "
+                "their Monte Carlo spread")
+    return None
+
+
 def _bic(chi2_base: float, chi2: float, k: int, n: int) -> float:
     return (chi2_base - chi2) / 2 - k * math.log(max(n, 2)) / 2
 
@@ -318,13 +363,14 @@ def _errors(ens: Ensemble, recorded: pd.DataFrame, shifts: np.ndarray, scales: d
 
 
 def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: dict[str, Any],
-               miscal: dict[str, Any] | None, confounded: list[str]) -> str:
+               miscal: dict[str, Any] | None, confounded: list[str], unexplained: dict[str, Any] | None = None) -> str:
     """The plain-language paragraph of the report."""
     parts = []
     dil = [m for m in loc["mismatches"] if m["metric"] == "dilution_residual"]
     grd = [m for m in loc["mismatches"] if m["metric"] == "grade_residual"]
-    for m in dil + grd:
-        what = "dilution" if m["metric"] == "dilution_residual" else "grade"
+    ton = [m for m in loc["mismatches"] if m["metric"] == "tonnes_residual"]
+    for m in dil + grd + ton:
+        what = {"dilution_residual": "dilution", "grade_residual": "grade"}.get(m["metric"], "tonnes drawn")
         where = "all drawpoints" if m["drawpoints"] == "all" else f"drawpoints {_span(m['drawpoints'])}"
         direction = "higher" if m["value"] > 0 else "lower"
         parts.append(f"Measured {what} at {where} ran {direction} than simulated by {abs(m['value']):.2f} on "
@@ -335,7 +381,12 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
     if miscal:
         parts.append("Refitting the base parameters removes it: this is miscalibration, not missing physics ("
                      + ", ".join(f"{k} = {v}" for k, v in miscal.items()) + ").")
-    if verdict == "none":
+    if verdict == "unexplained":
+        tried = ", ".join(t["mechanism"].replace("_", " ") for t in unexplained["tried"]) or "none"
+        parts.append(f"No candidate explains it (tried: {tried}; why each was rejected is in diagnosis.json, "
+                     "'unexplained'): verdict unexplained. The mismatch is real, beyond the model's spread and the "
+                     "measurement noise, and its physics is none of the rules tried.")
+    elif verdict == "none":
         if not miscal:
             parts.append("No candidate mechanism explains the residual better than noise does: verdict none.")
     else:
@@ -343,14 +394,22 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
         values = parameters_text(sel.parameters, sel.unfixed, " = ")
         opts = ", ".join(f"{k} = {v}" for k, v in sel.options.items() if k != "scope")
         g, d = fit["holdout"], fit["dilution_rmse"]["holdout"]
-        parts.append(f"{verdict.replace('_', ' ').capitalize()} explains it best ({where}; {values}"
+        better = all(v["before"] is None or v["after"] is None or v["after"] <= v["before"] for v in (g, d))
+        lead = "explains it best" if better else "fits the binned residual best"
+        parts.append(f"{verdict.replace('_', ' ').capitalize()} {lead} ({where}; {values}"
                      f"{'; ' + opts if opts else ''}; evidence {sel.evidence:.1f}). With it the held-out grade RMSE "
-                     f"goes from {g['before']:.3f} to {g['after']:.3f} and the dilution RMSE from "
-                     f"{d['before']:.1f} to {d['after']:.1f}.")
+                     f"goes from {_num(g['before'], 3)} to {_num(g['after'], 3)} and the dilution RMSE from "
+                     f"{_num(d['before'], 1)} to {_num(d['after'], 1)}"
+                     + ("." if better else ": not better, though within the Monte Carlo spread of the replays "
+                        "(diagnosis.json, rmse_holdout)."))
         if confounded:
             parts.append("Warning: " + ", ".join(c.replace("_", " ") for c in confounded)
                          + " explain(s) the residual almost as well; the data do not tell them apart.")
     return " ".join(parts)
+
+
+def _num(v: float | None, digits: int) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
 
 
 def _span(dps: list[str]) -> str:
@@ -390,6 +449,9 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     path, K = str(case.path), realisations
     dps, sched = case.drawpoints, case.schedule
     ids = [str(i) for i in dps["id"]]
+    # every recorded row counts: tonnes where the mine reported none are the schedule's, so a
+    # replay that does not draw a recorded shift pays for it (`drawn`)
+    recorded = with_scheduled_tonnes(recorded, sched)
     fit_shifts, held_shifts = split_shifts(recorded, fit_fraction)
     sched_shifts = np.sort(sched["shift"].unique())
     n_fit = int(np.searchsorted(sched_shifts, fit_shifts[-1], side="right"))
@@ -521,15 +583,26 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     chi2_held = Deviance(rec_held, ref_held, base_held)
     chi_held_base = base_held.chi2()
     held_misfit_base = errors_of(base_full, recorded, held_shifts, scales)["misfit"]
+    base_short = shortfall(base_full)
+    held_by_metric_base = chi2_held.by_metric(base_full)
     for c in leaders:
-        c.holdout_chi2 = chi2_held(full_of[c.mechanism])
-        c.holdout_misfit = errors_of(full_of[c.mechanism], recorded, held_shifts, scales)["misfit"]
-    # the held-out check: the deviance of the held-out bins (chi-square on the baseline's
-    # scale) must fall by more than HOLDOUT_MIN. Not the shift-level RMSE: in 5 blind
-    # worn-brow trials the true model itself had a higher held-out RMSE than the baseline in
-    # 3 (a local effect drowns in every drawpoint's shift-to-shift noise), while its held-out
-    # deviance was lower in all 5
-    passing = [c for c in leaders if chi_held_base - c.holdout_chi2 > HOLDOUT_MIN]
+        ens = full_of[c.mechanism]
+        held_by_metric = chi2_held.by_metric(ens)
+        c.holdout_chi2 = sum(held_by_metric.values())
+        c.holdout_misfit = errors_of(ens, recorded, held_shifts, scales)["misfit"]
+        c.shortfall = shortfall(ens)
+        c.rmse_holdout = rmse_change(base_full, ens, rec_held)
+        c.rejected = _rejection(c.shortfall, base_short, held_by_metric, held_by_metric_base, c.rmse_holdout)
+    for c in cands:
+        if c not in leaders:
+            c.rejected = f"evidence {c.evidence:.1f} is not above {EVIDENCE_MIN:g}"
+    # the held-out checks (`_rejection`): the replays draw the schedule, the deviance of the
+    # held-out bins (chi-square on the baseline's scale) falls by more than HOLDOUT_MIN, and
+    # neither RMSE the summary shows gets worse beyond its Monte Carlo spread. The deviance
+    # decides, not the RMSE alone: in 5 blind worn-brow trials the true model itself had a
+    # higher held-out RMSE than the baseline in 3 (a local effect drowns in every drawpoint's
+    # shift-to-shift noise), while its held-out deviance was lower in all 5
+    passing = [c for c in leaders if c.rejected is None]
     sel = passing[0] if passing else None
     verdict = sel.mechanism if sel else "none"
     confounded = [c.mechanism for c in passing[1:] if sel.evidence - c.evidence < CONFOUND_MARGIN] if sel else []
@@ -538,26 +611,44 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         warnings.append(f"confounded: {', '.join([verdict] + confounded)} explain the residual within "
                         f"{CONFOUND_MARGIN} of each other in log-evidence")
     for c in leaders:
-        if c not in passing:
-            warnings.append(f"{c.mechanism} fitted the calibration shifts (evidence {c.evidence:.1f}) but did not "
-                            f"lower the held-out deviance by more than {HOLDOUT_MIN:g} ({c.holdout_chi2:.1f} vs "
-                            f"{chi_held_base:.1f}): rejected")
+        if c.rejected:
+            warnings.append(f"{c.mechanism} fitted the calibration shifts (evidence {c.evidence:.1f}) but {c.rejected}: "
+                            "rejected")
 
     # miscalibration wins when the refit of the base parameters explains more than the best
-    # mechanism and also passes the held-out check
+    # mechanism and also passes the held-out checks
     miscal = None
     sel_ens = full_of.get(verdict)
     base_overrides: tuple[str, ...] = ()  # the fragment's base parameters: the refit, if it wins
+    refit_check: dict[str, Any] | None = None
     if miscal_evidence > EVIDENCE_MIN and (sel is None or miscal_evidence > sel.evidence):
         (refit_ens,) = run_ensembles(path, seed, KH, [refit_overrides], executor)
         runs += KH
-        if chi_held_base - chi2_held(refit_ens) > HOLDOUT_MIN:
+        refit_rmse = rmse_change(base_full, refit_ens, rec_held)
+        why = _rejection(shortfall(refit_ens), base_short, chi2_held.by_metric(refit_ens), held_by_metric_base,
+                         refit_rmse)
+        refit_check = {"rmse_holdout": refit_rmse, "rejected": why}
+        if why is None:
             miscal = {p.key: v for p, v in zip(base_params, fitted, strict=True)}
             if sel is not None:
                 warnings.append(f"{sel.mechanism} (evidence {sel.evidence:.1f}) explains less than refitting the base "
                                 f"parameters (evidence {miscal_evidence:.1f})")
             sel, verdict, confounded, sel_ens = None, "none", [], refit_ens
             base_overrides = refit_overrides
+        else:
+            warnings.append(f"refitting the base parameters fitted the calibration shifts (evidence "
+                            f"{miscal_evidence:.1f}) but {why}: rejected")
+    # a mismatch located where no candidate (nor a refit) passes is not noise: say so, with
+    # where, when, what was tried and why each failed
+    unexplained = None
+    if sel is None and miscal is None and loc["mismatches"]:
+        verdict = "unexplained"
+        tried = [{"mechanism": c.mechanism, "evidence": round(c.evidence, 2), "why_rejected": c.rejected}
+                 for c in cands]
+        if refit_check is not None:
+            tried.append({"mechanism": "base parameters refitted", "evidence": round(miscal_evidence, 2),
+                          "why_rejected": refit_check["rejected"]})
+        unexplained = {"mismatches": loc["mismatches"], "tried": tried}
     held_after = chi2_held(sel_ens) if sel_ens is not None else chi_held_base
     if sel is not None:
         # a fitted value the replays do not tell from its neighbours is not a measurement:
@@ -606,7 +697,9 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         "evidence_min": EVIDENCE_MIN, "holdout_deviance_min_gain": HOLDOUT_MIN, "holdout_misfit_baseline": round(held_misfit_base, 4), "replays": runs,
         "wall_s": round(time.perf_counter() - t0, 1),
     }
-    report["summary"] = _narrative(verdict, loc, sel, fit, miscal, confounded)
+    report["unexplained"] = unexplained
+    report["shortfall_baseline"] = base_short
+    report["summary"] = _narrative(verdict, loc, sel, fit, miscal, confounded, unexplained)
     residuals = pd.concat([base_full_bins.bins.assign(model="baseline"), sel_bins.bins.assign(model="selected")]
                           if sel_ens is not None else [base_full_bins.bins.assign(model="baseline")], ignore_index=True)
     return Diagnosis(verdict, report, _fragment(base_overrides, sel), residuals, base_full, sel_ens, recorded, dps)

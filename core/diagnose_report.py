@@ -12,56 +12,69 @@ import numpy as np
 import pandas as pd
 
 from .diagnose import Diagnosis
+from .ensemble import BAND
 from .identifiability import parameters_text
 from .report import MEASURED, SIMULATED, figure, footprint_map, page, png, table_html
 
 BASELINE = "#888888"
 
 
-def _series(d: Diagnosis, column: str, measured: str, label: str, drawpoints: list[str]) -> str:
-    """Per drawpoint: measured points, the baseline's and the selected model's ensemble means."""
+def _along_column(d: Diagnosis, column: str, label: str, drawpoints: list[str]) -> str:
+    """Per drawpoint, against the % of its column drawn: the measured values (filled before the
+    split, hollow after it), and the ensemble mean of the baseline and of the selected model
+    with their bands (`ensemble.BAND` percentiles of the realisations)."""
     n = len(drawpoints)
     cols = min(4, max(1, n))
     rows = int(np.ceil(n / cols))
     fig = figure(2.4 * cols, 1.7 * rows + 0.35)
-    base = d.baseline.summary().set_index("drawpoint")
-    sel = d.selected.summary().set_index("drawpoint") if d.selected is not None else None
-    rec = d.recorded.set_index("drawpoint")
+    base = d.baseline.summary()
+    models = [("baseline", base, BASELINE)]
+    if d.selected is not None:
+        models.append(("fitted", d.selected.summary(), SIMULATED))
+    lo, hi = f"{column}_p{BAND[0]}", f"{column}_p{BAND[1]}"
+    pct = base.set_index(["shift", "drawpoint"])["pct_column"]
+    rec = d.recorded.dropna(subset=[column]) if column in d.recorded else d.recorded.iloc[0:0]
+    rec = rec.join(pct, on=["shift", "drawpoint"]).dropna(subset=["pct_column"])
+    split = d.report["split_shift"]
     for p, dp in enumerate(drawpoints):
         ax = fig.add_subplot(rows, cols, p + 1)
-        if dp in rec.index and measured in rec:
-            r = rec.loc[[dp]]
-            ax.plot(r["shift"], r[measured], ".", color=MEASURED, ms=2, label="measured")
-        if dp in base.index:
-            s = base.loc[[dp]].sort_values("shift")
-            ax.plot(s["shift"], s[column], color=BASELINE, lw=0.9, label="baseline")
-        if sel is not None and dp in sel.index:
-            s = sel.loc[[dp]].sort_values("shift")
-            ax.plot(s["shift"], s[column], color=SIMULATED, lw=0.9, label="fitted")
-        ax.axvline(d.report["split_shift"], color="#bbb", lw=0.6, ls="--")
+        for name, summary, colour in models:
+            s = summary[summary["drawpoint"] == dp].sort_values("shift")
+            ax.fill_between(s["pct_column"], s[lo], s[hi], color=colour, alpha=0.2, lw=0)
+            ax.plot(s["pct_column"], s[column], color=colour, lw=0.9, label=name)
+        r = rec[rec["drawpoint"] == dp]
+        early = r["shift"] <= split
+        ax.plot(r.loc[early, "pct_column"], r.loc[early, column], ".", color=MEASURED, ms=2, label="measured")
+        ax.plot(r.loc[~early, "pct_column"], r.loc[~early, column], "o", mfc="none", color=MEASURED, ms=2, mew=0.5,
+                label="measured, held out")
         ax.set_title(dp, fontsize=7, pad=2)
         ax.tick_params(labelsize=6, length=2)
         if p == 0:
             ax.legend(fontsize=5, frameon=False)
-    fig.suptitle(f"{label}: measured (red), baseline (grey), with the mechanism (blue); "
-                 "held out right of the dashed line", fontsize=8)
+    fig.suptitle(f"{label} against % of column drawn: measured (red; hollow: held out), baseline (grey), with "
+                 f"the mechanism (blue); bands {BAND[0]}-{BAND[1]} % of the realisations", fontsize=8)
     fig.tight_layout()
     return png(fig)
 
 
 def _maps(d: Diagnosis) -> str:
-    """Residual maps (drawpoint bias Z) before and after, for dilution and grade."""
+    """Residual maps (drawpoint bias Z) before and after, for dilution and grade, each metric's
+    pair on one colour scale so that before and after can be compared by eye."""
     out = []
     res = d.residuals
     for metric in ("dilution", "grade"):
+        zs = {}
         for model in ("baseline", "selected"):
             b = res[(res["metric"] == metric) & (res["model"] == model)]
-            if not len(b):
-                continue
-            z = b.groupby("drawpoint")["z"].agg(lambda v: v.sum() / np.sqrt(len(v))).rename("Z").reset_index()
+            if len(b):
+                zs[model] = b.groupby("drawpoint")["z"].agg(lambda v: v.sum() / np.sqrt(len(v))).rename("Z").reset_index()
+        if not zs:
+            continue
+        limit = max(float(np.nanmax(np.abs(z["Z"].to_numpy(float)), initial=0.0)) for z in zs.values())
+        for model, z in zs.items():
             title = f"{metric} residual Z, {'baseline' if model == 'baseline' else 'with ' + d.verdict}"
-            out.append(f"<figure>{footprint_map(z, d.drawpoints, 'Z', title)}"
-                       f"<figcaption>{html.escape(title)}</figcaption></figure>")
+            out.append(f"<figure>{footprint_map(z, d.drawpoints, 'Z', title, limit)}"
+                       f"<figcaption>{html.escape(title)} (one scale for both)</figcaption></figure>")
     return "".join(out)
 
 
@@ -73,7 +86,8 @@ def html_report(d: Diagnosis, case_name: str) -> str:
                            "parameters": parameters_text(e["parameters"], e.get("unfixed") or {}),
                            "options": ", ".join(f"{k}={v}" for k, v in e["options"].items()),
                            "drawpoints": e["drawpoints"] if isinstance(e["drawpoints"], str)
-                           else ", ".join(e["drawpoints"])} for e in r["explanations"]])
+                           else ", ".join(e["drawpoints"]),
+                           "why not selected": e.get("rejected") or ""} for e in r["explanations"]])
     mism = pd.DataFrame([{**m, "drawpoints": m["drawpoints"] if isinstance(m["drawpoints"], str)
                           else ", ".join(m["drawpoints"])} for m in r["mismatches"]])
     fit = r["fit"]
@@ -87,7 +101,9 @@ def html_report(d: Diagnosis, case_name: str) -> str:
     scores = d.residuals[d.residuals["model"] == "baseline"]
     worst = (scores.groupby("drawpoint")["z"].agg(lambda v: abs(v.sum()) / np.sqrt(len(v)))
              .sort_values(ascending=False))
-    shown = list(worst.index[:12])
+    # the located drawpoints (out of bounds), else those furthest out; at most 12
+    located = [dp for dp in worst.index if dp in set(r["locate"]["flagged"])]
+    shown = (located or list(worst.index))[:12]
     base = r["baseline"]
     refit = ", ".join(f"{k} {base['as_given'][k]:g} -> {v:g}" for k, v in base["refit"].items())
     base_text = (f"refitted ({refit}): miscalibration explains the mismatch" if base["recalibrated"] else
@@ -97,12 +113,15 @@ def html_report(d: Diagnosis, case_name: str) -> str:
         ("Verdict", f"<p><b>{html.escape(r['verdict'])}</b></p><p>{html.escape(r['summary'])}</p>"
                     + "".join(f"<p class='note'>{html.escape(w)}</p>" for w in r["warnings"])),
         ("Where and when the model is out of bounds", table_html(mism) if len(mism) else "<p>nowhere</p>"),
+        *([("Unexplained: what was tried", table_html(pd.DataFrame(r["unexplained"]["tried"])))]
+          if r.get("unexplained") else []),
         ("Residual map, before and after", _maps(d)),
         ("Candidates", table_html(cands)),
         ("Error before and after", table_html(fit_rows, 3)),
-        ("Dilution over time (drawpoints furthest out of bounds)",
-         _series(d, "dilution_pct", "dilution_pct", "dilution %", shown)),
-        ("Grade over time", _series(d, "grade", "grade", "grade", shown)),
+        ("Dilution along the column drawn (" + ("the located drawpoints" if located else
+                                                  "the drawpoints furthest out of bounds") + ")",
+         _along_column(d, "dilution_pct", "dilution %", shown)),
+        ("Grade along the column drawn", _along_column(d, "grade", "grade", shown)),
         ("Baseline", f"<p>Base parameters {html.escape(base_text)}. Calibration deviance as given "
                      f"{base['deviance_as_given']:.1f}, refitted {base['deviance_refitted']:.1f}.</p>"),
     ]

@@ -35,7 +35,7 @@ import pandas as pd
 from .errors import SchedulerError
 
 # the per-shift columns a task returns (the contract's draw table, trimmed)
-TASK_COLUMNS = ["shift", "drawpoint", "tonnes", "grade", "dilution_pct", "pct_column"]
+TASK_COLUMNS = ["shift", "drawpoint", "tonnes", "grade", "dilution_pct", "pct_column", "scheduled_tonnes"]
 
 # seeds of realisation r: the case's seed for r = 0 (so one realisation is `caveflow run`),
 # then steps of a large odd constant (SplitMix64's increment: consecutive seeds are far apart
@@ -76,6 +76,9 @@ class TaskResult:
     recovery: dict[str, float] | None = None
     shutoffs: pd.DataFrame | None = None
     curve: pd.DataFrame | None = None  # with `task.curve`: the recovery curve (recovery_curve.parquet)
+    # the grid's rounding of the draw (t): one opening cell a drawpoint, what a replay that draws
+    # its schedule whole may still owe at its end
+    rounding_t: float = 0.0
 
 
 def _load(case_path: str, overrides: tuple[str, ...]):
@@ -144,7 +147,8 @@ def run_task(task: RunTask) -> TaskResult:
     result = simulate(case, seed=task.seed, threads=1, registry=replay_registry())
     ev = result.events
     entries = ev.loc[ev["kind"] == "dilution_entry", ["shift", "drawpoint", "value"]].reset_index(drop=True)
-    out = TaskResult(task, result.draw[TASK_COLUMNS], entries, result.wall_s)  # draw: a fresh table, RangeIndex
+    out = TaskResult(task, result.draw[TASK_COLUMNS], entries, result.wall_s,  # draw: a fresh table, RangeIndex
+                     rounding_t=float(result.context.footprint.nominal_cell_t.sum()))
     if task.recovery:
         from .recovery import achieved_recovery
 

@@ -50,6 +50,7 @@ from .residuals import Deviance, bin_residuals
 from .synth import MECHANISMS, random_concealment, synthesize
 
 CLASSES = MECHANISMS + ("none",)
+VERDICTS = CLASSES + ("unexplained",)  # a located mismatch no candidate explains: wrong for every class here
 FIT_FRACTION = 0.7  # the diagnosis's default split
 # the held-out errors are measured on this many realisations of each model, with seeds the
 # diagnosis never used: on its own 4, a weak effect's measured gap is Monte Carlo noise (blind
@@ -235,7 +236,7 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
 def confusion(trials: list[Trial]) -> pd.DataFrame:
     """Rows: the concealed mechanism; columns: the verdict; counts."""
     df = pd.DataFrame({"concealed": [t.concealed for t in trials], "verdict": [t.verdict for t in trials]})
-    m = pd.crosstab(df["concealed"], df["verdict"]).reindex(index=list(CLASSES), columns=list(CLASSES), fill_value=0)
+    m = pd.crosstab(df["concealed"], df["verdict"]).reindex(index=list(CLASSES), columns=list(VERDICTS), fill_value=0)
     return m.fillna(0).astype(int)
 
 

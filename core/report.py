@@ -106,12 +106,16 @@ def ped_scatter(ped: pd.DataFrame) -> str:
     return png(fig)
 
 
-def footprint_map(per_dp: pd.DataFrame, drawpoints: pd.DataFrame, column: str, label: str) -> str:
+def footprint_map(per_dp: pd.DataFrame, drawpoints: pd.DataFrame, column: str, label: str,
+                  limit: float | None = None) -> str:
+    """Drawpoints in plan coloured by `column` on a diverging scale from -`limit` to `limit`
+    (default: the largest magnitude shown; give one limit to maps that are to be compared)."""
     fig = figure(4.6, 3.6)
     ax = fig.add_subplot(1, 1, 1)
     d = drawpoints.set_index("id").join(per_dp.set_index("drawpoint")[[column]])
     v = d[column].to_numpy(float)
-    lim = float(np.nanmax(np.abs(v))) if np.isfinite(v).any() else 1.0
+    lim = limit if limit is not None else (float(np.nanmax(np.abs(v))) if np.isfinite(v).any() else 1.0)
+    lim = lim if lim > 0 else 1.0
     ax.scatter(d["x"], d["y"], s=14, color="#ddd")
     sc = ax.scatter(d["x"], d["y"], c=v, cmap="RdBu_r", vmin=-lim, vmax=lim, s=60, edgecolor="#444", lw=0.3)
     for name, r in d.iterrows():

@@ -247,7 +247,7 @@ def test_confusion_counts_verdicts_by_concealed_class():
 
     m = confusion([T("brow_wear", "brow_wear"), T("brow_wear", "none"), T("none", "none"),
                    T("cave_direction", "lateral_dilution")])
-    assert list(m.index) == list(m.columns) == list(CLASSES)
+    assert list(m.index) == list(CLASSES) and list(m.columns) == list(CLASSES) + ["unexplained"]
     assert m.loc["brow_wear", "brow_wear"] == 1 and m.loc["brow_wear", "none"] == 1
     assert m.loc["cave_direction", "lateral_dilution"] == 1 and m.loc["none", "none"] == 1
     assert m.to_numpy().sum() == 4 and np.trace(m.to_numpy()) == 2

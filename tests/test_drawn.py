@@ -1,0 +1,79 @@
+"""Every recorded row counts: a replay that stops drawing cannot beat one that draws what the
+mine drew (`drawn`, the tonnes term of the deviance and of the calibration misfit, and the
+held-out shortfall check of the diagnosis)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from caveflow.core.calibrate import errors_of
+from caveflow.core.case import load_case
+from caveflow.core.compare import measured_scales
+from caveflow.core.diagnose import _rejection
+from caveflow.core.drawn import falls_short, shortfall, with_scheduled_tonnes
+from caveflow.core.ensemble import run_ensembles
+from caveflow.core.layouts import caving_case
+from caveflow.core.residuals import Deviance, bin_residuals
+from caveflow.core.synth import Concealment, synthesize
+
+# a cave back 12 m up that caves 5 mm a shift: the draw hangs up under it once the broken
+# rock below is out, about three fifths of the schedule left undrawn
+HUNG = ("rules.cave_direction.enabled=true", "rules.cave_direction.back_height_m=12.0",
+        "rules.cave_direction.rate_m_per_shift=0.005", "rules.cave_direction.anisotropy=0.5",
+        "rules.cave_direction.azimuth_deg=90.0")
+
+
+def test_scheduled_tonnes_fill_the_rows_the_mine_left_without():
+    sched = pd.DataFrame({"shift": [0, 0, 1], "drawpoint": ["A", "B", "A"], "tonnes": [10.0, 12.0, 11.0]})
+    rec = pd.DataFrame({"shift": [0, 0, 1, 2], "drawpoint": ["A", "B", "A", "A"], "grade": [1.0, 0.9, 1.1, 1.0],
+                        "tonnes": [9.5, np.nan, np.nan, np.nan]})
+    out = with_scheduled_tonnes(rec, sched)
+    assert out["tonnes"].tolist()[:3] == [9.5, 12.0, 11.0]  # the mine's where it reported them
+    assert np.isnan(out["tonnes"].iloc[3])                  # a shift the schedule does not list
+    assert out["grade"].tolist() == rec["grade"].tolist()
+    no_tonnes = with_scheduled_tonnes(rec.drop(columns="tonnes"), sched)
+    assert no_tonnes["tonnes"].tolist()[:3] == [10.0, 12.0, 11.0]
+
+
+@pytest.fixture(scope="module")
+def lateral_case(tmp_path_factory):
+    """A 4 x 3 sector whose recordings (without tonnes, as many mines keep them) hold lateral
+    dilution from the west, which the baseline lacks."""
+    root = tmp_path_factory.mktemp("drawn")
+    d = caving_case(root / "case", seed=5, nx_dp=4, ny_dp=3)
+    rec = synthesize(d, Concealment("lateral_dilution", {"side": "west", "reach_m": 6.0}), d / "recorded.csv",
+                     root / "truth", noise_seed=1).drop(columns="tonnes")
+    case = load_case(d, ['tables.recorded=""'])
+    base, hung = run_ensembles(str(case.path), 0, 3, [(), HUNG])
+    return case, rec, base, hung
+
+
+def test_a_replay_that_hangs_up_used_to_win_and_now_never_beats_the_baseline(lateral_case):
+    """On grade and dilution alone (the objective before), the hung-up replay scores better
+    than the baseline: it loses the late rows where lateral dilution shows, and with them
+    the misfit it cannot explain. With the schedule's tonnes at every recorded row it is far
+    worse, and the held-out check names it for what it is."""
+    case, rec, base, hung = lateral_case
+    old_b, old_ref = bin_residuals(base, rec)
+    old = Deviance(rec, old_ref, old_b)
+    assert old(hung) < old(base), (old(hung), old(base))  # the hole: it used to win
+
+    full = with_scheduled_tonnes(rec, case.schedule)
+    b, ref = bin_residuals(base, full)
+    dev = Deviance(full, ref, b)
+    assert dev(hung) > 2 * dev(base), (dev(hung), dev(base))
+    assert dev.by_metric(hung)["tonnes"] > dev.by_metric(base)["grade"] + dev.by_metric(base)["dilution"]
+    shifts = np.unique(full["shift"])
+    scales = measured_scales(full)
+    assert errors_of(hung, full, shifts, scales)["misfit"] > errors_of(base, full, shifts, scales)["misfit"]
+
+    short_b, short_h = shortfall(base), shortfall(hung)
+    assert short_h["short_pct"] > 30 and short_b["short_t"] < short_h["short_t"]
+    assert falls_short(short_h, short_b) and not falls_short(short_b, short_b)
+    # even a held-out grade and dilution deviance that fell does not save it, when the tonnes rise
+    why = _rejection(short_h, short_b, {"grade": 0.0, "tonnes": 100.0}, {"grade": 1e9, "tonnes": 10.0}, {})
+    assert why is not None and "undrawn" in why and "the recorded tonnes contradict it" in why
+    # where the recorded tonnes show the same shortfall (the mine's drawpoints hung up too), it stands
+    assert _rejection(short_h, short_b, {"grade": 0.0, "tonnes": 10.0}, {"grade": 1e9, "tonnes": 10.0}, {}) is None

@@ -28,6 +28,7 @@ BUILTIN_MODULES = (
     "caveflow.plugins.cave_direction",
     "caveflow.plugins.fines_migration",
     "caveflow.plugins.lateral_dilution",
+    "caveflow.plugins.foreign_truths",  # truths for proving the diagnosis; declare nothing fittable
 )
 
 

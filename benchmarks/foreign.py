@@ -1,0 +1,109 @@
+"""Foreign-form trials: the diagnosis blind on recordings whose concealed effect has a form no
+fitted plugin has (`core/foreign.py`; the laws, ranges and seeds were fixed in
+docs/foreign-forms.md before any was run).
+
+For each law (two a mechanism) and each seed, a generated sector, the law concealed at random,
+the history (what the truth drew) as the schedule, recordings without tonnes and with grade
+assayed on about half the sampled shifts; with seeds 43-45 (`--base-off-from`) the truth's
+flow exponent, arching threshold and repose angle differ from the case's as well. Pure noise
+(`none`) on seeds 41-50. Trials run `--jobs` at a time, each in its own process with its
+replays in that process. Prints each trial as it ends (stderr), then one JSON summary: per
+mechanism and per law the verdicts, the right share, and the held-out gap closed in grade and
+in dilution RMSE of the right verdicts.
+
+Usage: python benchmarks/foreign.py [--quick] [--jobs 2] [--laws a,b] [--seeds 41,42]
+       [--records trials.jsonl]
+`--quick`: the CI-sized sector and search (3 x 3 drawpoints, 3 realisations, 6 evaluations).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+from caveflow.core.executor import SerialExecutor
+from caveflow.core.foreign import LAWS, run_foreign_trial
+from caveflow.core.proving import SMALL_SECTOR, trial_record
+
+QUICK = {"realisations": 3, "max_evaluations": 6, "case_kw": SMALL_SECTOR, "fit_top": 1, "eval_realisations": 8}
+FULL: dict = {}
+LAW_SEEDS = (41, 42, 43, 44, 45)
+NOISE_SEEDS = tuple(range(41, 51))
+BASE_OFF_FROM = 43
+
+
+def one(law: str, seed: int, base_off: bool, folder: str, kw: dict) -> dict:
+    t = run_foreign_trial(law, seed, Path(folder) / f"{law}_{seed}", SerialExecutor(), base_off=base_off, **kw)
+    return {**trial_record(t), "law": law, "base_off": base_off}
+
+
+def summarise(records: list[dict]) -> dict:
+    out: dict = {"trials": len(records)}
+    for key in ("concealed", "law"):
+        groups: dict = {}
+        for r in records:
+            groups.setdefault(r[key], []).append(r)
+        table = {}
+        for name, rs in groups.items():
+            right = [r for r in rs if r["correct"]]
+            gaps = [(r["gap_closed_grade"], r["gap_closed_dilution"]) for r in right]
+            half = [g for g in gaps if all(v is None or v >= 0.5 for v in g)]
+            verdicts: dict = {}
+            for r in rs:
+                verdicts[r["verdict"]] = verdicts.get(r["verdict"], 0) + 1
+            table[name] = {"right": f"{len(right)} of {len(rs)}", "verdicts": verdicts,
+                           "half_gap_closed_grade_and_dilution": f"{len(half)} of {len(right)}",
+                           "gaps_closed_grade_dilution": [[None if v is None else round(v, 2) for v in g] for g in gaps],
+                           "median_wall_s": float(np.median([r["wall_s"] for r in rs]))}
+        out[f"by_{key}"] = table
+    mech = [r for r in records if r["concealed"] != "none"]
+    if mech:
+        out["right_over_the_mechanisms"] = f"{sum(r['correct'] for r in mech)} of {len(mech)}"
+    noise = [r for r in records if r["concealed"] == "none"]
+    if noise:
+        out["none_on_pure_noise"] = f"{sum(r['correct'] for r in noise)} of {len(noise)}"
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="the CI-sized sector and search")
+    ap.add_argument("--jobs", type=int, default=2, help="trials at a time (default 2)")
+    ap.add_argument("--laws", default=",".join(list(LAWS) + ["none"]), help="comma-separated laws (and none)")
+    ap.add_argument("--seeds", default=None, help="comma-separated seeds (default: 41-45, noise 41-50)")
+    ap.add_argument("--base-off-from", type=int, default=BASE_OFF_FROM,
+                    help="seeds from this one on have the truth's base parameters off the case's (default 43)")
+    ap.add_argument("--records", type=Path, default=None, help="append each trial's record here (JSON lines)")
+    a = ap.parse_args()
+    kw = dict(QUICK if a.quick else FULL)
+    laws = [w for w in a.laws.split(",") if w]
+    given = [int(s) for s in a.seeds.split(",")] if a.seeds else None
+    jobs = [(law, s, law != "none" and s >= a.base_off_from) for law in laws
+            for s in (given or (NOISE_SEEDS if law == "none" else LAW_SEEDS))]
+    t0 = time.perf_counter()
+    records = []
+    with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(a.jobs) as pool:
+        futures = {pool.submit(one, law, s, off, tmp, kw): (law, s) for law, s, off in jobs}
+        for f in as_completed(futures):
+            r = f.result()
+            records.append(r)
+            if a.records:
+                with a.records.open("a") as fh:
+                    fh.write(json.dumps(r, default=str) + "\n")
+            print(f"{r['law']} seed {r['seed']}{' (base off)' if r['base_off'] else ''}: verdict {r['verdict']} "
+                  f"(grade gap {r['gap_closed_grade']}, dilution gap {r['gap_closed_dilution']}; {r['wall_s']:.0f} s)",
+                  file=sys.stderr, flush=True)
+    out = summarise(records)
+    out["wall_s"] = round(time.perf_counter() - t0, 1)
+    print(json.dumps(out, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()

@@ -22,7 +22,9 @@ BASELINE = "#888888"
 def _along_column(d: Diagnosis, column: str, label: str, drawpoints: list[str]) -> str:
     """Per drawpoint, against the % of its column drawn: the measured values (filled before the
     split, hollow after it), and the ensemble mean of the baseline and of the selected model
-    with their bands (`ensemble.BAND` percentiles of the realisations)."""
+    with their bands (`ensemble.BAND` percentiles of the realisations). Everything is placed at
+    the baseline's % of column of its shift: a mechanism that changes the ore column (lateral
+    dilution turns ore to waste) changes its own percentages, not the tonnes drawn."""
     n = len(drawpoints)
     cols = min(4, max(1, n))
     rows = int(np.ceil(n / cols))
@@ -39,7 +41,8 @@ def _along_column(d: Diagnosis, column: str, label: str, drawpoints: list[str]) 
     for p, dp in enumerate(drawpoints):
         ax = fig.add_subplot(rows, cols, p + 1)
         for name, summary, colour in models:
-            s = summary[summary["drawpoint"] == dp].sort_values("shift")
+            s = summary[summary["drawpoint"] == dp].drop(columns="pct_column").join(pct, on=["shift", "drawpoint"])
+            s = s.dropna(subset=["pct_column"]).sort_values("shift")
             ax.fill_between(s["pct_column"], s[lo], s[hi], color=colour, alpha=0.2, lw=0)
             ax.plot(s["pct_column"], s[column], color=colour, lw=0.9, label=name)
         r = rec[rec["drawpoint"] == dp]

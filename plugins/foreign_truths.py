@@ -33,7 +33,7 @@ import math
 import numba
 import numpy as np
 
-from caveflow.core.footprint import opening_cells
+from caveflow.core.footprint import opening_cells, rectangle_cells
 from caveflow.core.grid import AIR, GRANULAR, SOLID
 from caveflow.core.hookspecs import hookimpl
 from caveflow.core.rules import Parameter, RuleSet
@@ -44,22 +44,6 @@ TRUTH = " (a synthetic truth of the foreign-form trials: never fitted by diagnos
 SOURCE_BROW = "Laubscher (2000) Block caving manual (brow wear, brow failure); docs/foreign-forms.md"
 SOURCE_CAVE = ("Laubscher (2000) Block caving manual (rate of caving); Castro & Paredes (2014), "
                "J. SAIMM 114(6) (caving dilution: air gap and collapse); docs/foreign-forms.md")
-
-
-def rectangle_cells(geom, x: float, y: float, length_x: float, width_y: float, level: int) -> np.ndarray:
-    """Flat indices of the cells of level k whose centres lie in the rectangle centred on (x, y)
-    m, `length_x` m along x and `width_y` m along y (at least the cell under the centre)."""
-    nx, ny, _ = geom.shape
-    dx, dy, _ = geom.cell_size
-    cx, cy = geom.centres(0), geom.centres(1)
-    ii = np.flatnonzero(np.abs(cx - x) <= 0.5 * length_x + 1e-6 * dx)
-    jj = np.flatnonzero(np.abs(cy - y) <= 0.5 * width_y + 1e-6 * dy)
-    if len(ii) == 0:
-        ii = np.array([np.clip(int(np.floor((x - geom.lower_edge(0)) / dx)), 0, nx - 1)])
-    if len(jj) == 0:
-        jj = np.array([np.clip(int(np.floor((y - geom.lower_edge(1)) / dy)), 0, ny - 1)])
-    gi, gj = np.meshgrid(ii, jj, indexing="ij")
-    return geom.flat_index(gi.ravel(), gj.ravel(), np.full(gi.size, level))
 
 
 class _Opening(RuleSet):

@@ -77,3 +77,51 @@ def test_a_replay_that_hangs_up_used_to_win_and_now_never_beats_the_baseline(lat
     assert why is not None and "undrawn" in why and "the recorded tonnes contradict it" in why
     # where the recorded tonnes show the same shortfall (the mine's drawpoints hung up too), it stands
     assert _rejection(short_h, short_b, {"grade": 0.0, "tonnes": 10.0}, {"grade": 1e9, "tonnes": 10.0}, {}) is None
+
+
+def _ensemble(draws):
+    from caveflow.core.ensemble import Ensemble
+    from caveflow.core.executor import RunTask, TaskResult
+
+    return Ensemble("case", (), [TaskResult(RunTask("case", i, (), None), d, pd.DataFrame()) for i, d in enumerate(draws)])
+
+
+def test_a_held_out_rmse_that_rises_beyond_its_spread_is_worse_and_one_within_it_is_not():
+    from caveflow.core.rmse_check import rmse_change
+
+    rng = np.random.default_rng(0)
+    rows = pd.DataFrame({"shift": np.repeat(np.arange(50), 2), "drawpoint": ["A", "B"] * 50})
+    truth = 1.0 + 0.1 * np.sin(np.arange(100) / 7)
+    rec = rows.assign(grade=truth + rng.normal(0, 0.05, 100), dilution_pct=np.full(100, 10.0))
+
+    def realisations(bias):
+        return [rows.assign(grade=truth + bias + rng.normal(0, 0.05, 100), dilution_pct=10.0 + rng.normal(0, 3, 100))
+                for _ in range(8)]
+
+    base = _ensemble(realisations(0.0))
+    same = rmse_change(base, base, rec)
+    assert same["grade"]["change"] == 0.0 and not same["grade"]["worse"]
+    worse = rmse_change(base, _ensemble(realisations(0.2)), rec)
+    assert worse["grade"]["worse"] and worse["grade"]["change"] > 0.1
+    close = rmse_change(base, _ensemble(realisations(0.0)), rec)  # another draw of the same model
+    assert not close["grade"]["worse"] and not close["dilution"]["worse"]
+
+
+def test_the_summary_never_says_explains_it_best_when_a_held_out_rmse_rose():
+    from caveflow.core.diagnose import Candidate, _narrative
+
+    loc = {"mismatches": [{"metric": "dilution_residual", "drawpoints": ["A"], "value": 12.0,
+                           "shift_from": 10, "shift_to": 90}]}
+    sel = Candidate("fines_migration", {}, {"rules.fines_migration.percolation": 0.4}, (), 100.0, 1, 42.0,
+                    drawpoints="all")
+
+    def fit(grade_after):
+        return {"holdout": {"before": 0.30, "after": grade_after},
+                "dilution_rmse": {"holdout": {"before": 20.0, "after": 18.0}}}
+
+    assert "explains it best" in _narrative("fines_migration", loc, sel, fit(0.25), None, [])
+    rose = _narrative("fines_migration", loc, sel, fit(0.31), None, [])
+    assert "explains it best" not in rose and "not better" in rose
+    tried = {"tried": [{"mechanism": "brow_wear", "evidence": 3.0, "why_rejected": "evidence 3.0 is not above 10"}]}
+    text = _narrative("unexplained", loc, None, fit(0.3), None, [], tried)
+    assert "verdict unexplained" in text and "brow wear" in text and "explains it best" not in text

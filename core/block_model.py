@@ -253,3 +253,68 @@ def _duplicate(path: Path, source: Mapping[str, str], geom: GridGeometry, cell: 
     x, y, z = geom.centre(cell)
     raise CaseError(path, f"duplicate cell: the centroid ({x:g}, {y:g}, {z:g}) is also "
                     f"given in row {a}", row=b)
+
+
+@dataclass(frozen=True)
+class Padding:
+    """Cells a rule set adds beyond the block model the user gave: `cells` layers on `side`
+    ("west" = low x, "east" = high x, "south" = low y, "north" = high y), of `material` (a
+    material of the block model) at `grade`, over the grid's whole height."""
+
+    side: str
+    cells: int
+    material: str
+    grade: float
+
+
+_PADDED: list[tuple[tuple, BlockModel]] = []  # (weak block model, paddings) -> padded, the last few
+PADDED_KEPT = 2
+
+
+def padded(bm: BlockModel, paddings: tuple[Padding, ...]) -> BlockModel:
+    """`bm` extended by `paddings` (each beyond the grid as it stands after the ones before);
+    the same object for the same block model and paddings (so `footprint.footprint_of` keeps
+    the footprint it built for it). A padded cell's mass is the mean mass of the block model's
+    cells of its material (or of all cells, where it has none)."""
+    import weakref
+
+    if not paddings:
+        return bm
+    for (ref, kept_pads), out in _PADDED:
+        if ref() is bm and kept_pads == paddings:
+            return out
+    out = bm
+    for p in paddings:
+        out = _pad(out, p)
+    _PADDED.insert(0, ((weakref.ref(bm), paddings), out))
+    del _PADDED[PADDED_KEPT:]
+    return out
+
+
+def _pad(bm: BlockModel, p: Padding) -> BlockModel:
+    axis, low = {"west": (0, True), "east": (0, False), "south": (1, True), "north": (1, False)}[p.side]
+    if p.material not in bm.materials:
+        raise ValueError(f"padding material {p.material!r} is not in the block model ({bm.materials})")
+    code = bm.materials.index(p.material)
+    g = bm.geometry
+    shape = list(g.shape)
+    shape[axis] = p.cells
+    block_shape = tuple(shape)
+    of_material = bm.material == code
+    mass_value = float(np.mean(bm.mass[of_material])) if of_material.any() else float(np.mean(bm.mass[:1]))
+
+    def grow(a: np.ndarray, fill: float) -> np.ndarray:
+        a3 = a.reshape(g.shape)
+        block = np.full(block_shape, fill, a.dtype)
+        return np.concatenate([block, a3] if low else [a3, block], axis=axis).reshape(-1)
+
+    counts = list(g.shape)
+    counts[axis] += p.cells
+    origin = list(g.origin)
+    if low:
+        origin[axis] -= p.cells * g.cell_size[axis]
+    geometry = GridGeometry(tuple(origin), g.cell_size, tuple(counts))
+    broadcast = bm.mass.strides == (0,)
+    mass = (np.broadcast_to(np.float32(bm.mass[0]), (geometry.n_cells,)) if broadcast
+            and np.isclose(mass_value, float(bm.mass[0])) else grow(np.ascontiguousarray(bm.mass), mass_value))
+    return BlockModel(bm.path, geometry, bm.materials, grow(bm.material, code), grow(bm.grade, p.grade), mass)

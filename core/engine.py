@@ -21,6 +21,7 @@ At the end, `not_drawn` events give each shut drawpoint's scheduled tonnes it di
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from dataclasses import dataclass, field
@@ -31,6 +32,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from .block_model import padded
 from .case import Case
 from .draw import ShiftDrawer, read_only
 from .draw_control import DrawControl
@@ -297,6 +299,11 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     seed = int(case.config["seed"] if seed is None else seed)
     config = case.config
     rules = instantiate_rules(case, registry)
+    # rules that extend the grid beyond the block model the user gave (an exhausted sector
+    # the model leaves out) do so before it is laid: the run's case holds the padded model
+    paddings = tuple(p for r in rules if (p := r.grid_padding(case)) is not None)
+    if paddings:
+        case = dataclasses.replace(case, block_model=padded(case.block_model, paddings))
     rewrites_insitu = any(set(r.writes) & {"insitu_material", "insitu_grade", "insitu_mass"} for r in rules)
     grid = GridState.from_block_model(case.block_model, copy_insitu=rewrites_insitu)
     dilution_codes = np.array([grid.material_code(m) for m in config["dilution_materials"]], np.int64)

@@ -163,6 +163,12 @@ class RuleSet:
         """Parameter values in declared order, as passed to the kernel gate."""
         return np.array([self.values[p.name] for p in self.parameters], dtype=np.float64)
 
+    def grid_padding(self, case) -> Any:
+        """Cells this rule adds beyond `case`'s block model, as a `block_model.Padding` (an
+        exhausted sector the user's model leaves out), or None (the default). Asked before
+        the grid is laid; the run's grid and case then hold the padded model."""
+        return None
+
     def setup(self, run: RunContext) -> None:
         """Called once after the grid is laid and before the first shift."""
 

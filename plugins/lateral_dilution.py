@@ -13,12 +13,18 @@ level to the top of the grid (solid rock there too: the sector has caved), so it
 freely as the broken ore. The sector is either a strip `reach_m` wide along one `side` of the
 grid ("west" = low x, "east" = high x, "south" = low y, "north" = high y) or a `polygon` in
 plan (x, y in m). The drawpoints' ore columns are recounted without it.
+
+A block model seldom holds the old sector beside the footprint: it is mined out, and the
+current model stops at its edge. With `sector = "outside"` the sector lies beyond the grid's
+`side`: the grid is extended there by `reach_m` (whole cells) of broken dilution, over the
+grid's whole height (`block_model.Padding`), and the user's cells are left as they are.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from caveflow.core.block_model import Padding
 from caveflow.core.errors import CaseError
 from caveflow.core.grid import GRANULAR
 from caveflow.core.hookspecs import hookimpl
@@ -38,6 +44,15 @@ def _polygon(value):
     if value is None:
         return None
     return Scope.parse({"polygon": value}).polygon
+
+
+SECTORS = ("inside", "outside")
+
+
+def _sector(value):
+    if value not in SECTORS:
+        raise ValueError(f"sector must be one of {list(SECTORS)}, got {value!r}")
+    return value
 
 
 def _material(value):
@@ -76,20 +91,41 @@ class LateralDilution(RuleSet):
         Option("polygon", None, "the sector in plan, [[x, y], ...] (m); overrides side and reach_m", _polygon),
         Option("material", None, "material of the broken waste (default: the first dilution material)",
                _material),
+        Option("sector", "inside", "inside: the sector is a strip of the grid; outside: it lies beyond the "
+               "grid's side, which is extended by reach_m to hold it", _sector),
     )
     reads = ("state", "insitu_material")
     writes = ("state", "insitu_material", "insitu_grade")
-    # the diagnosis tries each side, then fits how far the sector reaches
+    # the diagnosis tries each side, the sector in the grid or beyond it, then fits how far
+    # the sector reaches
     diagnosis_parameters = {"reach_m": (1.0, 12.0)}
-    diagnosis_options = {"side": SIDES}
+    diagnosis_options = {"side": SIDES, "sector": SECTORS}
+
+    def _material_of(self, case, materials: list[str]) -> str:
+        material = self.settings["material"] or (case.config["dilution_materials"] or [None])[0]
+        if material is None or material not in materials:
+            raise CaseError(case.path, f"rule '{self.name}': material {material!r} is not in the block "
+                            f"model ({materials}); name it with `material` or list a dilution material",
+                            column=f"rules.{self.name}.material")
+        return material
+
+    def grid_padding(self, case):
+        if self.settings["sector"] != "outside" or self.settings["polygon"] is not None:
+            return None
+        axis = 0 if self.settings["side"] in ("west", "east") else 1
+        cells = int(np.ceil(self["reach_m"] / case.block_model.geometry.cell_size[axis] - 1e-9))
+        if cells < 1:
+            return None
+        return Padding(self.settings["side"], cells, self._material_of(case, case.block_model.materials),
+                       float(self["grade"]))
 
     def setup(self, run) -> None:
         grid = run.grid
-        material = self.settings["material"] or (run.config["dilution_materials"] or [None])[0]
-        if material is None or material not in grid.materials:
-            raise CaseError(run.case.path, f"rule '{self.name}': material {material!r} is not in the block "
-                            f"model ({grid.materials}); name it with `material` or list a dilution material",
-                            column=f"rules.{self.name}.material")
+        material = self._material_of(run.case, grid.materials)
+        if self.settings["sector"] == "outside" and self.settings["polygon"] is None:
+            self.sector = np.zeros(grid.geometry.shape[:2], bool)
+            self.n_cells = 0
+            return
         geom = grid.geometry
         nz = geom.shape[2]
         cols = sector_columns(geom, self.settings["side"], self["reach_m"], self.settings["polygon"])

@@ -51,3 +51,43 @@ def test_bad_side_is_a_case_error(tmp_path):
     folder = write_case(tmp_path / "c", rules='[rules.lateral_dilution]\nenabled = true\nside = "up"\n')
     p = run_cli("check", str(folder))
     assert p.returncode == 2 and "side must be one of" in p.stderr and "rules.lateral_dilution" in p.stderr
+
+
+def test_a_sector_outside_the_block_model_extends_the_grid_and_leaves_the_users_cells(tmp_path):
+    """`sector = "outside"`: the old sector lies beyond the grid's side; the grid is extended by
+    reach_m (whole cells) of broken dilution over its whole height, and every cell of the
+    user's model is as it was."""
+    import numpy as np
+
+    from caveflow.core.block_model import Padding, padded
+    from caveflow.core.case import load_case
+    from caveflow.core.engine import simulate
+    from conftest import write_case
+
+    case_dir = write_case(tmp_path / "case", shifts=120, drawpoints=((1.5, 4.0), (9.0, 4.0)))
+    case = load_case(case_dir)
+    bm = case.block_model
+    west = padded(bm, (Padding("west", 3, "waste", 0.2),))
+    assert west is padded(bm, (Padding("west", 3, "waste", 0.2),))  # one object: the footprint is kept
+    nx, ny, nz = bm.geometry.shape
+    assert west.geometry.shape == (nx + 3, ny, nz)
+    assert west.geometry.origin[0] == bm.geometry.origin[0] - 3 * bm.geometry.cell_size[0]
+    m3 = west.material.reshape(west.geometry.shape)
+    assert (m3[:3] == bm.materials.index("waste")).all()
+    assert (m3[3:] == bm.material.reshape(bm.geometry.shape)).all()
+    assert np.allclose(west.grade.reshape(west.geometry.shape)[:3], 0.2)
+    north = padded(bm, (Padding("north", 2, "waste", 0.0),))
+    assert north.geometry.shape == (nx, ny + 2, nz) and north.geometry.origin == bm.geometry.origin
+
+    on = ["rules.lateral_dilution.enabled=true", 'rules.lateral_dilution.side="west"', "rules.lateral_dilution.reach_m=2.5"]
+    inside = simulate(load_case(case_dir, on), seed=1)
+    outside = simulate(load_case(case_dir, on + ['rules.lateral_dilution.sector="outside"']), seed=1)
+    base = simulate(load_case(case_dir), seed=1)
+    assert outside.context.grid.geometry.shape == (nx + 3, ny, nz)   # 2.5 m on 1 m cells: 3 cells
+    assert inside.context.grid.geometry.shape == bm.geometry.shape
+    # the user's cells are untouched outside, turned to waste inside
+    user = outside.context.grid.insitu_material.reshape(outside.context.grid.geometry.shape)[3:]
+    assert (user == bm.material.reshape(bm.geometry.shape)).all()
+    dil = {name: r.draw[r.draw["drawpoint"] == "DP1"]["dilution_pct"].mean()
+           for name, r in (("base", base), ("inside", inside), ("outside", outside))}
+    assert dil["outside"] > dil["base"] + 5, dil  # DP1, 1.5 m from the west edge, draws the old sector's waste

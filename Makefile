@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 CASE := schedules/teniente_30x15
 
-.PHONY: demo test lint bench bench-quick confusion validate clean
+.PHONY: demo test lint bench bench-quick confusion foreign validate clean
 
 # Byte code: pip does not compile the ~7,300 modules it installs (95 s of a 2.6-minute
 # install here); Python compiles the ~2,500 that caveflow and its tests import, on first
@@ -37,6 +37,9 @@ bench-quick: $(BIN)/.installed   # the same, small, under a minute
 
 confusion: $(BIN)/.installed     # the diagnosis's full confusion matrix (5 trials x 5 classes, about an hour)
 	$(BIN)/python benchmarks/confusion.py --trials 5 --markdown
+
+foreign: $(BIN)/.installed       # the foreign-form trials (8 laws x 5 seeds + 10 of noise, about 40 min)
+	$(BIN)/python benchmarks/foreign.py
 
 validate: $(BIN)/.installed      # the long validation sweeps and their charts (out/validation)
 	$(BIN)/python benchmarks/validation.py --quick

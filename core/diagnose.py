@@ -47,9 +47,10 @@ random numbers, so configurations differ by their physics, not their luck):
    the dilution RMSE of the held-out shifts, the figures the summary shows, rises beyond its
    Monte Carlo spread (`rmse_check`). Candidates within `CONFOUND_MARGIN` of the best are
    reported as confounded with it: the data cannot tell them apart. If no candidate passes:
-   `none` where nothing was located (the residual is noise), `unexplained` where a mismatch
-   was located (where, when, what was tried and why each was rejected, in the report's
-   `unexplained`): a mismatch no rule tried explains.
+   `unexplained` where a mismatch was located and it persists, with its sign, in the
+   calibration and in the held-out shifts' bins of its drawpoints (`_persisting`: where,
+   when, what was tried and why each was rejected, in the report's `unexplained`), a
+   mismatch no rule tried explains; else `none` (the residual is noise).
 6. **Show the fit**: the replays of step 5 of the baseline and the selected model; grade
    and dilution RMSE on the calibration and the held-out shifts, and the residual map
    before and after.
@@ -314,6 +315,30 @@ def alternatives(cls, scopes: list[list[str]]) -> list[dict[str, Any]]:
 def _option_overrides(mechanism: str, options: dict[str, Any]) -> tuple[str, ...]:
     return (f"rules.{mechanism}.enabled=true",) + tuple(f"rules.{mechanism}.{k}={json.dumps(v)}"
                                                        for k, v in options.items())
+
+
+def _persisting(mismatches: list[dict[str, Any]], cal_bins: pd.DataFrame, held_bins: pd.DataFrame,
+                alpha: float = 0.01) -> list[dict[str, Any]]:
+    """The located mismatches that show, with their sign, both in the calibration bins and in
+    the held-out bins of their drawpoints: Z = sum of z / sqrt(bins) beyond the one-sided
+    bound of `alpha` shared among the mismatches, in each period. Each is returned with its
+    two Z (`z_calibration`, `z_holdout`)."""
+    from scipy import stats
+
+    bound = float(stats.norm.isf(alpha / max(1, len(mismatches))))
+    out = []
+    for m in mismatches:
+        metric = m["metric"].removesuffix("_residual")
+        sign = 1.0 if m["value"] > 0 else -1.0
+        zs = []
+        for bins in (cal_bins, held_bins):
+            b = bins[bins["metric"] == metric]
+            if m["drawpoints"] != "all":
+                b = b[b["drawpoint"].isin(m["drawpoints"])]
+            zs.append(float(sign * b["z"].sum() / np.sqrt(len(b))) if len(b) else 0.0)
+        if min(zs) > bound:
+            out.append({**m, "z_calibration": round(zs[0], 2), "z_holdout": round(zs[1], 2)})
+    return out
 
 
 def _rejection(short: dict[str, Any], base_short: dict[str, Any], held: dict[str, float], held_base: dict[str, float],
@@ -640,15 +665,23 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
                             f"{miscal_evidence:.1f}) but {why}: rejected")
     # a mismatch located where no candidate (nor a refit) passes is not noise: say so, with
     # where, when, what was tried and why each failed
+    # The mismatch must be there on the calibration shifts and again on the held-out ones:
+    # a locating threshold trips now and then on noise alone (blind noise seed 5: dilution Z
+    # 4.0 at one drawpoint against a bound of 3.7), and a trip does not replicate
     unexplained = None
     if sel is None and miscal is None and loc["mismatches"]:
-        verdict = "unexplained"
+        persisting = _persisting(loc["mismatches"], base_cal.bins, base_held.bins)
         tried = [{"mechanism": c.mechanism, "evidence": round(c.evidence, 2), "why_rejected": c.rejected}
                  for c in cands]
         if refit_check is not None:
             tried.append({"mechanism": "base parameters refitted", "evidence": round(miscal_evidence, 2),
                           "why_rejected": refit_check["rejected"]})
-        unexplained = {"mismatches": loc["mismatches"], "tried": tried}
+        if persisting:
+            verdict = "unexplained"
+            unexplained = {"mismatches": persisting, "tried": tried}
+        else:
+            warnings.append("the mismatch located does not persist from the calibration shifts to the held-out "
+                            "ones (diagnosis.json, mismatches): taken as noise")
     held_after = chi2_held(sel_ens) if sel_ens is not None else chi_held_base
     if sel is not None:
         # a fitted value the replays do not tell from its neighbours is not a measurement:

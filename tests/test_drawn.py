@@ -125,3 +125,20 @@ def test_the_summary_never_says_explains_it_best_when_a_held_out_rmse_rose():
     tried = {"tried": [{"mechanism": "brow_wear", "evidence": 3.0, "why_rejected": "evidence 3.0 is not above 10"}]}
     text = _narrative("unexplained", loc, None, fit(0.3), None, [], tried)
     assert "verdict unexplained" in text and "brow wear" in text and "explains it best" not in text
+
+
+def test_an_unexplained_mismatch_must_persist_from_the_calibration_to_the_held_out_shifts():
+    from caveflow.core.diagnose import _persisting
+
+    def bins(z_at_a):
+        rows = [{"metric": "dilution", "drawpoint": dp, "bin": b, "z": (z_at_a if dp == "A" else 0.0) + 0.1 * (b - 2)}
+                for dp in ("A", "B") for b in range(5)]
+        return pd.DataFrame(rows)
+
+    m = [{"metric": "dilution_residual", "drawpoints": ["A"], "value": 8.0, "shift_from": 0, "shift_to": 9}]
+    kept = _persisting(m, bins(2.0), bins(1.8))
+    assert len(kept) == 1 and kept[0]["z_calibration"] == pytest.approx(2.0 * np.sqrt(5), abs=0.01)
+    assert _persisting(m, bins(2.0), bins(0.2)) == []   # gone on the held-out shifts: noise
+    assert _persisting(m, bins(2.0), bins(-1.8)) == []  # the other way round there
+    everywhere = [{**m[0], "drawpoints": "all"}]
+    assert _persisting(everywhere, bins(3.0), bins(3.0))  # 15 / sqrt(10) = 4.7 over both drawpoints

@@ -166,29 +166,16 @@ def bin_residuals(ensemble: Ensemble, recorded: pd.DataFrame, reference: dict[st
     # a floor under the model variance: a twentieth of the median bin's (where all K
     # realisations agree, K is too few to say the model has no spread there)
     # (or, for a metric the model hardly varies, as tonnes drawn to schedule, the square of
-    # 2 % of its mean level; and for tonnes at least the square of half an opening cell: the
-    # engine draws whole cells, so a shift's tonnes are the schedule's to within one, and a
-    # replay cannot be asked to match a mine's tonnes more closely than that)
+    # 2 % of its mean level)
     level = {m: float(np.nanmean(np.abs(rows[m]["m"]))) for m in rows}
-    cell = _cell_t(ensemble)
     ref_floor = scale.floor if scale is not None else {
-        m: max(float(np.nanmedian(v)) * 0.05, (0.02 * level.get(m, 0.0)) ** 2,
-               (cell / 2) ** 2 if m == "tonnes" else 0.0, 1e-12)
+        m: max(float(np.nanmedian(v)) * 0.05, (0.02 * level.get(m, 0.0)) ** 2, 1e-12)
         for m, v in bins.groupby("metric")["var_model"]}
     var = np.maximum(bins["var_model"], bins["metric"].map(ref_floor).fillna(1e-12)) * (1 + 1 / k) \
         + bins["metric"].map(noise).fillna(0.0) / bins["n"]
     bins["sigma"] = np.sqrt(var)
     bins["z"] = bins["resid"] / bins["sigma"]
     return Binned(bins.drop(columns=["var_own"]), noise, k, dict(ref_floor)), reference
-
-
-def _cell_t(ensemble: Ensemble) -> float:
-    """The mean mass of an opening cell (t) in the ensemble's replays: the grid's rounding of
-    a drawpoint's draw (`executor.TaskResult.rounding_t` over the drawpoints)."""
-    r = ensemble.results[0] if ensemble.results else None
-    if r is None or not getattr(r, "rounding_t", 0.0):
-        return 0.0
-    return float(r.rounding_t) / max(1, r.draw["drawpoint"].nunique())
 
 
 class Deviance:

@@ -666,8 +666,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     # a mismatch located where no candidate (nor a refit) passes is not noise: say so, with
     # where, when, what was tried and why each failed
     # The mismatch must be there on the calibration shifts and again on the held-out ones:
-    # a locating threshold trips now and then on noise alone (blind noise seed 5: dilution Z
-    # 4.0 at one drawpoint against a bound of 3.7), and a trip does not replicate
+    # a locating threshold trips now and then on noise alone, and such a trip does not
+    # replicate on shifts it was not found on
     unexplained = None
     if sel is None and miscal is None and loc["mismatches"]:
         persisting = _persisting(loc["mismatches"], base_cal.bins, base_held.bins)

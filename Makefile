@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 CASE := schedules/teniente_30x15
 
-.PHONY: demo test lint bench bench-quick confusion foreign validate clean
+.PHONY: demo test check-science lint bench bench-quick confusion foreign validate clean
 
 # Byte code: pip does not compile the ~7,300 modules it installs (95 s of a 2.6-minute
 # install here); Python compiles the ~2,500 that caveflow and its tests import, on first
@@ -24,10 +24,14 @@ demo: $(BIN)/.installed
 	$(BIN)/caveflow diagnose schedules/concealed_demo --out out/concealed_demo --quiet
 
 test: $(BIN)/.installed          # two workers (pytest-xdist), one test handed out at a time: the longest start first, see tests/conftest.py
-	$(BIN)/python -m pytest -q -n 2 --maxschedchunk 1
+	$(BIN)/python -m pytest -q -n 2 --maxschedchunk 1 -m "not science"
 
-lint: $(BIN)/.installed
+check-science: $(BIN)/.installed # the slow scientific checks (blind trials of the diagnosis), still asserting
+	$(BIN)/python -m pytest -q -n 2 --maxschedchunk 1 -m science --durations=0
+
+lint: $(BIN)/.installed          # style, and core's layers (pyproject.toml, [tool.importlinter])
 	$(BIN)/ruff check core plugins tests benchmarks schedules examples
+	$(BIN)/lint-imports
 
 bench: $(BIN)/.installed         # speed and memory figures of the README (several minutes)
 	$(BIN)/python benchmarks/run.py

@@ -3,7 +3,7 @@
 For each class (brow_wear, fines_migration, cave_direction, lateral_dilution, none) and each
 trial, a caving sector is generated with its own seed, the mechanism concealed with random
 parameters and location, recordings synthesised with sampling noise, and `caveflow
-diagnose` run blind (core/proving.py). Prints one JSON object: the matrix, its diagonal
+diagnose` run blind (core/diagnosis/proving.py). Prints one JSON object: the matrix, its diagonal
 share, the rate of `none` on pure noise, the located-drawpoint overlap, the held-out gap
 closed (grade and dilution RMSE, and the binned deviance of grade and of dilution, measured
 on 16 realisations of the baseline, fitted and true models that the diagnosis never saw) per
@@ -27,12 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
+from caveflow.core.analysis.executor import LocalExecutor
 from caveflow.core.cli import interrupt_on_sigterm
-from caveflow.core.executor import LocalExecutor
-from caveflow.core.proving import (
+from caveflow.core.diagnosis.proving import (
     BAR,
     BAR_METRICS,
-    CLASSES,
     SMALL_SECTOR,
     confusion,
     markdown,
@@ -40,12 +39,15 @@ from caveflow.core.proving import (
     trial_record,
 )
 
+# the built-in mechanisms' classes, in the order of the tables in docs/
+CLASSES = ("brow_wear", "fines_migration", "cave_direction", "lateral_dilution", "none")
+
 QUICK = {"realisations": 3, "max_evaluations": 6, "case_kw": SMALL_SECTOR}
 FULL = {"realisations": 4, "max_evaluations": 12, "case_kw": {}}
 
 
 def summarise(trials) -> dict:
-    m = confusion(trials)
+    m = confusion(trials, CLASSES)
     out = {"matrix": {r: {c: int(v) for c, v in row.items()} for r, row in m.iterrows()},
            "diagonal_share": float(np.trace(m.to_numpy()) / max(1, m.to_numpy().sum())),
            "trials": len(trials)}
@@ -86,7 +88,7 @@ def summarise(trials) -> dict:
     out["per_class"] = per
     det = [t for t in trials if t.detectable]
     if det:
-        md = confusion(det)
+        md = confusion(det, CLASSES)
         out["detectable_trials"] = len(det)
         out["detectable_matrix"] = {r: {c: int(v) for c, v in row.items()} for r, row in md.iterrows()}
         out["detectable_diagonal_share"] = float(np.trace(md.to_numpy()) / max(1, md.to_numpy().sum()))
@@ -146,11 +148,11 @@ def main() -> None:
     out["trial_records"] = [trial_record(t) for t in trials]
     print(json.dumps(out, indent=1, default=str))
     if a.markdown:
-        print(markdown(confusion(trials)))
+        print(markdown(confusion(trials, CLASSES)))
         det = [t for t in trials if t.detectable]
         if det:
             print(f"\ndetectable trials only ({len(det)}):")
-            print(markdown(confusion(det)))
+            print(markdown(confusion(det, CLASSES)))
 
 
 if __name__ == "__main__":

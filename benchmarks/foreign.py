@@ -1,5 +1,5 @@
 """Foreign-form trials: the diagnosis blind on recordings whose concealed effect has a form no
-fitted plugin has (`core/foreign.py`; the laws, ranges and seeds were fixed in
+fitted plugin has (`benchmarks/foreign_laws.py`; the laws, ranges and seeds were fixed in
 docs/foreign-forms.md before any was run).
 
 For each law (two a mechanism) and each seed, a generated sector, the law concealed at random,
@@ -27,10 +27,10 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
+from foreign_laws import LAWS, run_foreign_trial
 
-from caveflow.core.executor import SerialExecutor
-from caveflow.core.foreign import LAWS, run_foreign_trial
-from caveflow.core.proving import SMALL_SECTOR, trial_record
+from caveflow.core.analysis.executor import SerialExecutor
+from caveflow.core.diagnosis.proving import SMALL_SECTOR, trial_record
 
 QUICK = {"realisations": 3, "max_evaluations": 6, "case_kw": SMALL_SECTOR, "fit_top": 1, "eval_realisations": 8}
 FULL: dict = {}

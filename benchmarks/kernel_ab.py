@@ -3,7 +3,7 @@
 For kernel work: machine load moves absolute speeds by a third between runs, so a change
 is judged against the version before it, alternating, on the same grid and draws (150 x 75
 x 80 cells, 100,000 draws from 2 x 2 openings, as `run.py`'s kernel figure), bare walk and
-with the seed's arching at threshold 4. Give two copies of `core/kernel_template.py`.
+with FlowSim's arching at threshold 4. Give two copies of `core/engine/kernel_template.py`.
 
 Usage: python benchmarks/kernel_ab.py BEFORE.py AFTER.py [--reps 4]
 """
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from caveflow.core.flow_probabilities import climb_probabilities
-from caveflow.core.kernel_builder import queue_bits
+from caveflow.core.engine.kernel_builder import queue_bits
+from caveflow.core.model.flow_probabilities import climb_probabilities
 
 CELLS = (150, 75, 80)
 

@@ -1,4 +1,4 @@
-"""How precise must a fit be to meet the bar? Near-truth models on blind trials (core/near_truth.py).
+"""How precise must a fit be to meet the bar? Near-truth models on blind trials (core/diagnosis/near_truth.py).
 
 For each trial seed, the concealed mechanism's numeric parameters are scaled one at a time by
 each factor (location and the other parameters the truth's); every such model is judged on
@@ -23,16 +23,16 @@ import tempfile
 import time
 from pathlib import Path
 
+from caveflow.core.analysis.executor import LocalExecutor
 from caveflow.core.cli import interrupt_on_sigterm
-from caveflow.core.executor import LocalExecutor
-from caveflow.core.near_truth import near_truth, summarise
-from caveflow.core.proving import EVAL_REALISATIONS, SMALL_SECTOR
-from caveflow.core.synth import MECHANISMS
+from caveflow.core.diagnosis.near_truth import near_truth, summarise
+from caveflow.core.diagnosis.proving import EVAL_REALISATIONS, SMALL_SECTOR
+from caveflow.core.diagnosis.synth import concealable
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--mechanism", default="brow_wear", choices=MECHANISMS)
+    ap.add_argument("--mechanism", default="brow_wear", choices=concealable())
     ap.add_argument("--seeds", default="1,2,3,4,5,11,12,13,14,15,31,32,33,34,35",
                     help="comma-separated blind-trial seeds (those of the README's confusion runs by default)")
     ap.add_argument("--factors", default="0.67,0.8,0.9,1.1,1.25,1.5", help="comma-separated factors")

@@ -2,10 +2,10 @@
 
 Keys (all measured in this invocation, on this machine):
 
-* ``kernel_ratio_to_probe``: void steps per second of caveflow's walk (the bare seed walk,
+* ``kernel_ratio_to_probe``: void steps per second of caveflow's walk (the bare FlowSim walk,
   one realisation per core, as ensembles and calibration run it) over those of
   ``shared/bench/limit_probe.py`` (the simplest walk, on all cores), same grid size. Also
-  the ratio per thread of a single run, and with the seed's arching rule on;
+  the ratio per thread of a single run, and with FlowSim's arching rule on;
 * ``panel_cave_160mt_wall_s`` and ``panel_cave_160mt_peak_gb``: ``caveflow run`` on a
   generated 160 Mt panel cave (`scenarios.panel_cave`: 400 drawpoints, 2 m cells, 220 m
   column, five years of shifts), whole process: start-up, reading, replay, outputs;
@@ -109,7 +109,7 @@ def run_child(argv: list[str]) -> dict:
 
 def walk_throughput(cells: tuple[int, int, int], voids: int, threshold: int, threads: int) -> dict:
     """Void steps per second of `draw_shift`, `threads` independent realisations at once."""
-    from caveflow.core.kernel_builder import load_kernel
+    from caveflow.core.engine.kernel_builder import load_kernel
 
     assert tuple(cells) == CELLS
     kernel = load_kernel([])
@@ -226,8 +226,8 @@ def startup_figure(tmp: Path) -> dict:
 
 def scaling(quick: bool) -> dict:
     """Replay wall time (simulate only) as each of cells, drawpoints and tonnes grows."""
-    from caveflow.core.case import load_case
-    from caveflow.core.engine import simulate
+    from caveflow.core.engine.simulate import simulate
+    from caveflow.core.inputs.case import load_case
 
     base = dict(n_drifts=4, per_drift=4, draw_mt=0.5, years=0.25) if quick else \
         dict(n_drifts=6, per_drift=6, draw_mt=3.0, years=1.0)

@@ -2,7 +2,7 @@
 
 `panel_cave(folder, ...)` writes a complete case folder: a regular array of drawpoints
 (production drifts `drift_spacing_m` apart, drawpoints `drawpoint_spacing_m` apart along
-them, as in the seed's El Teniente layout), a broken column of ore up to a contact and a
+them, as in FlowSim's El Teniente layout), a broken column of ore up to a contact and a
 waste cap above it, on cubic cells, and a multi-year schedule in the style of a real panel
 cave: drifts open one after another as the undercut advances, each drawpoint ramps up over
 its first month, rates differ by drawpoint and shift, and some shifts draw nothing. The

@@ -6,8 +6,8 @@ JSON. What it measures, and the published value each is held against:
 * exponent of the movement zone's growth with height, no arching (kinematic model: 0.5);
 * flow-zone width / drawpoint width over n 2-4 and arching threshold 2-5, at the stage where
   the movement zone first reaches 6 drawpoint widths high (Sanchez et al. 2019: 2.7-3);
-* mean PED against drawpoint spacing and against ore-column height (seed Fig. 6 and text);
-* the seed's mixing chart and recovery curves for teniente_30x15 drawn past the cut-off, and
+* mean PED against drawpoint spacing and against ore-column height (FlowSim Fig. 6 and text);
+* FlowSim's mixing chart and recovery curves for teniente_30x15 drawn past the cut-off, and
   the recovery read at 0.6 % Cu (seed: about 70 m, 74 %).
 
 Usage: python benchmarks/validation.py [--out DIR] [--quick]
@@ -27,13 +27,13 @@ import matplotlib
 matplotlib.use("Agg")
 import numpy as np  # noqa: E402
 
-from caveflow.core.case import load_case  # noqa: E402
-from caveflow.core.charts import mixing_chart, ped_design_chart, recovery_chart, save  # noqa: E402
-from caveflow.core.engine import simulate  # noqa: E402
-from caveflow.core.layouts import layout_case, ped  # noqa: E402
-from caveflow.core.recovery import mixing_and_recovery, recovery_at_cutoff  # noqa: E402
-from caveflow.core.report import figure  # noqa: E402
-from caveflow.core.zones import flow_zone_ratio, kinematic_growth  # noqa: E402
+from caveflow.core.analysis.recovery import mixing_and_recovery, recovery_at_cutoff  # noqa: E402
+from caveflow.core.analysis.zones import flow_zone_ratio, kinematic_growth  # noqa: E402
+from caveflow.core.engine.simulate import simulate  # noqa: E402
+from caveflow.core.inputs.case import load_case  # noqa: E402
+from caveflow.core.inputs.layouts import layout_case, ped  # noqa: E402
+from caveflow.core.reporting.charts import mixing_chart, ped_design_chart, recovery_chart, save  # noqa: E402
+from caveflow.core.reporting.report import figure  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -98,7 +98,7 @@ def main() -> None:
                                .mean()) for s in spacings}
         by_height = {c: float(ped(simulate(load_case(layout_case(tmp / f"c{c}", contact_m=c,
                                                                    column_m=c + 10)))).mean()) for c in contacts}
-        report["ped_vs_spacing"] = {"pct": by_spacing, "expected": "falls as spacing grows (seed Fig. 6)"}
+        report["ped_vs_spacing"] = {"pct": by_spacing, "expected": "falls as spacing grows (FlowSim Fig. 6)"}
         report["ped_vs_column_height"] = {"pct": by_height, "expected": "rises with column height (seed text)"}
         save(ped_design_chart(by_spacing, by_height, "drawpoint spacing (m, square layout, 2 m openings)"),
              out / "ped_design.png")
@@ -108,11 +108,11 @@ def main() -> None:
         cut = recovery_at_cutoff(tables["recovery_curve"], 0.6)
         report["seed_example"] = {"height_m": cut.height_m, "dilution_pct": cut.dilution_pct,
                                   "metal_recovery_pct": cut.metal_recovery_pct,
-                                  "expected": "about 70 m, 40 % dilution, 74 % recovery (seed)"}
-        save(mixing_chart(tables["mixing"], "teniente_30x15 drawn past cut-off: mixing chart (seed Fig. 7)"),
+                                  "expected": "about 70 m, 40 % dilution, 74 % recovery (FlowSim)"}
+        save(mixing_chart(tables["mixing"], "teniente_30x15 drawn past cut-off: mixing chart (FlowSim Fig. 7)"),
              out / "mixing.png")
         save(recovery_chart(tables["recovery"], tables["recovery_curve"], cut.height_m,
-                            "teniente_30x15 drawn past cut-off: recovery curves (seed Fig. 8)"), out / "recovery.png")
+                            "teniente_30x15 drawn past cut-off: recovery curves (FlowSim Fig. 8)"), out / "recovery.png")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     report["wall_s"] = round(time.perf_counter() - t0, 1)

@@ -23,8 +23,8 @@ EXIT_PLUGIN = 3
 def _print_summary(result, stream=sys.stdout) -> None:
     import pandas as pd
 
-    from .outputs import drawpoint_summary
-    from .recovery import achieved_recovery
+    from .analysis.recovery import achieved_recovery
+    from .reporting.outputs import drawpoint_summary
 
     s = drawpoint_summary(result)
     ctx = result.context
@@ -68,16 +68,16 @@ def _early_rerun_writer(args: argparse.Namespace):
     is read (`rerun_log.ProcessWriter`), or None."""
     if args.rerun or not (args.rerun_save or args.rerun_connect):
         return None
-    from .rerun_log import ProcessWriter
+    from .live.rerun_log import ProcessWriter
 
     return ProcessWriter()
 
 
 def _run(args: argparse.Namespace, early) -> int:
-    from .case import load_case
-    from .engine import simulate
-    from .outputs import write_outputs
-    from .registry import load_registry
+    from .engine.simulate import simulate
+    from .inputs.case import load_case
+    from .plugin.registry import load_registry
+    from .reporting.outputs import write_outputs
 
     case = load_case(args.case, args.set)
     if args.shifts is not None:
@@ -116,8 +116,8 @@ def _rerun_sink(args: argparse.Namespace, name: str, early):
     `early`: the logging process `_early_rerun_writer` started for the last two."""
     if not (args.rerun or args.rerun_save or args.rerun_connect):
         return None
-    from .live import RerunSink
-    from .rerun_log import FrameWriter, open_stream
+    from .live.rerun_log import FrameWriter, open_stream
+    from .live.viewer import RerunSink
 
     if args.rerun_every is not None and args.rerun_every < 1:
         raise CaseError("--rerun-every", f"{args.rerun_every}: expected a whole number of shifts >= 1")
@@ -141,8 +141,8 @@ def _rerun_sink(args: argparse.Namespace, name: str, early):
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from .live import run_tables, view_run
-    from .rerun_log import open_stream
+    from .live.rerun_log import open_stream
+    from .live.viewer import run_tables, view_run
 
     tables = run_tables(args.out_dir)  # read once, and before a viewer opens: bad input fails first
     name = (tables.record.get("config") or {}).get("name") or Path(args.out_dir).name
@@ -162,7 +162,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 def _recorded(case, paths: list[str] | None):
     """The recordings named by --recorded (one or more files, merged), else the case's own
     `tables.recorded`."""
-    from .tables import read_recordings
+    from .inputs.tables import read_recordings
 
     if not paths:
         if case.recorded is None:
@@ -181,16 +181,16 @@ def _recorded(case, paths: list[str] | None):
 
 
 def _executor(args: argparse.Namespace):
-    from .executor import make_executor
+    from .analysis.executor import make_executor
 
     return make_executor(getattr(args, "scheduler", None), getattr(args, "workers", None))
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from .case import load_case
-    from .compare import compare
-    from .compare_report import print_summary, write_comparison
-    from .ensemble import run_ensemble
+    from .analysis.compare import compare
+    from .analysis.ensemble import run_ensemble
+    from .inputs.case import load_case
+    from .reporting.compare_report import print_summary, write_comparison
 
     case = load_case(args.case, args.set)
     recorded, rec_name = _recorded(case, args.recorded)
@@ -213,9 +213,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_strategies(args: argparse.Namespace) -> int:
-    from .case import load_case
-    from .strategies import read_study, run_study, summarise
-    from .strategies_report import print_summary, write_study
+    from .inputs.case import load_case
+    from .planning.strategies import read_study, run_study, summarise
+    from .reporting.strategies_report import print_summary, write_study
 
     out = _out_folder(args.out)
     case = load_case(args.case, args.set)
@@ -263,8 +263,8 @@ def _numbers(text: str, option: str) -> list[float]:
 
 
 def cmd_design(args: argparse.Namespace) -> int:
-    from .design import Layout, run_design, summary, sweep
-    from .design_report import print_summary, write_design
+    from .planning.design import Layout, run_design, summary, sweep
+    from .reporting.design_report import print_summary, write_design
 
     out = _out_folder(args.out)
     dc = _numbers(args.drift_spacing, "--drift-spacing")
@@ -308,9 +308,9 @@ def cmd_design(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     import json
 
-    from .calibrate import calibrate, fittable_parameters
-    from .case import load_case
-    from .registry import load_registry
+    from .analysis.calibrate import calibrate, fittable_parameters
+    from .inputs.case import load_case
+    from .plugin.registry import load_registry
 
     case = load_case(args.case, args.set)
     recorded, rec_name = _recorded(case, args.recorded)
@@ -357,9 +357,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
-    from .case import load_case
-    from .diagnose import diagnose
-    from .diagnose_report import print_diagnosis, write_diagnosis
+    from .diagnosis.diagnose import diagnose
+    from .inputs.case import load_case
+    from .reporting.diagnose_report import print_diagnosis, write_diagnosis
 
     case = load_case(args.case, args.set)
     recorded, rec_name = _recorded(case, args.recorded)
@@ -391,14 +391,17 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from .case import load_case
-    from .synth import MECHANISMS, Sampling, random_concealment, synthesize
+    from .diagnosis.synth import Sampling, concealable, random_concealment, synthesize
+    from .inputs.case import load_case
+    from .plugin.registry import load_registry
 
     case = load_case(args.case, ['tables.recorded=""'])  # validates the case first: exit 2 on bad input
     rng = np.random.default_rng(args.noise_seed)
-    if args.mechanism not in MECHANISMS + ("none",):
+    registry = load_registry()
+    offered = [*concealable(registry), "none"]
+    if args.mechanism not in offered:
         raise CaseError(case.path, f"--mechanism {args.mechanism!r}: expected one of "
-                        f"{', '.join(MECHANISMS + ('none',))}", column="mechanism")
+                        f"{', '.join(offered)}", column="mechanism")
     fixed = {}
     for kv in args.set:
         key, _, value = kv.partition("=")
@@ -406,11 +409,11 @@ def cmd_synth(args: argparse.Namespace) -> int:
             fixed[key] = json.loads(value)
         except json.JSONDecodeError:
             fixed[key] = value
-    conc = random_concealment(case.path, args.mechanism, rng, fixed)
+    conc = random_concealment(case.path, args.mechanism, rng, fixed, registry=registry)
     out = Path(args.out)
     truth = Path(args.truth) if args.truth else out.parent / "truth"
     sampling = Sampling(sampled_fraction=args.sampled_fraction, grade_noise=args.grade_noise,
-                        dilution_noise_pct=args.dilution_noise)
+                        dilution_noise_pct=args.dilution_noise, tonnes_every_shift=args.tonnes_every_shift)
     rec = synthesize(case.path, conc, out, truth, noise_seed=args.noise_seed, sampling=sampling)
     print(f"wrote {out} ({len(rec)} recorded rows) with {conc.mechanism} concealed; the truth is in {truth}/ "
           "(the diagnosis never reads it)")
@@ -418,9 +421,9 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from .case import load_case
-    from .engine import instantiate_rules
-    from .registry import load_registry
+    from .engine.simulate import instantiate_rules
+    from .inputs.case import load_case
+    from .plugin.registry import load_registry
 
     t = time.perf_counter()
     case = load_case(args.case, args.set)
@@ -434,13 +437,20 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_plugins(args: argparse.Namespace) -> int:
-    from .registry import load_registry
+    from .diagnosis.diagnose import is_candidate
+    from .diagnosis.synth import concealable
+    from .plugin.registry import load_registry
 
     registry = load_registry()
+    hidden = set(concealable(registry))
     for name, cls in registry.rule_sets.items():
         state = "on by default" if cls.enabled_by_default else "off by default"
         where = " (in the void kernel)" if cls.kernel_gate else ""
-        print(f"{name}  [{registry.origins[name]}, {state}]{where}\n    {cls.summary}\n    source: {cls.source}")
+        roles = (["base model, refitted by diagnose"] if cls.diagnosis.baseline else
+                 ["a diagnose candidate"] if is_candidate(cls) else [])
+        roles += ["synth can conceal it"] if name in hidden else []
+        role = f"; {', '.join(roles)}" if roles else ""
+        print(f"{name}  [{registry.origins[name]}, {state}{role}]{where}\n    {cls.summary}\n    source: {cls.source}")
         for p in cls.parameters:
             fit = ", fittable" if p.fittable else ""
             print(f"    - {p.name} = {p.default:g} {p.units} in [{p.lower:g}, {p.upper:g}]{fit}: {p.doc}")
@@ -504,7 +514,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("strategies", help="run shut-off and draw strategies side by side (common random numbers)")
     case_args(p)
-    p.add_argument("--strategies", required=True, metavar="FILE.toml", help="the strategies to compare (see README)")
+    p.add_argument("--strategies", required=True, metavar="FILE.toml", help="the strategies to compare (see docs/strategies.md)")
     p.add_argument("--out", required=True, help="output folder (strategies.parquet, strategies.png, report.html)")
     many_args(p)
     p.add_argument("--independent", action="store_true",
@@ -512,7 +522,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_strategies, realisations=None)
 
     p = sub.add_parser("design", help="sweep drift spacing, drawpoint spacing and ore column height; draw the "
-                       "seed's PED-vs-spacing and recovery-at-cut-off charts")
+                       "FlowSim's PED-vs-spacing and recovery-at-cut-off charts")
     p.add_argument("--out", required=True, help="output folder (design.parquet, ped_spacing.png, report.html, layouts/)")
     p.add_argument("--drift-spacing", default="25,30,35", metavar="M,M,...",
                    help="production drift spacings (m), whole numbers of cells")
@@ -563,7 +573,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth", help="make recordings from the case with a mechanism concealed, to prove the diagnosis")
     p.add_argument("case", help="case folder or its case.toml")
     p.add_argument("--mechanism", required=True,
-                   help="brow_wear, fines_migration, cave_direction, lateral_dilution or none")
+                   help="a rule set that says how to conceal itself (the plugins command lists them), or none")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="fix one of the mechanism's settings (default: random, from --noise-seed), "
                         "e.g. --set side=\"east\" --set reach_m=4")
@@ -573,6 +583,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sampled-fraction", type=float, default=0.35, help="fraction of drawn shifts sampled")
     p.add_argument("--grade-noise", type=float, default=0.12, help="lognormal sigma of the assays")
     p.add_argument("--dilution-noise", type=float, default=4.0, help="points of %% of the eye reading")
+    p.add_argument("--tonnes-every-shift", action="store_true",
+                   help="record the tonnes of every scheduled shift, as a production record (0 where a "
+                        "drawpoint drew nothing), grade and dilution only on the sampled ones")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("check", help="validate a case without running it")

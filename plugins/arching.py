@@ -1,9 +1,9 @@
-"""Arching: a void climbs only when enough voids surround it (seed, "Modelling confined granular flow").
+"""Arching: a void climbs only when enough voids surround it (FlowSim, "Modelling confined granular flow").
 
 Caved rock must dilate to flow under shear. FlowSim models the arch that holds a flow zone
 together with a micro-arch rule: the void in cell (i, j, k) may swap upward only if the
 number of voids in its 3 x 3 x 2 neighbourhood (its own level k and the level above, itself
-included, seed eq. 5: C_v = sum over k'=k..k+1, i'=i-1..i+1, j'=j-1..j+1 of [c > 0])
+included, FlowSim eq. 5: C_v = sum over k'=k..k+1, i'=i-1..i+1, j'=j-1..j+1 of [c > 0])
 reaches the threshold C_v >= C_v_threshold. Otherwise the void stays where it is, part of a
 stable low-density zone, until later voids arrive and break the arch. Cells outside the grid
 do not count. Air (the gap above the pile) counts as void, so arching acts inside the mass.
@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import numba
 
-from caveflow.core.hookspecs import hookimpl
-from caveflow.core.rules import Parameter, RuleSet
+from caveflow.core.plugin.hookspecs import hookimpl
+from caveflow.core.plugin.rules import DiagnosisHints, Parameter, RuleSet
 
 
 @numba.njit(cache=True)
 def void_may_climb(state, origin, i, j, k, params):
-    """Seed eq. 5: count voids (state > 0) in the 3x3x2 block at levels k, k+1; compare to params[0]."""
+    """FlowSim eq. 5: count voids (state > 0) in the 3x3x2 block at levels k, k+1; compare to params[0]."""
     nx, ny, nz = state.shape
     threshold = params[0]
     count = 0
@@ -54,6 +54,14 @@ class Arching(RuleSet):
     reads = ("state",)
     kernel_void_threshold = "threshold"
     enabled_by_default = True
+    # part of FlowSim's base model: the diagnosis refits it, never names it as left out
+    diagnosis = DiagnosisHints(baseline=True)
+
+    @classmethod
+    def fit_range(cls, case, parameter):
+        """Thresholds 2-8: below 2 no void ever stalls, above 8 voids stall almost always."""
+        lo, hi = super().fit_range(case, parameter)
+        return (max(lo, 2), min(hi, 8)) if parameter.name == "threshold" else (lo, hi)
 
 
 @hookimpl

@@ -2,7 +2,7 @@
 
 The brow, the roof edge of the drawpoint on the production level, is eroded by the rock
 flowing past it and by secondary blasting; the opening widens, and the draw reaches further
-sideways (seed: "changes from solid to granular may be used to simulate ... brow wear";
+sideways (FlowSim: "changes from solid to granular may be used to simulate ... brow wear";
 Laubscher (2000), *Block caving manual*: worn brows widen drawpoints and move their draw
 zones; Castro & Paredes (2014) attribute part of early dilution at El Salvador to it).
 
@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from caveflow.core.footprint import opening_cells
-from caveflow.core.grid import GRANULAR, SOLID
-from caveflow.core.hookspecs import hookimpl
-from caveflow.core.rules import Parameter, RuleSet
-from caveflow.core.scope import scope_option
+from caveflow.core.model.grid import GRANULAR, SOLID
+from caveflow.core.model.openings import opening_cells
+from caveflow.core.plugin.hookspecs import hookimpl
+from caveflow.core.plugin.rules import DiagnosisHints, Parameter, RuleSet
+from caveflow.core.plugin.scope import nearest_drawpoints, scope_option
 
 
 class BrowWear(RuleSet):
@@ -44,21 +44,22 @@ class BrowWear(RuleSet):
                   fittable=True),
     )
     options = (scope_option(),)
-    # the diagnosis fits the rate and the cap (which sets the later, held-out shifts); its
-    # scope is tried on the drawpoints found out of bounds and their neighbourhoods
-    diagnosis_parameters = {"rate_m_per_kt": (0.2, 8.0), "max_width_m": (3.0, 12.0)}
-    # the opening gains a ring of cells each time w0 + rate x kt passes the next cell centre,
-    # after tonnes that go as 1/rate: the rate is searched on its logarithm. Searched linearly,
-    # the fits of blind seeds 12 and 14 ended at 5.55 and 4.1 m/kt for true 3.87 and 2.4; on
-    # the log scale at 3.18 and 2.34 (benchmarks/confusion.py, README)
-    diagnosis_log_scale = ("rate_m_per_kt",)
-    # three times the diagnosis's evaluations a fit: its objective is rough at the scale of its
-    # whole effect, and with the default budget the fits of blind seeds 4 and 12 ended 18 above
-    # the truth's deviance on their own 4 realisations (181.7 against 164.1, 303.6 against
-    # 285.3); with three times as many they and seed 35 close half the held-out gap, seeds 3
-    # and 15 no longer do, 9 of 11 against 8 (benchmarks/confusion.py --classes brow_wear,
-    # docs/diagnosis-notes.md)
-    diagnosis_effort = 3
+    # The diagnosis fits the rate and the cap (the cap sets the later, held-out shifts); the
+    # scope is tried on the drawpoints located out of bounds and their neighbourhoods. An
+    # opening gains a ring of cells each time w0 + rate x kt passes the next cell centre,
+    # after tonnes that go as 1/rate, so the rate is searched on its logarithm. Its objective
+    # is rough at the scale of its whole effect (a few drawpoints gaining a ring each, seen
+    # through sparse samples), so a fit gets three times the evaluations.
+    diagnosis = DiagnosisHints(parameters={"rate_m_per_kt": (0.2, 8.0), "max_width_m": (3.0, 12.0)},
+                               log_scale=("rate_m_per_kt",), effort=3)
+
+    @classmethod
+    def conceal_at_random(cls, case, rng):
+        """3-5 neighbouring drawpoints wearing at 1.5-4 m/kt to a width of 6-9 m."""
+        dps = case.drawpoints
+        chosen = nearest_drawpoints(dps, int(rng.integers(len(dps))), int(rng.integers(3, 6)))
+        return {"rate_m_per_kt": round(float(rng.uniform(1.5, 4.0)), 2),
+                "max_width_m": round(float(rng.uniform(6.0, 9.0)), 1), "scope": chosen}
     reads = ("state",)
     writes = ("state",)
 

@@ -30,10 +30,10 @@ import math
 import numba
 import numpy as np
 
-from caveflow.core.grid import AIR, GRANULAR, SOLID
-from caveflow.core.hookspecs import hookimpl
-from caveflow.core.rules import Parameter, RuleSet
-from caveflow.core.scope import scope_option
+from caveflow.core.model.grid import AIR, GRANULAR, SOLID
+from caveflow.core.plugin.hookspecs import hookimpl
+from caveflow.core.plugin.rules import DiagnosisHints, Parameter, RuleSet
+from caveflow.core.plugin.scope import scope_option
 
 
 @numba.njit(cache=True)
@@ -105,17 +105,23 @@ class CaveDirection(RuleSet):
                   fittable=True),
     )
     options = (scope_option(),)
-    # the diagnosis tries the four main directions, then fits how fast, how high the back
-    # starts and how strongly directional (the default back, 40 m, may lie above a column)
-    diagnosis_parameters = {"rate_m_per_shift": (0.02, 0.3), "back_height_m": (2.0, 12.0),
-                            "anisotropy": (0.3, 1.0)}
-    diagnosis_options = {"azimuth_deg": (0.0, 90.0, 180.0, 270.0)}
-    diagnosis_scoped = False  # it acts across the footprint (DOMAIN.md fingerprints)
-    # the fit searches near the best probe: the deviance falls in a narrow valley of rate and
-    # back height (1,500-11,600 over the probes of one blind trial). With the broad default
-    # step, 14 evaluations never improved on the probe (blind trial seed 1: 0.34 of the
-    # held-out gap closed); with 0.15 they do (0.66)
-    diagnosis_step = 0.15
+    # The diagnosis tries the four main directions, then fits how fast the back caves, how
+    # high it starts and how strongly directional (the default back may lie above a column).
+    # It acts across the footprint by nature. The deviance falls in a narrow valley of rate
+    # and back height (together they set when dilution arrives), so the fit steps locally
+    # from the best probe.
+    diagnosis = DiagnosisHints(parameters={"rate_m_per_shift": (0.02, 0.3), "back_height_m": (2.0, 12.0),
+                            "anisotropy": (0.3, 1.0)},
+                               options={"azimuth_deg": (0.0, 90.0, 180.0, 270.0)}, scoped=False, step=0.15)
+
+    @classmethod
+    def conceal_at_random(cls, case, rng):
+        """A back 4-8 m up caving 0.05-0.15 m a shift, faster towards a main direction +/- 20
+        degrees, anisotropy 0.7-1."""
+        az = float(rng.choice([0.0, 90.0, 180.0, 270.0]) + rng.uniform(-20, 20)) % 360
+        return {"azimuth_deg": round(az, 1), "anisotropy": round(float(rng.uniform(0.7, 1.0)), 2),
+                "back_height_m": round(float(rng.uniform(4.0, 8.0)), 1),
+                "rate_m_per_shift": round(float(rng.uniform(0.05, 0.15)), 3)}
     reads = ("state", "origin")
     writes = ("state", "origin")
 

@@ -19,7 +19,7 @@ its area of influence and the mean density of its column, m). A fine rock percol
 one cell per shift, so the effect per tonne is strongest where draw is slow (many shifts per
 metre drawn) and fades as draw proceeds. The default `percolation` (0.18) makes fines move
 11-12 % faster than the coarse rock around them early in the draw, in the validation case
-(tests/validation/test_fingerprints.py): the seed's figure.
+(tests/validation/test_fingerprints.py): FlowSim's figure.
 Random numbers come from the run's seed and the shift (common random numbers).
 """
 
@@ -29,12 +29,12 @@ import numba
 import numpy as np
 
 from caveflow.core.errors import CaseError
-from caveflow.core.footprint import tonnes_per_metre
-from caveflow.core.grid import GRANULAR
-from caveflow.core.hookspecs import hookimpl
-from caveflow.core.kernel_template import next_uniform, stream_state
-from caveflow.core.rules import Option, Parameter, RuleSet
-from caveflow.core.scope import scope_option
+from caveflow.core.model.columns import tonnes_per_metre
+from caveflow.core.model.grid import GRANULAR
+from caveflow.core.model.streams import next_uniform, stream_state
+from caveflow.core.plugin.hookspecs import hookimpl
+from caveflow.core.plugin.rules import DiagnosisHints, Option, Parameter, RuleSet
+from caveflow.core.plugin.scope import scope_option
 
 STREAM_FINES = 0xF1
 
@@ -96,8 +96,14 @@ class FinesMigration(RuleSet):
         Option("materials", None, "fine materials (default: the case's dilution materials)", _materials),
         scope_option(),
     )
-    diagnosis_parameters = {"percolation": (0.05, 1.0)}
-    diagnosis_scoped = False  # it acts across the footprint (DOMAIN.md fingerprints)
+    # fines migrate wherever dilution lies above broken ore: across the footprint by nature
+    diagnosis = DiagnosisHints(parameters={"percolation": (0.05, 1.0)}, scoped=False)
+
+    @classmethod
+    def conceal_at_random(cls, case, rng):
+        """Percolation 0.5-0.9, fading over 60-200 m of draw, everywhere."""
+        return {"percolation": round(float(rng.uniform(0.5, 0.9)), 2),
+                "fade_height_m": round(float(rng.uniform(60.0, 200.0)), 0)}
     reads = ("state", "origin", "insitu_material", "insitu_mass")
     writes = ("origin",)
 

@@ -33,11 +33,11 @@ import math
 import numba
 import numpy as np
 
-from caveflow.core.footprint import opening_cells, rectangle_cells
-from caveflow.core.grid import AIR, GRANULAR, SOLID
-from caveflow.core.hookspecs import hookimpl
-from caveflow.core.rules import Parameter, RuleSet
-from caveflow.core.scope import scope_option
+from caveflow.core.model.grid import AIR, GRANULAR, SOLID
+from caveflow.core.model.openings import opening_cells, rectangle_cells
+from caveflow.core.plugin.hookspecs import hookimpl
+from caveflow.core.plugin.rules import Parameter, RuleSet
+from caveflow.core.plugin.scope import scope_option
 from caveflow.plugins.cave_direction import along_azimuth
 
 TRUTH = " (a synthetic truth of the foreign-form trials: never fitted by diagnose)"

@@ -24,12 +24,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from caveflow.core.block_model import Padding
 from caveflow.core.errors import CaseError
-from caveflow.core.grid import GRANULAR
-from caveflow.core.hookspecs import hookimpl
-from caveflow.core.rules import Option, Parameter, RuleSet
-from caveflow.core.scope import Scope, points_in_polygon
+from caveflow.core.inputs.block_model import Padding
+from caveflow.core.model.grid import GRANULAR
+from caveflow.core.plugin.hookspecs import hookimpl
+from caveflow.core.plugin.rules import DiagnosisHints, Option, Parameter, RuleSet
+from caveflow.core.plugin.scope import Scope, points_in_polygon
 
 SIDES = ("west", "east", "south", "north")
 
@@ -98,8 +98,22 @@ class LateralDilution(RuleSet):
     writes = ("state", "insitu_material", "insitu_grade")
     # the diagnosis tries each side, the sector in the grid or beyond it, then fits how far
     # the sector reaches
-    diagnosis_parameters = {"reach_m": (1.0, 12.0)}
-    diagnosis_options = {"side": SIDES, "sector": SECTORS}
+    diagnosis = DiagnosisHints(parameters={"reach_m": (1.0, 12.0)}, options={"side": SIDES, "sector": SECTORS})
+
+    @classmethod
+    def conceal_at_random(cls, case, rng):
+        """An old sector on a side drawn at random, reaching 3-6 m into the footprint."""
+        return {"side": str(rng.choice(["west", "east", "south", "north"])),
+                "reach_m": round(float(rng.uniform(3.0, 6.0)), 1)}
+
+    @classmethod
+    def acts_on(cls, case, settings):
+        """The row of drawpoints along the sector's side."""
+        drawpoints = case.drawpoints
+        x, y = drawpoints["x"].to_numpy(float), drawpoints["y"].to_numpy(float)
+        coord = {"west": x, "east": -x, "south": y, "north": -y}[settings.get("side", "west")]
+        ids = [str(i) for i in drawpoints["id"]]
+        return [ids[i] for i in np.flatnonzero(coord <= coord.min() + 1e-6)]
 
     def _material_of(self, case, materials: list[str]) -> str:
         material = self.settings["material"] or (case.config["dilution_materials"] or [None])[0]

@@ -22,16 +22,11 @@ import warnings
 import numba
 import numpy as np
 
-from caveflow.core.hookspecs import hookimpl
-from caveflow.core.kernel_template import (
-    AIR,
-    GRANULAR,
-    VOID,
-    _count_add,
-    next_uniform,
-    stream_state,
-)
-from caveflow.core.rules import Parameter, RuleSet
+from caveflow.core.model.grid import AIR, GRANULAR, VOID
+from caveflow.core.model.streams import next_uniform, stream_state
+from caveflow.core.model.void_counts import add_to_void_counts
+from caveflow.core.plugin.hookspecs import hookimpl
+from caveflow.core.plugin.rules import DiagnosisHints, Parameter, RuleSet
 
 STREAM_SURFACE = 0x5F
 
@@ -205,8 +200,8 @@ def _relax_loop(state, origin, limit_x, limit_y, h, void_count, changed, queue, 
         state[i, j, hc - 1] = AIR
         origin[i, j, hc - 1] = -1
         if counts:
-            _count_add(void_count, nx, ny, nz, ni, nj, hn, -1)  # was air or a void
-            _count_add(void_count, nx, ny, nz, i, j, hc - 1, 1)
+            add_to_void_counts(void_count, nx, ny, nz, ni, nj, hn, -1)  # was air or a void
+            add_to_void_counts(void_count, nx, ny, nz, i, j, hc - 1, 1)
         if record:
             changed[n_changed] = ((i * ny + j) * nz + hc - 1) * 2
             changed[n_changed + 1] = ((ni * ny + nj) * nz + hn) * 2 + 1
@@ -290,6 +285,24 @@ class SurfaceFlow(RuleSet):
     writes = ("state", "origin")
     keeps_void_counts = True  # relax_surface updates the arching counts of the cells it moves
     enabled_by_default = True
+    # part of FlowSim's base model: the diagnosis refits it, never names it as left out
+    diagnosis = DiagnosisHints(baseline=True)
+
+    @classmethod
+    def fit_range(cls, case, parameter):
+        """The part of the repose angle's range over which the grid's stable steps differ:
+        below atan(dz / d) every angle settles to one-cell steps. None if one step covers it
+        all (the case cannot tell the angles apart)."""
+        lo, hi = super().fit_range(case, parameter)
+        if parameter.name != "repose_angle":
+            return (lo, hi)
+        dx, dy, dz = case.geometry.cell_size
+        angles = np.linspace(lo, hi, 401)
+        steps = {(stable_step_cells(a, dx, dz), stable_step_cells(a, dy, dz)) for a in angles}
+        if len(steps) < 2:
+            return None
+        finest = float(np.degrees(np.arctan(dz / min(dx, dy))))
+        return (round(max(lo, finest), 3), hi)
 
     def setup(self, run) -> None:
         dx, dy, dz = run.grid.geometry.cell_size
@@ -319,7 +332,8 @@ class SurfaceFlow(RuleSet):
         they moved go to the walk (`run.request_wakes`), which climbs those voids at the end of
         the shift; the columns they move are relaxed with the next shift's."""
         full = self.full_next or self.others_write_state or run.touched_columns.size == 0
-        counts = run.void_counts if run.rules_keep_void_counts else self.no_counts
+        kept = run.void_counts_to_keep()
+        counts = self.no_counts if kept is None else kept
         record = self.changed if run.voids_stall else self.no_changes
         moves, record, n_changed = relax_surface(
             run.grid.state, run.grid.origin, self.limit_x, self.limit_y, np.uint64(run.seed), shift,

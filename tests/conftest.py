@@ -13,6 +13,8 @@ import pandas as pd
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+# the benchmarks' trial harnesses (e.g. the foreign-form laws) are tested too
+sys.path.insert(0, str(REPO / "benchmarks"))
 SHIPPED = REPO / "schedules" / "teniente_30x15"
 
 
@@ -73,30 +75,29 @@ def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
 # ---- the validation suite's record of measured vs published values (tests/validation) ----
 VALIDATION = "caveflow_validation"
 
-# the longest tests, started first so that with `pytest -n 2 --maxschedchunk 1` (make test)
-# the workers share them out before the many short ones fill the gaps; longest first (the
-# five blind trials, 65-180 s each on one core, then 63, 17 and 17 s in the --durations of a
-# fresh clone). Without --maxschedchunk 1, xdist's load scheduling hands each worker a first
-# chunk of consecutive tests (a quarter of its share, 28 here): one worker got all six of the
-# longest and ran 159 s after the other had finished (576 s in pytest on 2026-12-17)
-LONGEST = ("test_fast_confusion_one_blind_trial_per_class",
-           "test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract",
-           "test_committed_tables_and_recordings_are_what_the_script_makes",
-           "test_flow_zone_is_2_7_to_3_drawpoint_widths_with_the_default_n_and_threshold")
-# The third test of the run: xdist gives each worker two tests to start with (the first two
-# to one, the next two to the other), so this one starts the second worker. On a cold cache
-# the first worker compiles the default kernel (30-60 s of a core) while the others wait for
-# its lock; this test first compiles a kernel of its own meanwhile. Before, the second worker's
-# first trial waited out the compile: 137-156 s against 56-79 s for a trial started later.
-SECOND_WORKER_FIRST = "test_inline_custom_rule_changes_a_run_inside_the_kernel"
+# Test order, by marker (registered in pyproject.toml). With `pytest -n 2 --maxschedchunk 1`
+# (make test) xdist hands tests out one at a time in collection order, so the longest go
+# first and the many short ones fill the gaps; otherwise one worker can be left with the
+# longest at the end while the other idles.
+# * `long(seconds)`: a test that takes about that long on one core; the longest start first.
+# * `early`: started third, the first test of the second worker: it compiles a kernel of its
+#   own while the first worker compiles the default one (the others wait for that lock).
 
 
+def _seconds(item) -> float:
+    mark = item.get_closest_marker("long")
+    if mark is None:
+        return 0.0
+    return float(mark.args[0] if mark.args else mark.kwargs.get("seconds", 60))
+
+
+@pytest.hookimpl(trylast=True)  # after `-m` has deselected: the order is of the tests that run
 def pytest_collection_modifyitems(config, items):
-    rank = {name: n for n, name in enumerate(LONGEST)}
-    items.sort(key=lambda item: rank.get(item.originalname or item.name, len(LONGEST)))
-    second = [i for i, item in enumerate(items) if item.name == SECOND_WORKER_FIRST]
-    if second and len(items) > 3:
-        items.insert(2, items.pop(second[0]))
+    items.sort(key=lambda item: -_seconds(item))
+    early = [i for i, item in enumerate(items) if item.get_closest_marker("early")]
+    for n, i in enumerate(early):
+        if len(items) > 3:
+            items.insert(2 + n, items.pop(i))
 
 
 @pytest.fixture

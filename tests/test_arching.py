@@ -1,13 +1,13 @@
-"""Arching (seed eq. 5): the gate's void count, and its effect on an isolated draw zone."""
+"""Arching (FlowSim eq. 5): the gate's void count, and its effect on an isolated draw zone."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from caveflow.core.case import load_case
-from caveflow.core.engine import simulate
-from caveflow.core.grid import VOID
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
+from caveflow.core.model.grid import VOID
 from caveflow.plugins.arching import void_may_climb
 from conftest import write_case
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from caveflow.core.case import load_case
-from caveflow.core.engine import simulate
-from caveflow.core.footprint import build_footprint, footprint_of
-from caveflow.core.grid import GRANULAR, GridState
+from caveflow.core.engine.footprint import build_footprint, footprint_of
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
+from caveflow.core.model.grid import GRANULAR, GridState
 from conftest import run_cli, write_case
 
 WEAR = '[rules.brow_wear]\nenabled = true\nrate_m_per_kt = 10.0\nmax_width_m = 4.0\nscope = ["DP1"]\n'

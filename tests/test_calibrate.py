@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from test_compare import recordings_from
 
-from caveflow.core.calibrate import fittable_parameters, split_shifts
-from caveflow.core.case import load_case
+from caveflow.core.analysis.calibrate import fittable_parameters, split_shifts
 from caveflow.core.cli import main
-from caveflow.core.engine import simulate
-from caveflow.core.registry import load_registry
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
+from caveflow.core.plugin.registry import load_registry
 from conftest import write_case
 
 TRUE_N = 3.5
@@ -71,7 +71,7 @@ def test_held_out_shifts_come_after_the_calibration_shifts(known):
 def test_two_parameters_go_through_cma_es_within_bounds_and_never_worsen_the_calibration_fit(known):
     import pandas as pd
 
-    from caveflow.core.calibrate import calibrate
+    from caveflow.core.analysis.calibrate import calibrate
 
     folder, rec = known
     case = load_case(folder)
@@ -89,7 +89,7 @@ def test_the_fitted_surface_finds_a_noisy_minimum_better_than_the_least_evaluati
     """On a quadratic bowl with noise (sd 4, the bowl rising 100 over a unit step), the
     quadratic surface's minimum is nearer the true one than the least of the evaluations,
     over 40 noisy draws; a surface that explains nothing (pure noise) is refused."""
-    from caveflow.core.calibrate import halton, surface_minimum
+    from caveflow.core.analysis.calibrate import halton, surface_minimum
 
     truth = np.array([0.3, 0.65])
     x = halton(2, 18)
@@ -111,7 +111,7 @@ def test_the_fitted_surface_finds_a_noisy_minimum_better_than_the_least_evaluati
 def test_compass_search_walks_down_a_narrow_valley_within_its_budget():
     """The polish after CMA-ES: along the axes, halving the step when no move gains; it stops
     when its evaluations are spent, and keeps no move that gains `min_gain` or less."""
-    from caveflow.core.calibrate import FitParameter, compass_search
+    from caveflow.core.analysis.calibrate import FitParameter, compass_search
 
     params = [FitParameter("a.x", 0.0, 1.0, 0.5), FitParameter("a.y", 0.0, 10.0, 5.0)]
     calls = []
@@ -159,7 +159,7 @@ def test_reselecting_the_best_evaluations_on_fresh_realisations_beats_the_least_
     best four re-evaluated on 8 fresh realisations land nearer the bowl's minimum on average,
     over 60 draws of the noise. The re-evaluations are in the history, with their realisations,
     and the objective returned is the one on the search's own realisations."""
-    from caveflow.core.calibrate import FitParameter, search
+    from caveflow.core.analysis.calibrate import FitParameter, search
 
     params = [FitParameter("a.x", 0.0, 1.0, 0.1)]
     err_least, err_reselected = [], []
@@ -180,7 +180,7 @@ def test_configurations_that_tie_on_the_search_realisations_are_re_evaluated_onc
     """Values that replay alike (a cap between two rings of cells) tie exactly on the search's
     realisations: the re-selection takes one of each objective value, so its fresh replays
     go to configurations that differ."""
-    from caveflow.core.calibrate import FitParameter, search
+    from caveflow.core.analysis.calibrate import FitParameter, search
 
     def stepped(ens):  # four plateaus in x, noise fixed by the plateau and the seeds
         level = int(float(ens.overrides[-1].split("=")[1]) * 3.999)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from caveflow.core.case import load_case
-from caveflow.core.engine import simulate
-from caveflow.core.grid import AIR, GRANULAR, SOLID
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
+from caveflow.core.model.grid import AIR, GRANULAR, SOLID
 from caveflow.plugins.cave_direction import along_azimuth, cave_step
 from conftest import write_case
 

@@ -14,16 +14,16 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from caveflow.core.cli import main
-from caveflow.core.compare import compare
-from caveflow.core.ensemble import Ensemble, run_ensemble
-from caveflow.core.executor import (
+from caveflow.core.analysis.compare import compare
+from caveflow.core.analysis.ensemble import Ensemble, run_ensemble
+from caveflow.core.analysis.executor import (
     DaskExecutor,
     LocalExecutor,
     RunTask,
     TaskResult,
     realisation_seed,
 )
+from caveflow.core.cli import main
 from conftest import write_case
 
 
@@ -118,8 +118,8 @@ def tiny(tmp_path_factory):
 
 
 def test_compare_command_writes_the_contract_json_tables_and_a_self_contained_report(tiny, tmp_path):
-    from caveflow.core.case import load_case
-    from caveflow.core.engine import simulate
+    from caveflow.core.engine.simulate import simulate
+    from caveflow.core.inputs.case import load_case
 
     draw = simulate(load_case(tiny), seed=99).draw
     rec = recordings_from(draw, np.random.default_rng(1))
@@ -194,7 +194,7 @@ def test_bad_input_found_in_a_worker_process_reaches_the_caller_whole(tiny):
 
 
 def test_one_noisy_sample_over_the_threshold_does_not_mark_an_observed_entry():
-    from caveflow.core.compare import observed_entries
+    from caveflow.core.analysis.compare import observed_entries
 
     aligned = pd.DataFrame({"drawpoint": "A", "shift": range(8), "pct_column": [10.0 * (s + 1) for s in range(8)],
                             "dilution_measured": [0, 15, 0, 0, 10, 15, 20, 25]})
@@ -204,7 +204,7 @@ def test_one_noisy_sample_over_the_threshold_does_not_mark_an_observed_entry():
 
 def test_an_unreachable_scheduler_is_bad_input_with_a_clear_message(tiny, tmp_path, capsys, monkeypatch):
     pytest.importorskip("distributed")
-    import caveflow.core.executor as executor
+    import caveflow.core.analysis.executor as executor
 
     monkeypatch.setattr(executor, "CONNECT_TIMEOUT_S", 1)
     rec = tmp_path / "rec.csv"
@@ -241,8 +241,8 @@ def test_a_killed_ensemble_closes_its_worker_processes(tiny, tmp_path):
     """`kill` (SIGTERM) on `caveflow compare` running on local workers: it stops as on
     Ctrl-C (exit 130, "interrupted", `--out` not written) and its worker processes do not
     outlive it (killed outright they were left behind, orphaned)."""
-    from caveflow.core.case import load_case
-    from caveflow.core.engine import simulate
+    from caveflow.core.engine.simulate import simulate
+    from caveflow.core.inputs.case import load_case
 
     rec = recordings_from(simulate(load_case(tiny), seed=99).draw, np.random.default_rng(1))
     rec.to_csv(tmp_path / "recorded.csv", index=False)
@@ -282,9 +282,9 @@ def test_a_worker_reads_a_cases_tables_once_for_all_its_configurations(tiny_case
     """`executor._load`: configurations that differ in flow or rule settings share the tables
     read for the first; a replay on shared tables is the replay on freshly read ones; an
     edited table is read again."""
-    import caveflow.core.case as case_mod
-    from caveflow.core import executor
-    from caveflow.core.executor import run_task
+    import caveflow.core.inputs.case as case_mod
+    from caveflow.core.analysis import executor
+    from caveflow.core.analysis.executor import run_task
 
     reads = []
     real = case_mod.read_tables

@@ -1,5 +1,5 @@
 """`caveflow design` on a tiny production level: every layout's case is written and run,
-PED falls as drawpoint spacing grows (seed Fig. 6), and the charts and tables are there."""
+PED falls as drawpoint spacing grows (FlowSim Fig. 6), and the charts and tables are there."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import json
 import numpy as np
 import pandas as pd
 
-from caveflow.core.case import load_case
 from caveflow.core.cli import main
-from caveflow.core.design import Layout, interior, layout_case, spacing_effects, sweep
+from caveflow.core.inputs.case import load_case
+from caveflow.core.planning.design import Layout, interior, layout_case, spacing_effects, sweep
 
 
 def test_a_layout_case_is_a_normal_case_with_concurrent_draw(tmp_path):
@@ -42,7 +42,7 @@ def test_design_sweep_writes_the_seeds_charts_and_ped_falls_with_spacing(tmp_pat
         assert (out / f).is_file(), f
     table = pd.read_parquet(out / "design.parquet").set_index("layout")
     assert len(table) == 3 and (table["realisations"] == 2).all()
-    assert table.loc["dc6_de4_h12", "ped_pct"] > table.loc["dc6_de8_h12", "ped_pct"]  # seed Fig. 6
+    assert table.loc["dc6_de4_h12", "ped_pct"] > table.loc["dc6_de8_h12", "ped_pct"]  # FlowSim Fig. 6
     assert np.isfinite(table["metal_recovery_at_cutoff_pct"]).all()
     assert (table["metal_recovery_at_cutoff_pct"].between(1, 100)).all()
     assert len(pd.read_parquet(out / "design_runs.parquet")) == 6

@@ -4,7 +4,6 @@ concealed mechanisms (the CI-sized confusion test; the full matrix is benchmarks
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import tomllib
@@ -14,15 +13,18 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from caveflow.core.case import load_case
+from caveflow.core.analysis.ensemble import Ensemble, run_ensemble
+from caveflow.core.analysis.executor import LocalExecutor, SerialExecutor
+from caveflow.core.analysis.residuals import bin_residuals
 from caveflow.core.cli import main as caveflow
-from caveflow.core.ensemble import Ensemble, run_ensemble
-from caveflow.core.executor import LocalExecutor, SerialExecutor
-from caveflow.core.layouts import caving_case
-from caveflow.core.locate import locate, morans_i, neighbours
-from caveflow.core.proving import CLASSES, SMALL_SECTOR, confusion, run_trial
-from caveflow.core.residuals import bin_residuals
-from caveflow.core.synth import Concealment, random_concealment, read_truth, synthesize
+from caveflow.core.diagnosis.locate import locate, morans_i, neighbours
+from caveflow.core.diagnosis.proving import SMALL_SECTOR, confusion, run_trial, trial_classes
+from caveflow.core.diagnosis.synth import Concealment, random_concealment, read_truth, synthesize
+from caveflow.core.inputs.case import load_case
+from caveflow.core.inputs.layouts import caving_case
+
+# the built-in mechanisms' blind-trial classes (a third-party plugin installed beside adds its own)
+CLASSES = ("brow_wear", "fines_migration", "cave_direction", "lateral_dilution", "none")
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = {"nx_dp": 4, "ny_dp": 3}
@@ -40,7 +42,7 @@ def test_a_realisation_is_within_bounds_of_the_others(small_case):
     ens = run_ensemble(str(case.path), 77, 5)
     truth = ens.results[4].draw  # the fifth realisation plays the mine
     rec = truth[["shift", "drawpoint", "grade", "dilution_pct"]]
-    from caveflow.core.ensemble import Ensemble
+    from caveflow.core.analysis.ensemble import Ensemble
     others = Ensemble(ens.case_path, (), ens.results[:4])
     binned, _ = bin_residuals(others, rec)
     z = binned.bins["z"].to_numpy()
@@ -56,8 +58,8 @@ def test_dilution_read_by_eye_and_rounded_stays_of_unit_scale(small_case):
     unit scale (mean z^2 0.8-1.2 here), not shrunk by the reading's error measured where the
     model says 0 % (on this case the shift-to-shift estimate sees the noise too: without
     `_certain_zero` the figures are 1.0-1.2; the test below is where it alone sees it)."""
-    from caveflow.core.ensemble import Ensemble
-    from caveflow.core.synth import sample_recordings
+    from caveflow.core.analysis.ensemble import Ensemble
+    from caveflow.core.diagnosis.synth import sample_recordings
 
     case = load_case(small_case)
     ens = run_ensemble(str(case.path), 77, 5)
@@ -75,9 +77,9 @@ def test_the_reading_error_is_measured_where_every_realisation_says_zero():
     as 0 or 5 %: the noise is the readings' mean square there, and those bins' |z| stays
     under 6 (4.0 here). Without `_certain_zero` the noise was 0 and |z| reached 19, on the
     model's floor alone. Rows where the realisations agree on another value do not count."""
-    from caveflow.core.ensemble import Ensemble
-    from caveflow.core.executor import RunTask, TaskResult
-    from caveflow.core.residuals import _certain_zero
+    from caveflow.core.analysis.ensemble import Ensemble
+    from caveflow.core.analysis.executor import RunTask, TaskResult
+    from caveflow.core.analysis.residuals import _certain_zero
 
     rng = np.random.default_rng(3)
     shifts, dps = np.arange(200), ["A", "B", "C", "D"]
@@ -107,7 +109,7 @@ def test_locate_finds_a_planted_bias_and_its_cluster(small_case):
     rec = ens.results[0].draw[["shift", "drawpoint", "grade", "dilution_pct"]].copy()
     hit = ["P00", "P01", "P10"]
     rec.loc[rec["drawpoint"].isin(hit), "dilution_pct"] += 25.0
-    from caveflow.core.ensemble import Ensemble
+    from caveflow.core.analysis.ensemble import Ensemble
     binned, _ = bin_residuals(Ensemble(ens.case_path, (), ens.results[1:]), rec)
     loc = locate(binned.bins, case.drawpoints, case.schedule)
     assert set(hit) <= set(loc["flagged"])
@@ -145,13 +147,14 @@ def test_random_concealments_vary_and_act_somewhere(small_case):
     for b in brows:
         assert 3 <= len(b.drawpoints) <= 5 and b.settings["scope"] == b.drawpoints
     assert random_concealment(small_case, "none", rng).overrides() == []
-    with pytest.raises(ValueError, match="unknown mechanism"):
+    with pytest.raises(ValueError, match="cannot conceal .gremlins."):
         random_concealment(small_case, "gremlins", rng)
 
 
+@pytest.mark.long(60)
 def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp_path, capsys):
     """The CLI, end to end, on a concealed strip of waste to the east: verdict, located
-    drawpoints on that side, diagnosis.json as in CONTRACT.md, a fragment that loads, the
+    drawpoints on that side, diagnosis.json as in the contract, a fragment that loads, the
     held-out error lower, and a self-contained report."""
     folder = caving_case(tmp_path / "case", seed=9, **SMALL_SECTOR)
     synthesize(folder, Concealment("lateral_dilution", {"side": "east", "reach_m": 5.0}, ["P20", "P21", "P22"]),
@@ -191,8 +194,8 @@ def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp
     assert "verdict: lateral_dilution" in capsys.readouterr().out
 
 
-@pytest.mark.skipif(not os.environ.get("CAVEFLOW_SLOW_TESTS"),
-                    reason="22-45 s alone, more than CI's budget allows: run with CAVEFLOW_SLOW_TESTS=1")
+@pytest.mark.science
+@pytest.mark.long(45)
 def test_a_mismatch_that_a_refit_removes_is_miscalibration(tmp_path):
     """Recordings made with an arching threshold of 7 (the case says 4), nothing concealed: the verdict
     is none, and the report names the refit as miscalibration, with the threshold raised and
@@ -205,7 +208,7 @@ def test_a_mismatch_that_a_refit_removes_is_miscalibration(tmp_path):
     case = load_case(folder, ['tables.recorded="recorded.csv"'])
     ex = LocalExecutor(2)
     try:
-        from caveflow.core.diagnose import diagnose
+        from caveflow.core.diagnosis.diagnose import diagnose
         d = diagnose(case, case.recorded, realisations=3, executor=ex, max_evaluations=6)
     finally:
         ex.close()
@@ -219,6 +222,8 @@ def test_a_mismatch_that_a_refit_removes_is_miscalibration(tmp_path):
     assert dev["before"] - dev["after"] > r["holdout_deviance_min_gain"]
 
 
+@pytest.mark.science
+@pytest.mark.long(120)
 @pytest.mark.parametrize("concealed", CLASSES)
 def test_fast_confusion_one_blind_trial_per_class(tmp_path, concealed):
     """Each of the five classes concealed once, at random, on its own small sector; the
@@ -246,8 +251,9 @@ def test_confusion_counts_verdicts_by_concealed_class():
             self.concealed, self.verdict = concealed, verdict
 
     m = confusion([T("brow_wear", "brow_wear"), T("brow_wear", "none"), T("none", "none"),
-                   T("cave_direction", "lateral_dilution")])
+                   T("cave_direction", "lateral_dilution")], CLASSES)
     assert list(m.index) == list(CLASSES) and list(m.columns) == list(CLASSES) + ["unexplained"]
+    assert set(CLASSES) <= set(trial_classes())
     assert m.loc["brow_wear", "brow_wear"] == 1 and m.loc["brow_wear", "none"] == 1
     assert m.loc["cave_direction", "lateral_dilution"] == 1 and m.loc["none", "none"] == 1
     assert m.to_numpy().sum() == 4 and np.trace(m.to_numpy()) == 2
@@ -266,8 +272,8 @@ def test_the_fast_deviance_equals_the_binned_chi_square(small_case):
     """`Deviance` (the diagnosis's scorer, joins done once) gives bin_residuals' chi-square
     on the calibration, held-out and whole rows, for the baseline and a changed model,
     including rows some realisations did not draw."""
-    from caveflow.core.diagnose import split_shifts
-    from caveflow.core.residuals import Deviance
+    from caveflow.core.analysis.residuals import Deviance
+    from caveflow.core.diagnosis.diagnose import split_shifts
 
     conc = Concealment("fines_migration", {"percolation": 0.6}, [])
     rec = synthesize(small_case, conc, small_case / "rec_dev.csv", small_case / "truth_dev", noise_seed=3)
@@ -298,9 +304,9 @@ def test_held_out_gap_is_one_for_the_truth_nought_for_the_baseline_with_its_spre
     every metric the truth moves, one that is the baseline closes none, both with a bootstrap
     spread of 0 (the three models resampled alike, their seeds paired); a model between them
     closes part of it, with a spread above 0. The measuring seeds are none of the diagnosis's."""
-    from caveflow.core.diagnose import split_shifts
-    from caveflow.core.executor import realisation_seed
-    from caveflow.core.proving import EVAL_REALISATIONS, EVAL_SEED_OFFSET, held_out_errors
+    from caveflow.core.analysis.executor import realisation_seed
+    from caveflow.core.diagnosis.diagnose import split_shifts
+    from caveflow.core.diagnosis.proving import EVAL_REALISATIONS, EVAL_SEED_OFFSET, held_out_errors
 
     truth = ("rules.fines_migration.enabled=true", "rules.fines_migration.percolation=0.8")
     conc = Concealment("fines_migration", {"percolation": 0.8}, [])
@@ -326,7 +332,7 @@ def test_held_out_gap_is_one_for_the_truth_nought_for_the_baseline_with_its_spre
 def test_scope_moves_add_the_ring_and_take_out_members():
     """On a 4 x 3 grid at 15 m, a 2-drawpoint scope's moves add each drawpoint within 1.5
     spacings of a member (its ring, diagonals included) and remove each member."""
-    from caveflow.core.diagnose import scope_moves
+    from caveflow.core.diagnosis.diagnose import scope_moves
 
     dps = pd.DataFrame([(f"D{i}{j}", 15.0 * i, 15.0 * j) for i in range(4) for j in range(3)], columns=["id", "x", "y"])
     moves = scope_moves(["D00", "D10"], dps)
@@ -341,7 +347,7 @@ def test_scope_alternatives_are_the_located_set_and_two_sizes_of_neighbourhood()
     """On a 4 x 4 grid at 15 m with D11 and then D22 furthest out of bounds: the located set
     first, then D11 with its 3 nearest and with its 4 nearest, then the same about D22; no
     alternative twice, and none about a drawpoint beyond the `seeds` furthest out."""
-    from caveflow.core.diagnose import SCOPE_SIZES, scope_alternatives
+    from caveflow.core.diagnosis.diagnose import SCOPE_SIZES, scope_alternatives
 
     dps = pd.DataFrame([(f"D{i}{j}", 15.0 * i, 15.0 * j) for i in range(4) for j in range(4)], columns=["id", "x", "y"])
     z = {"D11": 6.0, "D22": 5.0, "D33": 4.0}
@@ -364,8 +370,8 @@ def test_probe_points_spread_over_every_parameter():
     """The probes of a candidate's alternatives: 1/4, 1/2, 3/4 of one parameter's range; for
     three parameters six points inside their ranges, each range covered in both halves, no
     two alike."""
-    from caveflow.core.calibrate import FitParameter
-    from caveflow.core.diagnose import probes
+    from caveflow.core.analysis.calibrate import FitParameter
+    from caveflow.core.diagnosis.diagnose import probes
 
     rate = FitParameter("rules.x.rate", 0.2, 8.0, 1.0)
     assert sorted(v for (v,) in probes([rate])) == pytest.approx([2.15, 4.1, 6.05])
@@ -385,7 +391,7 @@ def test_refine_scope_takes_the_best_single_move_while_it_gains(monkeypatch):
     more than SCOPE_MIN_GAIN or after SCOPE_ROUNDS rounds; every move tried is counted; the
     parameter overrides it was given are on every configuration; options without a scope
     list come back untouched."""
-    import caveflow.core.diagnose as dg
+    import caveflow.core.diagnosis.diagnose as dg
 
     dps = pd.DataFrame([(f"D{i}{j}", 15.0 * i, 15.0 * j) for i in range(4) for j in range(3)], columns=["id", "x", "y"])
     truth = {"D10", "D11", "D20", "D21"}
@@ -418,7 +424,7 @@ def test_a_rules_diagnosis_effort_multiplies_its_fit_and_polish_only(tmp_path, m
     times `max_evaluations`, fines migration (1) and the base parameters' refit with it as
     given. The search is stood in for (it records its budget), and stops the diagnosis at the
     third fit; one probe a parameter and no scope moves keep the replays few."""
-    import caveflow.core.diagnose as dg
+    import caveflow.core.diagnosis.diagnose as dg
     from caveflow.plugins.brow_wear import BrowWear
     from caveflow.plugins.fines_migration import FinesMigration
 
@@ -449,10 +455,10 @@ def test_a_rules_diagnosis_effort_multiplies_its_fit_and_polish_only(tmp_path, m
 def test_a_rule_set_registered_in_this_process_only_is_refused_before_any_replay(small_case):
     """The replays load plugins from the installed entry points; a candidate registered inline
     would be proposed and then be unknown to them, so it is refused at once."""
-    from caveflow.core.diagnose import diagnose
-    from caveflow.core.hookspecs import hookimpl
-    from caveflow.core.registry import load_registry
-    from caveflow.core.rules import Parameter, RuleSet
+    from caveflow.core.diagnosis.diagnose import diagnose
+    from caveflow.core.plugin.hookspecs import hookimpl
+    from caveflow.core.plugin.registry import load_registry
+    from caveflow.core.plugin.rules import Parameter, RuleSet
 
     class InlineOnly(RuleSet):
         """Test rule: a candidate, having a parameter to fit."""
@@ -473,3 +479,20 @@ def test_a_rule_set_registered_in_this_process_only_is_refused_before_any_replay
     rec = pd.DataFrame({"shift": range(8), "drawpoint": str(case.drawpoints["id"].iloc[0]), "grade": 1.0})
     with pytest.raises(ValueError, match=r"\['inline_only'\] are registered in this process only"):
         diagnose(case, rec, registry=reg)
+
+
+def test_a_production_record_keeps_the_tonnes_of_every_shift():
+    """`Sampling.tonnes_every_shift`: every scheduled row with its tonnes (0 where nothing
+    came), grade and dilution only where sampled, and the same samples as without it."""
+    from caveflow.core.diagnosis.synth import Sampling, sample_recordings
+
+    rng = np.random.default_rng(0)
+    draw = pd.DataFrame({"shift": np.repeat(np.arange(120), 2), "drawpoint": ["A", "B"] * 120,
+                         "tonnes": np.where(np.arange(240) % 7 == 0, 0.0, 5.0),
+                         "grade": rng.uniform(0.5, 1.5, 240), "dilution_pct": rng.uniform(0, 60, 240)})
+    sparse = sample_recordings(draw, np.random.default_rng(3))
+    full = sample_recordings(draw, np.random.default_rng(3), Sampling(tonnes_every_shift=True))
+    assert len(full) == len(draw) and (full["tonnes"] == 0).sum() == (draw["tonnes"] == 0).sum()
+    measured = full.dropna(subset=["grade"])
+    pd.testing.assert_frame_equal(measured.reset_index(drop=True), sparse.reset_index(drop=True), check_like=True)
+    assert full["dilution_pct"].isna().sum() == len(draw) - len(sparse)

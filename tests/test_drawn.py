@@ -8,15 +8,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from caveflow.core.calibrate import errors_of
-from caveflow.core.case import load_case
-from caveflow.core.compare import measured_scales
-from caveflow.core.diagnose import _rejection
-from caveflow.core.drawn import falls_short, shortfall, with_scheduled_tonnes
-from caveflow.core.ensemble import run_ensembles
-from caveflow.core.layouts import caving_case
-from caveflow.core.residuals import Deviance, bin_residuals
-from caveflow.core.synth import Concealment, synthesize
+from caveflow.core.analysis.calibrate import errors_of
+from caveflow.core.analysis.compare import measured_scales
+from caveflow.core.analysis.drawn import falls_short, shortfall, with_scheduled_tonnes
+from caveflow.core.analysis.ensemble import run_ensembles
+from caveflow.core.analysis.residuals import Deviance, bin_residuals
+from caveflow.core.diagnosis.diagnose import _rejection
+from caveflow.core.diagnosis.synth import Concealment, synthesize
+from caveflow.core.inputs.case import load_case
+from caveflow.core.inputs.layouts import caving_case
 
 # a cave back 12 m up that caves 5 mm a shift: the draw hangs up under it once the broken
 # rock below is out, about three fifths of the schedule left undrawn
@@ -80,14 +80,14 @@ def test_a_replay_that_hangs_up_used_to_win_and_now_never_beats_the_baseline(lat
 
 
 def _ensemble(draws):
-    from caveflow.core.ensemble import Ensemble
-    from caveflow.core.executor import RunTask, TaskResult
+    from caveflow.core.analysis.ensemble import Ensemble
+    from caveflow.core.analysis.executor import RunTask, TaskResult
 
     return Ensemble("case", (), [TaskResult(RunTask("case", i, (), None), d, pd.DataFrame()) for i, d in enumerate(draws)])
 
 
 def test_a_held_out_rmse_that_rises_beyond_its_spread_is_worse_and_one_within_it_is_not():
-    from caveflow.core.rmse_check import rmse_change
+    from caveflow.core.analysis.rmse_check import rmse_change
 
     rng = np.random.default_rng(0)
     rows = pd.DataFrame({"shift": np.repeat(np.arange(50), 2), "drawpoint": ["A", "B"] * 50})
@@ -108,7 +108,7 @@ def test_a_held_out_rmse_that_rises_beyond_its_spread_is_worse_and_one_within_it
 
 
 def test_the_summary_never_says_explains_it_best_when_a_held_out_rmse_rose():
-    from caveflow.core.diagnose import Candidate, _narrative
+    from caveflow.core.diagnosis.diagnose import Candidate, _narrative
 
     loc = {"mismatches": [{"metric": "dilution_residual", "drawpoints": ["A"], "value": 12.0,
                            "shift_from": 10, "shift_to": 90}]}
@@ -128,7 +128,7 @@ def test_the_summary_never_says_explains_it_best_when_a_held_out_rmse_rose():
 
 
 def test_an_unexplained_mismatch_must_persist_from_the_calibration_to_the_held_out_shifts():
-    from caveflow.core.diagnose import _persisting
+    from caveflow.core.diagnosis.diagnose import _persisting
 
     def bins(z_at_a):
         rows = [{"metric": "dilution", "drawpoint": dp, "bin": b, "z": (z_at_a if dp == "A" else 0.0) + 0.1 * (b - 2)}

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from caveflow.core.case import load_case
-from caveflow.core.engine import simulate
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
 from caveflow.plugins.fines_migration import percolate
 from conftest import write_case
 

@@ -1,11 +1,11 @@
-"""Climb probabilities against the seed's formula (Castro et al. 2009, eqs. 2-4)."""
+"""Climb probabilities against FlowSim's formula (Castro et al. 2009, eqs. 2-4)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from caveflow.core.flow_probabilities import climb_probabilities
+from caveflow.core.model.flow_probabilities import climb_probabilities
 
 
 @pytest.mark.parametrize("n", [0.0, 1.0, 2.0, 4.5])

@@ -1,4 +1,4 @@
-"""The foreign-form trials' truths (`core/foreign.py`, `plugins/foreign_truths.py`): each law
+"""The foreign-form trials' truths (`benchmarks/foreign_laws.py`, `plugins/foreign_truths.py`): each law
 does what docs/foreign-forms.md says, and none of them is ever a diagnosis candidate."""
 
 from __future__ import annotations
@@ -6,14 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+from foreign_laws import LAWS, draw_truth, foreign_case, mix, rewrite_block_model
 
-from caveflow.core.case import load_case
-from caveflow.core.diagnose import candidate_rules
-from caveflow.core.engine import simulate
-from caveflow.core.foreign import LAWS, draw_truth, foreign_case, mix, rewrite_block_model
-from caveflow.core.layouts import caving_case
-from caveflow.core.proving import SMALL_SECTOR
-from caveflow.core.registry import load_registry
+from caveflow.core.diagnosis.diagnose import candidate_rules
+from caveflow.core.diagnosis.proving import SMALL_SECTOR
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
+from caveflow.core.inputs.layouts import caving_case
+from caveflow.core.plugin.registry import load_registry
 
 TRUTHS = ("brow_steps", "brow_drift", "cave_rising", "cave_slabs")
 

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from caveflow.core.calibrate import overrides_for
-from caveflow.core.diagnose import fit_parameters
-from caveflow.core.ensemble import run_ensembles
-from caveflow.core.identifiability import describe, same_replays, unfixed
+from caveflow.core.analysis.calibrate import overrides_for
+from caveflow.core.analysis.ensemble import run_ensembles
+from caveflow.core.analysis.identifiability import describe, same_replays, unfixed
+from caveflow.core.diagnosis.diagnose import fit_parameters
 from caveflow.plugins.brow_wear import BrowWear
 from conftest import write_case
 
@@ -61,7 +61,7 @@ def test_same_replays_tells_a_changed_draw_from_the_same(tmp_path):
 
 
 def test_the_fragment_and_the_summary_give_the_stretch_that_replays_alike():
-    from caveflow.core.diagnose import Candidate, _fragment, _narrative
+    from caveflow.core.diagnosis.diagnose import Candidate, _fragment, _narrative
 
     loose = {"rules.brow_wear.max_width_m": {"fitted": 9.3655, "same_at": [12.0], "same_over": [5.3871, 12.0]}}
     sel = Candidate("brow_wear", {"scope": ["P00"]}, {"rules.brow_wear.rate_m_per_kt": 2.5798,

@@ -10,10 +10,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from caveflow.core.case import load_case
-from caveflow.core.engine import interleave, simulate
-from caveflow.core.grid import GRANULAR
-from caveflow.core.kernel_builder import compile_lock
+from caveflow.core.engine.kernel_builder import compile_lock
+from caveflow.core.engine.simulate import interleave, simulate
+from caveflow.core.inputs.case import load_case
+from caveflow.core.model.grid import GRANULAR
 from conftest import write_case
 
 CELL_T = 1.0 * 1.0 * 0.5 * 2.0  # cell volume x density of the tiny case
@@ -98,14 +98,15 @@ def test_climb_swaps_only_with_granular_cells_above(tiny_case):
 
 
 def test_kernel_and_grid_agree_on_cell_states():
-    from caveflow.core import grid, kernel_template
+    from caveflow.core.engine import kernel_template
+    from caveflow.core.model import grid
 
     for name in ("GRANULAR", "VOID", "AIR", "SOLID"):
         assert int(getattr(grid, name)) == getattr(kernel_template, name)
 
 
 def test_grid_fields_are_declared_and_density_is_recovered(tmp_path):
-    from caveflow.core.grid import FIELDS
+    from caveflow.core.model.grid import FIELDS
 
     case = load_case(write_case(tmp_path / "d", density=2.4, shifts=2))
     r = simulate(case)
@@ -138,7 +139,7 @@ def test_interleave_is_the_stable_sort_by_draw_time():
 def test_a_shifts_phases_are_its_own_stream_kept_or_not(monkeypatch):
     """`order_phases` row k is drawn from shift k's own stream (`shift_rng`), whether the
     table is kept for the next replay or (a schedule too large to keep) made afresh."""
-    from caveflow.core import engine
+    from caveflow.core.engine import simulate as engine
 
     shifts = np.array([0, 3, 4, 9, 250])
     want = np.array([engine.shift_rng(17, int(s)).random(6) for s in shifts])
@@ -169,7 +170,7 @@ def test_the_drawers_compile_call_draws_nothing(tmp_path):
     """The drawer's first, compiling calls of the kernel (`ShiftDrawer._compile`, made in
     this test's process afresh) leave the grid as it was: a schedule of no tonnes replays to
     no void, no draw and no moved cell."""
-    from caveflow.core import draw
+    from caveflow.core.engine import draw
 
     case = load_case(write_case(tmp_path / "c", tonnes=0.0, shifts=3))
     draw._compiled.clear()

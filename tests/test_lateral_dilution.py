@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from caveflow.core.case import load_case
-from caveflow.core.engine import simulate
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
 from conftest import run_cli, write_case
 
 
@@ -59,9 +59,9 @@ def test_a_sector_outside_the_block_model_extends_the_grid_and_leaves_the_users_
     user's model is as it was."""
     import numpy as np
 
-    from caveflow.core.block_model import Padding, padded
-    from caveflow.core.case import load_case
-    from caveflow.core.engine import simulate
+    from caveflow.core.engine.simulate import simulate
+    from caveflow.core.inputs.block_model import Padding, padded
+    from caveflow.core.inputs.case import load_case
     from conftest import write_case
 
     case_dir = write_case(tmp_path / "case", shifts=120, drawpoints=((1.5, 4.0), (9.0, 4.0)))

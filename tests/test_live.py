@@ -15,8 +15,8 @@ rerun = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
 from caveflow.core.cli import main  # noqa: E402
-from caveflow.core.live import default_every, material_colours  # noqa: E402
-from caveflow.core.rerun_log import grid_mesh  # noqa: E402
+from caveflow.core.live.rerun_log import grid_mesh  # noqa: E402
+from caveflow.core.live.viewer import default_every, material_colours  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 CASE = REPO / "schedules" / "teniente_30x15"

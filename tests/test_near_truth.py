@@ -1,14 +1,19 @@
-"""The near-truth study (core/near_truth.py): how precise a fit must be to meet the bar."""
+"""The near-truth study (core/diagnosis/near_truth.py): how precise a fit must be to meet the bar."""
 
 import math
 
 import numpy as np
 import pytest
 
-from caveflow.core.executor import SerialExecutor
-from caveflow.core.near_truth import near_truth, paired_difference, scaled_variants, summarise
-from caveflow.core.proving import SMALL_SECTOR
-from caveflow.core.synth import Concealment
+from caveflow.core.analysis.executor import SerialExecutor
+from caveflow.core.diagnosis.near_truth import (
+    near_truth,
+    paired_difference,
+    scaled_variants,
+    summarise,
+)
+from caveflow.core.diagnosis.proving import SMALL_SECTOR
+from caveflow.core.diagnosis.synth import Concealment
 
 
 def test_variants_move_one_numeric_setting_at_a_time():

@@ -138,7 +138,7 @@ def test_summary_prints_drawpoints_that_never_dilute_or_shut(tmp_path):
 
 
 def test_mcap_draw_messages_escape_ids_write_null_and_batch_whole_shifts(monkeypatch):
-    from caveflow.core import outputs
+    from caveflow.core.reporting import outputs
 
     draw = pd.DataFrame({"shift": [0, 0, 1, 2, 2, 2], "drawpoint": ['a"b', "c\\d", "é", "x", "y", "z"],
                          "tonnes": [1.5, 0.1 + 0.2, 3.0, float("nan"), float("inf"), 1e-300],

@@ -5,7 +5,7 @@ import sys
 
 
 def test_imports_from_outside_the_repo(tmp_path):
-    code = ("import importlib.util, caveflow.core.engine, caveflow.plugins.arching;"
+    code = ("import importlib.util, caveflow.core.engine.simulate, caveflow.plugins.arching;"
             "print(importlib.util.find_spec('core') is None, importlib.util.find_spec('plugins') is None)")
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["True", "True"]

@@ -11,15 +11,15 @@ from importlib.metadata import EntryPoint
 import numpy as np
 import pytest
 
-from caveflow.core import hookspecs
-from caveflow.core import registry as registry_mod
-from caveflow.core.case import load_case
-from caveflow.core.engine import simulate
-from caveflow.core.grid import FIELDS
-from caveflow.core.hookspecs import hookimpl
-from caveflow.core.kernel_builder import composed_source, load_kernel
-from caveflow.core.registry import PluginWarning, load_registry
-from caveflow.core.rules import RuleSet, check_rule_set, resolve_gate
+from caveflow.core.engine.kernel_builder import composed_source, load_kernel
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
+from caveflow.core.model.grid import FIELDS
+from caveflow.core.plugin import hookspecs
+from caveflow.core.plugin import registry as registry_mod
+from caveflow.core.plugin.hookspecs import hookimpl
+from caveflow.core.plugin.registry import PluginWarning, load_registry
+from caveflow.core.plugin.rules import DiagnosisHints, RuleSet, check_rule_set, resolve_gate
 from conftest import REPO, run_cli, write_case
 
 REGISTRY = load_registry()
@@ -106,6 +106,7 @@ class CountShiftsPlugin:
         return [CountShifts]
 
 
+@pytest.mark.early
 def test_inline_custom_rule_changes_a_run_inside_the_kernel(tmp_path):
     # the run with the rule first: it compiles a kernel of its own, which on a cold cache
     # overlaps another worker's compile of the default kernel (tests/conftest.py)
@@ -170,41 +171,54 @@ def test_broken_third_party_plugins_are_reported_and_skipped(monkeypatch, tmp_pa
     assert r.draw["tonnes"].sum() > 0  # the run goes on
 
 
+def _hinted(name, **hints):
+    return type(name, (caveflow_cave_back.CaveBack,), {"diagnosis": DiagnosisHints(**hints), "__doc__": "x"})
+
+
 @pytest.mark.parametrize("step, ok", [(0.15, True), (1, True), (0.0, False), (1.5, False), ("0.2", False),
                                       (True, False)])
 def test_a_diagnosis_step_outside_0_1_breaks_the_contract(step, ok):
-    """`diagnosis_step` is a share of each parameter's range: the fit's first step."""
-    cls = type("Stepped", (caveflow_cave_back.CaveBack,), {"diagnosis_step": step, "__doc__": "x"})
-    problems = check_rule_set(cls).problems
+    """The hinted `step` is a share of each parameter's range: the fit's first step."""
+    problems = check_rule_set(_hinted("Stepped", step=step)).problems
     assert (problems == []) is ok, problems
-    assert ok or "diagnosis_step" in problems[0]
+    assert ok or "diagnosis step" in problems[0]
 
 
 @pytest.mark.parametrize("effort, ok", [(1, True), (3, True), (0, False), (1.5, False), (True, False)])
 def test_a_diagnosis_effort_is_a_whole_multiple(effort, ok):
-    """`diagnosis_effort` multiplies the fit's evaluations: a whole number, 1 or more."""
-    cls = type("Effortful", (caveflow_cave_back.CaveBack,), {"diagnosis_effort": effort, "__doc__": "x"})
-    problems = check_rule_set(cls).problems
+    """The hinted `effort` multiplies the fit's evaluations: a whole number, 1 or more."""
+    problems = check_rule_set(_hinted("Effortful", effort=effort)).problems
     assert (problems == []) is ok, problems
-    assert ok or "diagnosis_effort" in problems[0]
+    assert ok or "diagnosis effort" in problems[0]
 
 
 @pytest.mark.parametrize("names, ranges, problem", [(("level",), None, None), (("depth",), None, "does not fit"),
                                                     (("level",), {"level": (0.0, 90.0)}, "must be positive")])
 def test_a_log_scale_names_a_positive_fitted_parameter(names, ranges, problem):
-    """`diagnosis_log_scale` names parameters the diagnosis fits, on ranges above 0."""
-    cls = type("Logged", (caveflow_cave_back.CaveBack,),
-               {"diagnosis_log_scale": names, "diagnosis_parameters": ranges, "__doc__": "x"})
-    problems = check_rule_set(cls).problems
+    """The hinted `log_scale` names parameters the diagnosis fits, on ranges above 0."""
+    problems = check_rule_set(_hinted("Logged", log_scale=names, parameters=ranges)).problems
     assert (problems == []) is (problem is None), problems
     assert problem is None or problem in problems[0]
+
+
+def test_hints_name_only_what_the_rule_declares():
+    """Hinted parameters and options must be the rule's own."""
+    problems = check_rule_set(_hinted("Odd", parameters={"depth": (1, 2)}, options={"side": ("west",)})).problems
+    assert any("'depth'" in p for p in problems) and any("'side'" in p for p in problems)
+
+
+def test_loose_diagnosis_attributes_of_earlier_versions_are_named():
+    """A rule set still declaring `diagnosis_step` and the like is told what to declare."""
+    cls = type("Old", (caveflow_cave_back.CaveBack,), {"diagnosis_step": 0.2, "__doc__": "x"})
+    problems = check_rule_set(cls).problems
+    assert problems and "DiagnosisHints" in problems[0] and "diagnosis_step" in problems[0]
 
 
 def test_a_log_scaled_fit_parameter_spreads_its_probes_by_ratios():
     """Brow wear's rate is searched on its logarithm (its effect goes as 1/rate): the start
     is the range's geometric middle, unit steps are equal ratios, and the map round-trips;
     its cap stays linear."""
-    from caveflow.core.diagnose import fit_parameters
+    from caveflow.core.diagnosis.diagnose import fit_parameters
     from caveflow.plugins.brow_wear import BrowWear
 
     rate, cap = fit_parameters(BrowWear)

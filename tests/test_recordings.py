@@ -10,10 +10,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from caveflow.core.case import load_case
 from caveflow.core.cli import main as caveflow
 from caveflow.core.errors import CaseError
-from caveflow.core.tables import read_recorded, read_recordings
+from caveflow.core.inputs.case import load_case
+from caveflow.core.inputs.tables import read_recorded, read_recordings
 from conftest import write_case
 
 

@@ -1,4 +1,4 @@
-"""Mixing chart and recovery curves (seed Figs. 7-8) from the drawn rocks' in-situ origins."""
+"""Mixing chart and recovery curves (FlowSim Figs. 7-8) from the drawn rocks' in-situ origins."""
 
 from __future__ import annotations
 
@@ -6,10 +6,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from caveflow.core.case import load_case
-from caveflow.core.engine import simulate
-from caveflow.core.footprint import tonnes_per_metre
-from caveflow.core.recovery import achieved_recovery, mixing_and_recovery, recovery_at_cutoff
+from caveflow.core.analysis.recovery import (
+    achieved_recovery,
+    mixing_and_recovery,
+    recovery_at_cutoff,
+)
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
+from caveflow.core.model.columns import tonnes_per_metre
 from conftest import write_case
 
 

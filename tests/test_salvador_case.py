@@ -7,12 +7,14 @@ import sys
 from pathlib import Path
 
 import pandas as pd
+import pytest
 
-from caveflow.core.case import load_case
+from caveflow.core.inputs.case import load_case
 
 SHIPPED = Path(__file__).resolve().parents[1] / "schedules" / "salvador_55"
 
 
+@pytest.mark.long(17)
 def test_committed_tables_and_recordings_are_what_the_script_makes(tmp_path):
     """The recordings come from a run of the case: if the walk's random streams change, this
     fails, and `make_case.py` must be run again (the README says so)."""

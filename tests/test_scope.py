@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from caveflow.core.scope import Scope, points_in_polygon
+from caveflow.core.plugin.scope import Scope, points_in_polygon
 
 
 def test_points_in_polygon_even_odd():

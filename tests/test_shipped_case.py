@@ -1,4 +1,4 @@
-"""The shipped teniente_30x15 case against the seed's qualitative results.
+"""The shipped teniente_30x15 case against FlowSim's qualitative results.
 
 * PED of interior drawpoints under even draw lies in the range the seed reports for mine
   data (Castro et al. 2009, Table II: mean 72.6 %, std 27.9 %; roughly 50-100 %).
@@ -18,8 +18,8 @@ import sys
 import pandas as pd
 import pytest
 
-from caveflow.core.case import load_case
-from caveflow.core.engine import simulate
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
 from conftest import SHIPPED
 
 INTERIOR = ["2910F", "2912H", "3110F", "3112H"]

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from caveflow.core.case import load_case
-from caveflow.core.engine import simulate
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
 from conftest import write_case
 
 
@@ -60,7 +60,7 @@ def test_compiled_windows_sum_as_numpy_did():
     numpy version (the committed recordings test checks the rest)."""
     import numpy as np
 
-    from caveflow.core.shutoff import _window_sum
+    from caveflow.core.engine.shutoff import _window_sum
 
     r = np.random.default_rng(3)
     for n_dp in (1, 2, 9):
@@ -76,7 +76,7 @@ def test_compiled_rules_decide_as_the_numpy_rules(tmp_path):
     windows of 3 and 4 shifts of draw, economic tolerance 2."""
     import numpy as np
 
-    from caveflow.core.shutoff import SHUT, DrawRules, shift_value
+    from caveflow.core.engine.shutoff import SHUT, DrawRules, shift_value
 
     econ = {"metal_price": 8000.0, "metallurgical_recovery": 0.85, "cost_per_t": 25.0, "metal_per_grade_unit": 0.01}
     cfg = {"dilution_entry": {"threshold_pct": 10.0, "window_shifts": 3},

@@ -10,10 +10,10 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from caveflow.core.case import load_case
 from caveflow.core.cli import main
-from caveflow.core.engine import simulate
-from caveflow.core.footprint import tonnes_per_metre
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
+from caveflow.core.model.columns import tonnes_per_metre
 from conftest import write_case
 
 ECONOMICS = "[economics]\nmetal_price = 10000\nmetallurgical_recovery = 1.0\ncost_per_t = 50\n"  # break-even 0.5

@@ -1,5 +1,5 @@
 """Surface flow (seed, 'Modelling of surface flow'): after every shift no slope of the free
-surface exceeds the angle of repose. Where voids reach the surface the seed's own climb rule
+surface exceeds the angle of repose. Where voids reach the surface FlowSim's own climb rule
 already levels it to one-cell steps (a void under air climbs sideways into a higher
 neighbour), so the test starts from a surface the void rule does not touch: a 6 m bench
 left in the block model as `air`, as an earlier lift or a collapse leaves one."""
@@ -11,11 +11,11 @@ import math
 import numpy as np
 import pytest
 
-from caveflow.core.case import load_case
-from caveflow.core.engine import simulate
-from caveflow.core.grid import AIR, GRANULAR, pile_tops
-from caveflow.core.hookspecs import hookimpl
-from caveflow.core.registry import load_registry
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
+from caveflow.core.model.grid import AIR, GRANULAR, pile_tops
+from caveflow.core.plugin.hookspecs import hookimpl
+from caveflow.core.plugin.registry import load_registry
 from caveflow.plugins.surface_flow import relax_surface, stable_step_cells
 from conftest import write_case
 

@@ -38,7 +38,8 @@ def caveflow(env, *args):
 def test_entry_point_plugin_is_listed(plugin_env):
     res = caveflow(plugin_env, "plugins")
     assert res.returncode == 0, res.stderr
-    assert "cave_back  [cave_back, off by default] (in the void kernel)" in res.stdout
+    assert ("cave_back  [cave_back, off by default; a diagnose candidate, synth can conceal it] "
+            "(in the void kernel)") in res.stdout
     assert "level = 60 cells" in res.stdout
 
 
@@ -64,3 +65,32 @@ def test_without_the_package_the_case_names_the_missing_rule(tmp_path):
     case = write_case(tmp_path / "c", shifts=5, extra="[rules.cave_back]\nenabled = true\n")
     res = caveflow(dict(os.environ), "check", str(case))
     assert res.returncode == 2 and "unknown rule set 'cave_back'" in res.stderr
+
+
+@pytest.mark.long(40)
+def test_a_third_party_rule_is_concealed_and_found_like_a_built_in(plugin_env, tmp_path):
+    """`synth` conceals the example plugin through its `conceal_at_random`, and `diagnose`
+    fits it through its `DiagnosisHints` and names it, with the built-in rules as rivals:
+    the same hooks the built-in mechanisms use, nothing in core naming any of them."""
+    from caveflow.core.inputs.layouts import caving_case
+
+    # 3 x 3 drawpoints, ore to 16-20 m, 28 m of grid: the hook puts the back 0-2 m above the
+    # ore's median top; a production record keeps the tonnes of every shift (hang-ups show)
+    folder = caving_case(tmp_path / "case", seed=9, nx_dp=3, ny_dp=3)
+    rec = tmp_path / "recorded.csv"
+    res = caveflow(plugin_env, "synth", str(folder), "--mechanism", "cave_back", "--out", str(rec),
+                   "--noise-seed", "2", "--tonnes-every-shift")
+    assert res.returncode == 0, res.stderr
+    import json
+    truth = json.loads((tmp_path / "truth" / "truth.json").read_text())["concealed"]
+    assert truth["mechanism"] == "cave_back" and 16 <= truth["settings"]["level"] <= 22
+    out = tmp_path / "dg"
+    res = caveflow(plugin_env, "diagnose", str(folder), "--recorded", str(rec), "--out", str(out),
+                   "--realisations", "3", "--max-evaluations", "4", "--workers", "2", "--quiet")
+    assert res.returncode == 0, res.stderr
+    d = json.loads((out / "diagnosis.json").read_text())
+    tried = {e["mechanism"] for e in d["explanations"]}
+    assert {"cave_back", "brow_wear", "lateral_dilution"} <= tried
+    assert d["verdict"] == "cave_back", (d["verdict"], d.get("summary"))
+    (found,) = [e for e in d["explanations"] if e["selected"]]
+    assert abs(found["parameters"]["rules.cave_back.level"] - truth["settings"]["level"]) <= 2

@@ -1,4 +1,4 @@
-"""The walk's fast paths give the seed's rule exactly: counted arching, bands on threads, and
+"""The walk's fast paths give FlowSim's rule exactly: counted arching, bands on threads, and
 the block model read in chunks."""
 
 from __future__ import annotations
@@ -7,19 +7,19 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from caveflow.core import block_model
-from caveflow.core.case import load_case
-from caveflow.core.draw import plan_regions
-from caveflow.core.engine import simulate
+from caveflow.core.engine.draw import plan_regions
+from caveflow.core.engine.kernel_builder import load_kernel
+from caveflow.core.engine.simulate import simulate
 from caveflow.core.errors import CaseError
-from caveflow.core.grid import VOID
-from caveflow.core.kernel_builder import load_kernel
+from caveflow.core.inputs import block_model
+from caveflow.core.inputs.case import load_case
+from caveflow.core.model.grid import VOID
 from caveflow.plugins.arching import void_may_climb
 from conftest import write_case
 
 
 def _no_void_left_that_may_climb(state: np.ndarray, threshold: int) -> list[tuple[int, int, int]]:
-    """Voids that the seed's rule would still let climb: enough voids round them (eq. 5,
+    """Voids that FlowSim's rule would still let climb: enough voids round them (eq. 5,
     the reference gate) and rock above to fall in. The walk must leave none."""
     nx, ny, nz = state.shape
     origin = np.zeros(1, np.int32)
@@ -48,8 +48,8 @@ def test_counted_arching_keeps_exact_counts_and_leaves_no_climbable_void(tmp_pat
     kernel.void_counts(state, fresh)
     # the counts the walk kept, and surface flow between shifts (it keeps them itself: the grid
     # is not compared with a copy), equal a recount
-    assert r.context.rules_keep_void_counts and r.context.rule("surface_flow").moved > 0
-    kept = r.context.void_counts
+    assert r.context.void_counts_to_keep() is not None and r.context.rule("surface_flow").moved > 0
+    kept = r.context.void_counts_to_keep()
     assert np.array_equal(kept, fresh)
 
 

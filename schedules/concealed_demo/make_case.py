@@ -24,7 +24,7 @@ CONCEALED = ["--mechanism", "lateral_dilution", "--set", 'side="east"', "--set",
 
 def main() -> None:
     from caveflow.core.cli import main as caveflow
-    from caveflow.core.layouts import caving_case
+    from caveflow.core.inputs.layouts import caving_case
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=HERE, help="folder to write into (default: beside this script)")

@@ -130,8 +130,8 @@ def sample(draw: pd.DataFrame, rng: np.random.Generator) -> pd.DataFrame:
 
 
 def recordings(folder: Path, rng: np.random.Generator) -> None:
-    from caveflow.core.case import load_case
-    from caveflow.core.engine import simulate
+    from caveflow.core.engine.simulate import simulate
+    from caveflow.core.inputs.case import load_case
 
     result = simulate(load_case(folder, ['tables.recorded=""']), seed=TRUTH_SEED)
     draw = result.draw[["shift", "drawpoint", "tonnes", "grade", "dilution_pct", "pct_column"]]

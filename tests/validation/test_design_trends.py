@@ -1,10 +1,10 @@
-"""PED falls as drawpoint spacing grows and rises with column height (seed Fig. 6 and text)."""
+"""PED falls as drawpoint spacing grows and rises with column height (FlowSim Fig. 6 and text)."""
 
 from __future__ import annotations
 
-from caveflow.core.case import load_case
-from caveflow.core.engine import simulate
-from caveflow.core.layouts import layout_case, ped
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
+from caveflow.core.inputs.layouts import layout_case, ped
 
 
 def _mean_ped(tmp_path, name, **kw):
@@ -18,13 +18,13 @@ def test_ped_falls_as_spacing_grows(tmp_path, record):
     or production level drift spacing increases'."""
     peds = {s: _mean_ped(tmp_path, f"s{s}", spacing_x=s, spacing_y=s) for s in (4, 6, 8)}
     record("mean PED vs spacing (4, 6, 8 m; 2 m openings)", " > ".join(f"{v:.1f} %" for v in peds.values()),
-           "falls as spacing grows", "seed Fig. 6")
+           "falls as spacing grows", "FlowSim Fig. 6")
     assert peds[4] > peds[6] > peds[8]
 
 
 def test_ped_rises_with_column_height(tmp_path, record):
     """Seed text under Fig. 6: 'dilution entry decreases as column height decreases'. (Issue 3
-    worded it the other way round; the seed and Laubscher's practice agree on this one.)"""
+    worded it the other way round; FlowSim and Laubscher's practice agree on this one.)"""
     peds = {c: _mean_ped(tmp_path, f"c{c}", contact_m=c, column_m=c + 10) for c in (12, 20, 28)}
     record("mean PED vs ore column height (12, 20, 28 m)", " < ".join(f"{v:.1f} %" for v in peds.values()),
            "rises with column height", "seed, text under Fig. 6")

@@ -1,4 +1,4 @@
-"""Each rule set moves the results the way its fingerprint in DOMAIN.md says.
+"""Each rule set moves the results the way its fingerprint says (docs/model.md).
 
 All runs share the layout of `layouts.layout_case` (4 x 3 drawpoints, 6 x 6 m, 20 m of ore
 under waste, even draw) and its seed, so differences are the rule's (common random numbers).
@@ -10,9 +10,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from caveflow.core.case import load_case
-from caveflow.core.engine import simulate
-from caveflow.core.layouts import layout_case, ped
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
+from caveflow.core.inputs.layouts import layout_case, ped
 from conftest import write_case
 
 
@@ -49,7 +49,7 @@ def test_fines_migration_brings_dilution_earlier_and_more_gradually(base, tmp_pa
     ramp_fines = np.mean([ramp(simulate(r.context.case, seed=s, progress=False)) for s in seeds])
     record("fines migration: PED change, entry ramp", f"mean {d.mean():+.1f} % of column ({(d < 0).sum()} of "
            f"{len(d)} earlier); ramp (4 seeds) {ramp_base:.0f} -> {ramp_fines:.0f} t",
-           "earlier, gradual dilution", "DOMAIN.md fingerprints; seed")
+           "earlier, gradual dilution", "the mechanisms' fingerprints; FlowSim")
     assert d.mean() < -2 and (d < 0).sum() >= len(d) // 2
 
 
@@ -106,7 +106,7 @@ def test_brow_wear_changes_only_the_worn_drawpoints(tmp_path, record):
     widen = np.mean([spread(r, w) - spread(b, w) for w in worn])
     record("brow wear on 3 of 12 drawpoints (14 m spacing)", f"|PED change| worn {d[in_scope].mean():.1f}, others "
            f"{d[~in_scope].mean():.1f} % of column; worn extraction zones {widen:+.2f} cells wider in the lowest 5 m",
-           "only the worn drawpoints change; their draw reaches further sideways", "DOMAIN.md fingerprints")
+           "only the worn drawpoints change; their draw reaches further sideways", "the mechanisms' fingerprints")
     assert d[in_scope].mean() > 3 * d[~in_scope].mean()
     assert widen > 0
 
@@ -118,7 +118,7 @@ def test_cave_direction_leaves_a_directional_pattern(base, tmp_path, record):
     rho = pd.Series(_x(base)).rank().corr(pd.Series(d).rank())  # Spearman
     record("cave direction (towards east, anisotropy 0.8)", f"PED change vs x: Spearman {rho:.2f}; trailing half "
            f"{d[:6].mean():+.1f}, leading half {d[6:].mean():+.1f} % of column",
-           "a directional pattern across the footprint", "DOMAIN.md fingerprints")
+           "a directional pattern across the footprint", "the mechanisms' fingerprints")
     assert rho < -0.5 and d[:6].mean() > d[6:].mean() + 5
 
 

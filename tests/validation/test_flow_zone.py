@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from caveflow.core.case import DEFAULTS
-from caveflow.core.zones import flow_zone_ratio
+from caveflow.core.analysis.zones import flow_zone_ratio
+from caveflow.core.inputs.case import DEFAULTS
 from caveflow.plugins.arching import Arching
 
 
+@pytest.mark.long(17)
 def test_flow_zone_is_2_7_to_3_drawpoint_widths_with_the_default_n_and_threshold(tmp_path, record):
     """Sanchez, Castro & Palma (2019, IJRMMS 114): flow-zone width 2.7-3 x the drawpoint
     width in a physical model. caveflow's zones keep widening with mass drawn (as Castro et

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from caveflow.core.case import load_case
-from caveflow.core.engine import simulate
-from caveflow.core.zones import moved_mask, movement_zone
+from caveflow.core.analysis.zones import moved_mask, movement_zone
+from caveflow.core.engine.simulate import simulate
+from caveflow.core.inputs.case import load_case
 from conftest import write_case
 
 NX, NY, NZ = 64, 21, 60

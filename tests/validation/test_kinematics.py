@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from caveflow.core.zones import kinematic_growth
+from caveflow.core.analysis.zones import kinematic_growth
 
 
 def test_movement_zone_width_grows_as_the_square_root_of_height(tmp_path, record):

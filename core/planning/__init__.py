@@ -1,0 +1,2 @@
+"""Draw strategies and layout design studies over ensembles.
+"""

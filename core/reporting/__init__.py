@@ -1,0 +1,2 @@
+"""Outputs of a run (Parquet, MCAP) and the self-contained HTML reports and charts.
+"""

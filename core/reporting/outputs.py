@@ -1,0 +1,298 @@
+"""Writing a run's outputs (`draw.parquet`, `events.parquet`, `events.mcap`, `run.json`,
+`drawpoints.parquet`, and FlowSim's mixing chart and recovery curves: `mixing.parquet`,
+`recovery.parquet`, `recovery_curve.parquet`, see `recovery`, drawn as `mixing.png` and
+`recovery.png`, see `charts`).
+
+Files are written into a fresh folder beside the output folder and moved into it only when
+all are complete, so a failed run leaves earlier outputs untouched. Parquet files are built
+from explicit Arrow schemas without pandas metadata, so the same seed gives the same bytes.
+The MCAP file carries the draw records on channel ``/draw`` (one message per shift holding
+that shift's records) and each event kind on ``/events/<kind>``, all JSON with JSON-schema
+schemas; log time is the shift's date when the
+schedule has one, else shift x shift length from the Unix epoch.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+from mcap.writer import Writer
+
+from ..analysis.recovery import achieved_recovery, mixing_and_recovery
+from ..plugin.context import RunResult
+
+DRAW_SCHEMA = pa.schema([
+    ("shift", pa.int64()), ("drawpoint", pa.string()), ("tonnes", pa.float64()),
+    ("grade", pa.float64()), ("dilution_pct", pa.float64()), ("cum_tonnes", pa.float64()),
+    ("pct_column", pa.float64()), ("status", pa.string()), ("scheduled_tonnes", pa.float64()),
+])
+EVENT_SCHEMA = pa.schema([
+    ("shift", pa.int64()), ("drawpoint", pa.string()), ("kind", pa.string()),
+    ("value", pa.float64()), ("detail", pa.string()),
+])
+_JSON_TYPES = {pa.int64(): "integer", pa.float64(): "number", pa.string(): "string"}
+PACKAGES = ("caveflow", "numpy", "numba", "pandas", "pyarrow", "mcap", "pluggy", "tqdm")
+
+
+def _json_schema(title: str, schema: pa.Schema) -> bytes:
+    props = {f.name: {"type": [_JSON_TYPES[f.type], "null"] if f.type == pa.float64()
+                      else _JSON_TYPES[f.type]} for f in schema}
+    return json.dumps({"title": title, "type": "object", "properties": props,
+                       "required": [f.name for f in schema]}).encode()
+
+
+def _arrow(df: pd.DataFrame, schema: pa.Schema) -> pa.Table:
+    return pa.Table.from_pandas(df[schema.names], schema=schema, preserve_index=False) \
+        .replace_schema_metadata(None)
+
+
+def write_parquet(df: pd.DataFrame, schema: pa.Schema | None, path: Path) -> None:
+    """Write `df` (columns as in `schema`, or as they are when it is None) without pandas metadata."""
+    table = (_arrow(df, schema) if schema is not None
+             else pa.Table.from_pandas(df, preserve_index=False).replace_schema_metadata(None))
+    pq.write_table(table, path, compression="zstd")
+
+
+def _log_times(result: RunResult, shifts: np.ndarray) -> np.ndarray:
+    draw = result.draw
+    hours = result.context.config["shifts"]["hours"]
+    ns = shifts.astype(np.int64) * int(hours * 3600e9)
+    if "date" in draw:
+        dates = draw.groupby("shift")["date"].first()
+        known = pd.Series(shifts).map(dates)
+        ok = known.notna().to_numpy()
+        # explicit ns: pandas 3 parses dates at microsecond resolution by default
+        as_ns = pd.to_datetime(known).to_numpy().astype("datetime64[ns]").astype(np.int64)
+        ns = np.where(ok, as_ns, ns)
+    return ns
+
+
+def _json_lines(df: pd.DataFrame) -> list[str]:
+    """One JSON object per row (pandas' C writer; NaN becomes null)."""
+    if len(df) == 0:
+        return []
+    return df.to_json(orient="records", lines=True, double_precision=10).rstrip("\n").split("\n")
+
+
+ROWS_PER_BATCH = 500_000  # rows formatted at once (Arrow strings have 32-bit offsets)
+_CONTROL = r"[\x00-\x1f]"
+
+
+def _json_objects(table: pa.Table) -> tuple[np.ndarray, bytes] | None:
+    """Every row of `table` as a JSON object followed by a comma, in one buffer: (offsets of
+    the rows, bytes). Arrow's kernels format the numbers (the shortest text that reads back
+    to the same double); NaN, infinities and nulls become null. None when a string holds a
+    control character (the caller falls back to pandas' writer, which escapes them)."""
+    parts: list[Any] = []
+    for n, name in enumerate(table.column_names):
+        a = table.column(name)
+        parts.append(pa.scalar(("{" if n == 0 else ",") + json.dumps(name) + ":"))
+        if pa.types.is_floating(a.type):
+            filled = pc.fill_null(a, float("nan"))
+            text = pc.if_else(pc.is_finite(filled), pc.cast(filled, pa.string()), pa.scalar("null"))
+        elif pa.types.is_integer(a.type):
+            text = pc.cast(a, pa.string())
+        else:
+            a = pc.cast(a, pa.string())
+            if pc.any(pc.match_substring_regex(a, _CONTROL)).as_py():
+                return None
+            escaped = pc.replace_substring(pc.replace_substring(a, "\\", "\\\\"), '"', '\\"')
+            text = pc.binary_join_element_wise(pa.scalar('"'), escaped, pa.scalar('"'), pa.scalar(""))
+        parts.append(pc.if_else(pc.is_null(a), pa.scalar("null"), text) if a.null_count else text)
+    parts.append(pa.scalar("},"))
+    rows = pc.binary_join_element_wise(*parts, pa.scalar("")).combine_chunks()  # one StringArray
+    offsets = np.frombuffer(rows.buffers()[1], np.int32)[rows.offset:rows.offset + len(rows) + 1]
+    data = rows.buffers()[2]
+    return offsets.astype(np.int64), (data.to_pybytes() if data is not None else b"")
+
+
+def _draw_messages(draw: pd.DataFrame) -> list[tuple[int, bytes]]:
+    """(shift, message) per shift of the shift-sorted draw table: `{"shift": S, "records": [...]}`."""
+    shifts = draw["shift"].to_numpy()
+    if not len(shifts):
+        return []
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(shifts)) + 1])
+    ends = np.append(starts[1:], len(shifts))
+    out: list[tuple[int, bytes]] = []
+    g = 0
+    while g < len(starts):  # whole shifts, about ROWS_PER_BATCH rows at a time
+        last = max(g, int(np.searchsorted(ends, starts[g] + ROWS_PER_BATCH, side="right")) - 1)
+        a0, b0 = int(starts[g]), int(ends[last])
+        formatted = _json_objects(_arrow(draw.iloc[a0:b0], DRAW_SCHEMA))
+        if formatted is None:
+            lines = _json_lines(draw.iloc[a0:b0])
+            for a, b in zip(starts[g:last + 1], ends[g:last + 1], strict=True):
+                out.append((int(shifts[a]), f'{{"shift":{int(shifts[a])},"records":[{",".join(lines[a - a0:b - a0])}]}}'
+                            .encode()))
+        else:
+            offsets, data = formatted
+            for a, b in zip(starts[g:last + 1], ends[g:last + 1], strict=True):
+                body = data[offsets[a - a0]:offsets[b - a0] - 1]  # without the last comma
+                out.append((int(shifts[a]), b'{"shift":%d,"records":[%s]}' % (int(shifts[a]), body)))
+        g = last + 1
+    return out
+
+
+def write_mcap(result: RunResult, path: Path) -> None:
+    """Draw records batched one message per shift on ``/draw`` (schema `caveflow.DrawShift`:
+    the shift and its `records`, each a `caveflow.DrawRecord`), events one message each on
+    ``/events/<kind>`` (`caveflow.Event`). A multi-year panel cave has millions of draw
+    records; a message per shift keeps the file quick to write and to play back."""
+    draw, events = result.draw, result.events
+    draw = draw[DRAW_SCHEMA.names]
+    events = events[EVENT_SCHEMA.names]
+    record_schema = json.loads(_json_schema("DrawRecord", DRAW_SCHEMA))
+    shift_schema = json.dumps({"title": "DrawShift", "type": "object",
+                               "properties": {"shift": {"type": "integer"},
+                                              "records": {"type": "array", "items": record_schema}},
+                               "required": ["shift", "records"]}).encode()
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library="caveflow")
+        draw_schema = w.register_schema("caveflow.DrawShift", "jsonschema", shift_schema)
+        w.register_schema("caveflow.DrawRecord", "jsonschema", _json_schema("DrawRecord", DRAW_SCHEMA))
+        event_schema = w.register_schema("caveflow.Event", "jsonschema", _json_schema("Event", EVENT_SCHEMA))
+        draw_ch = w.register_channel("/draw", "json", draw_schema)
+        kinds = sorted(events["kind"].unique())
+        ev_ch = {k: w.register_channel(f"/events/{k}", "json", event_schema) for k in kinds}
+        messages: list[tuple[int, int, int, bytes]] = []
+        order = np.argsort(draw["shift"].to_numpy(), kind="stable")
+        per_shift = _draw_messages(draw.iloc[order])
+        times = _log_times(result, np.array([s for s, _ in per_shift], np.int64))
+        for (_, body), t in zip(per_shift, times, strict=True):
+            messages.append((int(t), 0, draw_ch, body))
+        ev_times = _log_times(result, events["shift"].to_numpy())
+        for kind, line, t in zip(events["kind"], _json_lines(events), ev_times, strict=True):
+            messages.append((int(t), 1, ev_ch[kind], line.encode()))
+        messages.sort(key=lambda m: (m[0], m[1]))
+        for seq, (t, _, ch, data) in enumerate(messages):
+            w.add_message(ch, log_time=t, data=data, publish_time=t, sequence=seq)
+        w.finish()
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for p in PACKAGES:
+        try:
+            out[p] = version(p)
+        except PackageNotFoundError:
+            out[p] = "not installed"
+    return out
+
+
+def run_record(result: RunResult, argv: list[str] | None = None) -> dict[str, Any]:
+    ctx = result.context
+    g = ctx.grid.geometry
+    return {
+        "case": str(ctx.case.path),
+        "command": argv if argv is not None else sys.argv,
+        "seed": ctx.seed,
+        "config": ctx.config,
+        "grid": {"origin_m": g.origin, "cell_size_m": g.cell_size, "shape": g.shape, "cells": g.n_cells},
+        "drawpoints": len(ctx.footprint.ids),
+        "shifts": int(result.draw["shift"].nunique()),
+        "rules": result.rules,
+        "versions": package_versions(),
+        "wall_time_s": round(result.wall_s, 3),
+        "void_steps": int(result.void_steps),
+        "timing_s": {k: round(v, 3) for k, v in result.timing.items()},
+    }
+
+
+def drawpoint_table(result: RunResult) -> pd.DataFrame:
+    """The drawpoints as the run laid them: id, cluster, x, y, z (m) and opening width (m, after
+    any brow wear), so a run's outputs can be viewed without its case (`caveflow view`)."""
+    fp = result.context.footprint
+    dps = result.context.case.drawpoints.assign(id=lambda d: d["id"].astype(str)).set_index("id").loc[fp.ids]
+    return pd.DataFrame({"id": fp.ids, "cluster": fp.clusters, "x": dps["x"].to_numpy(float),
+                         "y": dps["y"].to_numpy(float), "z": dps["z"].to_numpy(float),
+                         "width": np.asarray(fp.width, float)})
+
+
+def write_charts(result: RunResult, tables: dict[str, pd.DataFrame], folder: Path) -> None:
+    """`mixing.png` and `recovery.png` (FlowSim Figs. 7 and 8, `charts`); the recovery chart marks
+    where the drawn grade falls below the case's cut-off, when it has one and the run drew past it."""
+    from ..analysis.recovery import recovery_at_cutoff
+    from .charts import mixing_chart, recovery_chart, save
+
+    name = result.context.case.name
+    save(mixing_chart(tables["mixing"], f"{name}: mixing chart (FlowSim Fig. 7)"), folder / "mixing.png")
+    cutoff = (result.context.config.get("shut_off") or {}).get("cutoff_grade")
+    height = None
+    if cutoff:
+        try:
+            height = recovery_at_cutoff(tables["recovery_curve"], float(cutoff)).height_m
+        except ValueError:
+            pass  # the run never drew below the cut-off: no mark
+    save(recovery_chart(tables["recovery"], tables["recovery_curve"], height,
+                        f"{name}: recovery curves (FlowSim Fig. 8)"), folder / "recovery.png")
+
+
+def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None = None,
+                  plugin_problems: list[str] | None = None) -> Path:
+    """Write all outputs into `out_dir`, replacing earlier ones only once all are written."""
+    out = Path(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        # the schedule's date of each shift goes along when it has one (`caveflow view`'s date time line)
+        draw_schema = DRAW_SCHEMA.append(pa.field("date", pa.timestamp("us"))) if "date" in result.draw else DRAW_SCHEMA
+        # the MCAP file on a second thread: its formatting (Arrow kernels) and compression
+        # (zstd) run without the GIL, beside the tables and charts below (at mine scale,
+        # one after the other, the outputs are a large share of a run's wall time)
+        with ThreadPoolExecutor(1) as pool:
+            mcap = pool.submit(write_mcap, result, tmp / "events.mcap")
+            write_parquet(result.draw, draw_schema, tmp / "draw.parquet")
+            write_parquet(result.events, EVENT_SCHEMA, tmp / "events.parquet")
+            write_parquet(drawpoint_table(result), None, tmp / "drawpoints.parquet")
+            tables = mixing_and_recovery(result)
+            for name, table in tables.items():
+                write_parquet(table, None, tmp / f"{name}.parquet")
+            write_charts(result, tables, tmp)
+            record = run_record(result, argv)
+            record["recovery"] = achieved_recovery(result)
+            mcap.result()
+        record["plugin_problems"] = list(plugin_problems or [])
+        (tmp / "run.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+        out.mkdir(parents=True, exist_ok=True)
+        for f in tmp.iterdir():
+            os.replace(f, out / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def drawpoint_summary(result: RunResult) -> pd.DataFrame:
+    """Per drawpoint: tonnes, mean grade, PED, shut-off shift and % of column, status."""
+    draw, ev = result.draw, result.events
+    fp = result.context.footprint
+    g = draw.groupby("drawpoint", sort=False)
+    metal = (draw["tonnes"] * draw["grade"].fillna(0)).groupby(draw["drawpoint"]).sum()
+    tonnes = g["tonnes"].sum()
+    entry = ev[ev["kind"] == "dilution_entry"].set_index("drawpoint")
+    shut = ev[ev["kind"] == "shut_off"].set_index("drawpoint")
+    hang = ev[ev["kind"] == "hang_up"].groupby("drawpoint").size()
+    out = pd.DataFrame({"drawpoint": fp.ids, "cluster": fp.clusters})
+    out["tonnes"] = out["drawpoint"].map(tonnes).fillna(0.0)
+    out["mean_grade"] = out["drawpoint"].map(metal / tonnes.where(tonnes > 0))
+    out["pct_column"] = out["drawpoint"].map(g["pct_column"].max())
+    out["ped_pct"] = out["drawpoint"].map(entry["value"])
+    out["ped_shift"] = out["drawpoint"].map(entry["shift"]).astype("Int64")
+    out["shut_shift"] = out["drawpoint"].map(shut["shift"]).astype("Int64")
+    out["shut_reason"] = out["drawpoint"].map(shut["detail"]).fillna("")
+    out["hang_ups"] = out["drawpoint"].map(hang).fillna(0).astype(int)
+    return out

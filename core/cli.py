@@ -20,6 +20,27 @@ from .errors import EXIT_BAD_INPUT, CaseError, PluginError, SchedulerError
 EXIT_PLUGIN = 3
 
 
+def load_case_noting(path, overrides=None):
+    """`load_case`, with what the case reads right but a planner should hear about
+    (`inputs.notices`) printed to stderr as warnings."""
+    from .inputs.case import load_case
+    from .inputs.notices import drawpoint_notices
+
+    case = load_case(path, overrides)
+    _warn(case.path, drawpoint_notices(case), "drawpoints laid more than a third of a cell off")
+    return case
+
+
+SHOWN_WARNINGS = 5  # of one kind, then a count of the rest
+
+
+def _warn(path, lines: list[str], kind: str) -> None:
+    for line in lines[:SHOWN_WARNINGS]:
+        print(f"caveflow: warning: {path}: {line}", file=sys.stderr)
+    if len(lines) > SHOWN_WARNINGS:
+        print(f"caveflow: warning: {path}: ... and {len(lines) - SHOWN_WARNINGS} more {kind}", file=sys.stderr)
+
+
 def _print_summary(result, stream=sys.stdout) -> None:
     import pandas as pd
 
@@ -44,13 +65,22 @@ def _print_summary(result, stream=sys.stdout) -> None:
         print(f"PED: {len(peds)} of {len(s)} drawpoints diluted; mean {peds.mean():.1f} %, "
               f"std {peds.std(ddof=1) if len(peds) > 1 else 0:.1f} %, range {peds.min():.1f}-{peds.max():.1f} %",
               file=stream)
-    not_drawn = result.events.loc[result.events["kind"] == "not_drawn", "value"].sum()
-    print(f"shut off: {int((s['shut_shift'].notna()).sum())} of {len(s)} drawpoints; "
-          f"{not_drawn / 1e3:,.1f} kt scheduled after shut-off not drawn", file=stream)
+    events = result.events
+    not_drawn = events.loc[events["kind"] == "not_drawn", "value"].sum()
+    n_shut = int((s["shut_shift"].notna()).sum())
+    print(f"shut off: {n_shut} of {len(s)} drawpoints" + (f"; {not_drawn / 1e3:,.1f} kt scheduled after shut-off "
+          "not drawn" if n_shut else ""), file=stream)
+    hung = events[events["kind"] == "hang_up"]
+    if len(hung):
+        print(f"hung up: {hung['drawpoint'].nunique()} of {len(s)} drawpoints on {len(hung):,} drawpoint-shifts; "
+              f"{hung['value'].sum() / 1e3:,.1f} kt scheduled not drawn for want of rock that could flow "
+              "(a schedule beyond the column, or arches; `caveflow check` compares schedule and columns)",
+              file=stream)
     rec = achieved_recovery(result)
+    shut_part = (f"; at shut-off: dilution {rec['dilution_at_shutoff_pct']:.1f} %, extracted height "
+                 f"{rec['height_at_shutoff_m']:.1f} m (mean over shut drawpoints)" if n_shut else "")
     print(f"recovery: {rec['metal_recovery_pct']:.1f} % of the in-situ metal, {rec['ore_recovery_pct']:.1f} % of "
-          f"the ore tonnes; at shut-off: dilution {rec['dilution_at_shutoff_pct']:.1f} %, extracted height "
-          f"{rec['height_at_shutoff_m']:.1f} m (mean over shut drawpoints)", file=stream)
+          f"the ore tonnes{shut_part}", file=stream)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -75,11 +105,10 @@ def _early_rerun_writer(args: argparse.Namespace):
 
 def _run(args: argparse.Namespace, early) -> int:
     from .engine.simulate import simulate
-    from .inputs.case import load_case
     from .plugin.registry import load_registry
     from .reporting.outputs import write_outputs
 
-    case = load_case(args.case, args.set)
+    case = load_case_noting(args.case, args.set)
     if args.shifts is not None:
         if args.shifts < 1:
             raise CaseError(case.path, f"--shifts {args.shifts}: expected a whole number >= 1")
@@ -189,10 +218,9 @@ def _executor(args: argparse.Namespace):
 def cmd_compare(args: argparse.Namespace) -> int:
     from .analysis.compare import compare
     from .analysis.ensemble import run_ensemble
-    from .inputs.case import load_case
     from .reporting.compare_report import print_summary, write_comparison
 
-    case = load_case(args.case, args.set)
+    case = load_case_noting(args.case, args.set)
     recorded, rec_name = _recorded(case, args.recorded)
     if args.realisations < 1:
         raise CaseError(case.path, f"--realisations {args.realisations}: expected a whole number >= 1")
@@ -213,12 +241,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_strategies(args: argparse.Namespace) -> int:
-    from .inputs.case import load_case
     from .planning.strategies import read_study, run_study, summarise
     from .reporting.strategies_report import print_summary, write_study
 
     out = _out_folder(args.out)
-    case = load_case(args.case, args.set)
+    case = load_case_noting(args.case, args.set)
     study = read_study(args.strategies, case.config)
     if args.realisations is not None:
         if args.realisations < 2:
@@ -309,10 +336,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     import json
 
     from .analysis.calibrate import calibrate, fittable_parameters
-    from .inputs.case import load_case
     from .plugin.registry import load_registry
 
-    case = load_case(args.case, args.set)
+    case = load_case_noting(args.case, args.set)
     recorded, rec_name = _recorded(case, args.recorded)
     try:
         params = fittable_parameters(case, load_registry(), args.params.split(",") if args.params else None)
@@ -358,10 +384,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
     from .diagnosis.diagnose import diagnose
-    from .inputs.case import load_case
     from .reporting.diagnose_report import print_diagnosis, write_diagnosis
 
-    case = load_case(args.case, args.set)
+    case = load_case_noting(args.case, args.set)
     recorded, rec_name = _recorded(case, args.recorded)
     if args.realisations < 2:
         raise CaseError(case.path, f"--realisations {args.realisations}: the diagnosis needs 2 or more (it measures "
@@ -421,14 +446,33 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .engine.footprint import footprint_of
     from .engine.simulate import instantiate_rules
-    from .inputs.case import load_case
+    from .model.columns import column_tonnes
+    from .model.grid import GridState
     from .plugin.registry import load_registry
 
     t = time.perf_counter()
-    case = load_case(args.case, args.set)
+    case = load_case_noting(args.case, args.set)
     rules = instantiate_rules(case, load_registry())
     nx, ny, nz = case.geometry.shape
+    # a schedule that asks a drawpoint for more than its column holds will hang it up
+    grid = GridState.from_block_model(case.block_model)
+    codes = np.array([grid.material_code(m) for m in case.config["dilution_materials"]], np.int64)
+    fp = footprint_of(case, grid, codes)
+    holds = dict(zip(fp.ids, column_tonnes(grid, fp.influence, fp.level), strict=True))
+    asked = case.schedule.groupby("drawpoint")["tonnes"].sum()
+    over = [f"drawpoint '{dp}': the schedule asks for {t_asked:,.0f} t, more than its column holds "
+            f"({holds[str(dp)]:,.0f} t above its level in its area of influence); it will hang up unless "
+            "its neighbours' rock comes to it" for dp, t_asked in asked.items()
+            if t_asked > holds.get(str(dp), np.inf) * (1 + 1e-9)]
+    _warn(case.path, over, "drawpoints asked for more than their columns hold")
+    if over:
+        total = sum(holds.values())
+        print(f"caveflow: warning: {case.path}: the schedule asks for {asked.sum():,.0f} t in all; the "
+              f"drawpoints' columns hold {total:,.0f} t", file=sys.stderr)
     print(f"{case.path}: valid. Grid {nx} x {ny} x {nz} cells of {case.geometry.cell_size} m; "
           f"{len(case.drawpoints)} drawpoints; {len(case.schedule)} schedule rows over "
           f"{case.schedule['shift'].nunique()} shifts; rules: {', '.join(r.name for r in rules) or 'none'} "

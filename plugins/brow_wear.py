@@ -12,7 +12,7 @@ Here, before each shift, a drawpoint in scope has the width
 
 where w0 is its width in the drawpoints table (or `flow.drawpoint_width`). Its opening is
 every cell of its extraction level whose centre lies within the square of side w (as in
-`footprint.opening_cells`). Cells that join the opening and were `solid` (a pillar or brow
+`model.openings.square_cells`, never less than the opening as laid). Cells that join the opening and were `solid` (a pillar or brow
 left in the block model) turn granular: the worn rock joins the flow with its own in-situ
 identity. Each time an opening gains cells a `brow_worn` event records the new width (m).
 Only the worn drawpoints change directly; neighbours feel it through their shared flow.
@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from caveflow.core.model.grid import GRANULAR, SOLID
-from caveflow.core.model.openings import opening_cells
+from caveflow.core.model.openings import square_cells
 from caveflow.core.plugin.hookspecs import hookimpl
 from caveflow.core.plugin.rules import DiagnosisHints, Parameter, RuleSet
 from caveflow.core.plugin.scope import nearest_drawpoints, scope_option
@@ -67,6 +67,7 @@ class BrowWear(RuleSet):
         fp = run.footprint
         self.in_scope = self.settings["scope"].drawpoints(run, self.name)
         self.initial = fp.width.copy()
+        self.laid = [o[o >= 0].copy() for o in fp.openings]  # the openings as laid
         geom = run.grid.geometry
         dx, dy, _ = geom.cell_size
         widest = max(self["max_width_m"], float(fp.width.max()))
@@ -97,7 +98,9 @@ class BrowWear(RuleSet):
         geom = run.grid.geometry
         for d in np.flatnonzero(wider & (grown >= self.next_change - 1e-9)):
             self.next_change[d] = self._next_change(geom, d, grown[d])
-            cells = opening_cells(geom, float(self.x[d]), float(self.y[d]), grown[d], int(fp.level[d]))
+            # worn evenly on every side, and never smaller than the opening as laid
+            square = square_cells(geom, float(self.x[d]), float(self.y[d]), grown[d], int(fp.level[d]))
+            cells = np.union1d(self.laid[d], square)
             if len(cells) == (fp.openings[d] >= 0).sum():
                 continue
             flat_state = run.grid.state.reshape(-1)

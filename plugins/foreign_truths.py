@@ -34,7 +34,7 @@ import numba
 import numpy as np
 
 from caveflow.core.model.grid import AIR, GRANULAR, SOLID
-from caveflow.core.model.openings import opening_cells, rectangle_cells
+from caveflow.core.model.openings import rectangle_cells, square_cells
 from caveflow.core.plugin.hookspecs import hookimpl
 from caveflow.core.plugin.rules import Parameter, RuleSet
 from caveflow.core.plugin.scope import scope_option
@@ -99,7 +99,7 @@ class BrowSteps(_Opening):
         n = min(int(self["steps"]), int(run.cum_tonnes[d] / 1000.0 / self["kt_per_step"]))
         width = self.initial[d] + n * self["step_m"]
         run.footprint.width[d] = width
-        return opening_cells(run.grid.geometry, float(self.x[d]), float(self.y[d]), width,
+        return square_cells(run.grid.geometry, float(self.x[d]), float(self.y[d]), width,
                              int(run.footprint.level[d]))
 
 

@@ -24,7 +24,8 @@ import pandas as pd
 
 from ..errors import CaseError
 from ..model.grid import GridGeometry
-from .tables import BLOCK_MODEL_COLUMNS, ColumnSpec, coerce_column, resolve_columns
+from .reading import PLAUSIBLE_DENSITY, Reading, density_hint
+from .tables import BLOCK_MODEL_COLUMNS, ColumnSpec, coerce_column, csv_dialect, resolve_columns
 
 CHUNK_ROWS = 2_000_000
 
@@ -54,13 +55,17 @@ def _chunks(path: Path, columns: list[str] | None) -> Iterator[tuple[int, pd.Dat
     suffix = path.suffix.lower()
     try:
         if suffix == ".csv":
+            dialect = csv_dialect(path)
             # `with`: a reader left by an error in the caller is closed when the generator is
             with pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True,
-                             chunksize=CHUNK_ROWS, usecols=columns) as reader:
+                             chunksize=CHUNK_ROWS, usecols=columns, sep=dialect["sep"],
+                             encoding=dialect["encoding"]) as reader:
                 offset = 0
                 for chunk in reader:
                     chunk.columns = [str(c).strip() for c in chunk.columns]
-                    yield offset, chunk.reset_index(drop=True)
+                    chunk = chunk.reset_index(drop=True)
+                    chunk.attrs["decimal"] = dialect["decimal"]
+                    yield offset, chunk
                     offset += len(chunk)
             return
         if suffix in (".parquet", ".pq"):
@@ -84,7 +89,9 @@ def _header(path: Path) -> list[str]:
     suffix = path.suffix.lower()
     try:
         if suffix == ".csv":
-            return [str(c).strip() for c in pd.read_csv(path, dtype=str, nrows=0, skipinitialspace=True).columns]
+            dialect = csv_dialect(path)
+            return [str(c).strip() for c in pd.read_csv(path, dtype=str, nrows=0, skipinitialspace=True,
+                                                        sep=dialect["sep"], encoding=dialect["encoding"]).columns]
         if suffix in (".parquet", ".pq"):
             import pyarrow.parquet as pq
 
@@ -95,12 +102,23 @@ def _header(path: Path) -> list[str]:
 
 
 def _number(path: Path, chunk: pd.DataFrame, offset: int, spec: ColumnSpec, source: str) -> np.ndarray:
-    return coerce_column(path, chunk[source], spec, source, offset).to_numpy(np.float64)
+    return coerce_column(path, chunk[source], spec, source, offset,
+                         decimal=chunk.attrs.get("decimal", ".")).to_numpy(np.float64)
 
 
 def read_block_model(path: Path, mapping: Mapping[str, str] | None,
-                     cell_size: tuple[float, float, float] | None, default_density: float) -> BlockModel:
-    """Read and check the block model at `path` into a `BlockModel` (see the module docstring)."""
+                     cell_size: tuple[float, float, float] | None, default_density: float, *,
+                     reading: Reading | None = None, fill_missing: str | None = None,
+                     rotation: Rotation | None = None) -> BlockModel:
+    """Read and check the block model at `path` into a `BlockModel` (see the module docstring).
+    `cell_size` (m) and `default_density` (t/m3) are already in caveflow's units; the table's
+    coordinates and densities are converted by `reading`'s units. With `fill_missing`, cells of
+    the grid that the table leaves out (an export without the air above the topography) are
+    that material, grade 0, at the default density; without it, a missing cell is an error.
+    With `rotation`, centroids are in the mine's coordinates and the model's axes turned from
+    them (`Rotation`): they are laid on the grid in the model's own frame."""
+    reading = reading or Reading()
+    length, density = reading.factor("length"), reading.factor("density")
     header = _header(path)
     source = resolve_columns(path, header, BLOCK_MODEL_COLUMNS, mapping, what="block model")
     specs = {s.name: s for s in BLOCK_MODEL_COLUMNS}
@@ -110,9 +128,8 @@ def read_block_model(path: Path, mapping: Mapping[str, str] | None,
     unique: list[np.ndarray] = [np.zeros(0)] * 3
     n_rows = 0
     for offset, chunk in _chunks(path, xyz):
-        for axis, name in enumerate("xyz"):
-            values = pd.unique(_number(path, chunk, offset, specs[name], source[name]))  # hashing: O(rows)
-            unique[axis] = np.union1d(unique[axis], values)
+        for axis, values in enumerate(_coords(path, chunk, offset, specs, source, length, rotation)):
+            unique[axis] = np.union1d(unique[axis], pd.unique(values))  # hashing: O(rows)
         n_rows = offset + len(chunk)
     if n_rows == 0:
         raise CaseError(path, "the block model has no rows")
@@ -149,16 +166,18 @@ def read_block_model(path: Path, mapping: Mapping[str, str] | None,
     wanted = list(dict.fromkeys(source.values()))
     for offset, chunk in _chunks(path, wanted):
         idx = []
-        for axis, name in enumerate("xyz"):
-            values = _number(path, chunk, offset, specs[name], source[name])
+        for axis, (name, values) in enumerate(zip("xyz", _coords(path, chunk, offset, specs, source, length, rotation),
+                                                  strict=True)):
             steps = (values - geom.origin[axis]) / geom.cell_size[axis]
             k = np.round(steps)
             off = np.abs(steps - k) > 1e-3
             if off.any():
                 r = int(np.flatnonzero(off)[0])
-                raise CaseError(path, f"centroid {name} = {values[r]} is off the grid (cells start at "
-                                f"{geom.origin[axis]} with spacing {geom.cell_size[axis]} m): the grid must "
-                                "be regular", row=offset + r + 1, column=source[name])
+                turned = " in the model's frame (grid.rotation_deg)" if rotation is not None and axis < 2 else ""
+                raise CaseError(path, f"centroid {name} = {values[r]:g}{turned} is off the grid (cells start at "
+                                f"{geom.origin[axis]:g} with spacing {geom.cell_size[axis]:g} m): the grid must "
+                                "be regular; a model whose axes are turned from the coordinates (a mine grid) "
+                                "needs grid.origin and grid.rotation_deg", row=offset + r + 1, column=source[name])
             idx.append(k.astype(np.int64))
         flat = geom.flat_index(*idx)
         g = _number(path, chunk, offset, specs["grade"], source["grade"])
@@ -168,12 +187,20 @@ def read_block_model(path: Path, mapping: Mapping[str, str] | None,
             raise CaseError(path, f"grade {g[r]} is negative: expected >= 0", row=offset + r + 1,
                             column=source["grade"])
         if "density" in source:
-            rho = _number(path, chunk, offset, specs["density"], source["density"])
+            given = _number(path, chunk, offset, specs["density"], source["density"])
+            rho = given * density
             bad = rho <= 0
             if bad.any():
                 r = int(np.flatnonzero(bad)[0])
-                raise CaseError(path, f"density {rho[r]} t/m3: expected > 0", row=offset + r + 1,
-                                column=source["density"])
+                raise CaseError(path, f"density {given[r]:g} {reading.units['density']}: expected > 0",
+                                row=offset + r + 1, column=source["density"])
+            lo, hi = PLAUSIBLE_DENSITY
+            odd = (rho < lo) | (rho > hi)
+            if odd.any():
+                r = int(np.flatnonzero(odd)[0])
+                raise CaseError(path, f"density {given[r]:g} {reading.units['density']} is {rho[r]:g} t/m3, not "
+                                f"a rock density ({lo:g}-{hi:g} t/m3){density_hint(float(given[r]), reading)}",
+                                row=offset + r + 1, column=source["density"])
             m = rho * volume
         local, uniques = _material_codes(path, chunk[source["material"]], specs["material"],
                                          source["material"], offset)
@@ -200,12 +227,21 @@ def read_block_model(path: Path, mapping: Mapping[str, str] | None,
         if per_cell:
             mass[flat] = m
         del chunk, local, flat, earlier
-    if n_rows != n or not present.all():
+    if (n_rows != n or not present.all()) and fill_missing is not None:
+        if fill_missing not in codes:
+            codes[fill_missing] = len(codes)
+        missing = ~present
+        material[missing] = codes[fill_missing]
+        grade[missing] = 0.0
+        if per_cell:
+            mass[missing] = default_density * volume
+    elif n_rows != n or not present.all():
         x, y, z = geom.centre(int(np.flatnonzero(~present)[0]))
         nx, ny, nz = geom.shape
         raise CaseError(path, f"the grid is incomplete: no row for the cell centred at "
                         f"x={x:g}, y={y:g}, z={z:g}; a {nx} x {ny} x {nz} grid over the "
-                        f"bounding box needs {n} rows, found {n_rows}")
+                        f"bounding box needs {n} rows, found {n_rows} (an export that leaves out the air "
+                        "above the topography: set grid.fill_missing = \"air\")")
     del present
     # codes in sorted order of the names, so a case's codes do not depend on row order
     names_sorted = sorted(codes)
@@ -215,6 +251,31 @@ def read_block_model(path: Path, mapping: Mapping[str, str] | None,
     if not np.array_equal(remap[: len(codes)], np.arange(len(codes))):
         material = remap[material]
     return BlockModel(path, geom, names_sorted, material, grade, mass)
+
+
+@dataclass(frozen=True)
+class Rotation:
+    """A block model whose axes are turned from the mine's coordinates: its x axis points
+    `degrees` counter-clockwise from the coordinates' x axis (east), about `origin` (x, y, m).
+    `to_model` gives (x, y) in the model's own frame, where the cells are a regular grid."""
+
+    origin: tuple[float, float]
+    degrees: float
+
+    def to_model(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = np.radians(self.degrees)
+        dx, dy = np.asarray(x, float) - self.origin[0], np.asarray(y, float) - self.origin[1]
+        # rounded to a micrometre: the turn's rounding must not split one row of centroids in two
+        return (np.round(dx * np.cos(a) + dy * np.sin(a), 6), np.round(-dx * np.sin(a) + dy * np.cos(a), 6))
+
+
+def _coords(path: Path, chunk: pd.DataFrame, offset: int, specs, source, length: float,
+            rotation: Rotation | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A chunk's centroids in metres, in the model's frame."""
+    x, y, z = (_number(path, chunk, offset, specs[a], source[a]) * length for a in "xyz")
+    if rotation is not None:
+        x, y = rotation.to_model(x, y)
+    return x, y, z
 
 
 def _material_codes(path: Path, col: pd.Series, spec: ColumnSpec, shown: str,

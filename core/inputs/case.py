@@ -40,7 +40,9 @@ import pandas as pd
 
 from ..errors import CaseError
 from ..model.grid import AIR_MATERIAL, SOLID_MATERIAL, GridGeometry
-from .block_model import BlockModel, read_block_model
+from .block_model import BlockModel, Rotation, read_block_model
+from .periods import check_schedule_config, expand_periods
+from .reading import PLAUSIBLE_DENSITY, Reading, density_hint, reading_of
 from .tables import (
     ROW,
     check_references,
@@ -54,12 +56,16 @@ DEFAULTS: dict[str, Any] = {
     "name": "",
     "description": "",
     "seed": 0,
+    "timezone": None,
     "dilution_materials": [],
-    "tables": {"block_model": None, "drawpoints": None, "schedule": None, "recorded": None},
+    "tables": {"block_model": None, "drawpoints": None, "schedule": None, "recorded": None, "date_format": None,
+               "missing_values": None},
+    "units": {"length": "m", "density": "t/m3", "mass": "t"},
     "columns": {"block_model": {}, "drawpoints": {}, "schedule": {}, "recorded": {}},
-    "grid": {"cell_size": None, "default_density": 2.0},
+    "grid": {"cell_size": None, "default_density": 2.0, "fill_missing": None, "origin": None, "rotation_deg": None},
     "flow": {"n": 2.0, "drawpoint_width": None, "influence_radius": None},
     "shifts": {"hours": 8.0},
+    "schedule": {"period": "shift", "shifts_per_day": None, "profile": None},
     "dilution_entry": {"threshold_pct": 10.0, "window_shifts": 1},
     "shut_off": {"cutoff_grade": None, "dilution_limit_pct": None, "max_pct_column": None,
                  "window_shifts": 1, "min_pct_column": 0.0, "economic": False, "tolerance_shifts": 1},
@@ -173,11 +179,16 @@ def resolve_config(path: Path, raw: Mapping[str, Any]) -> dict[str, Any]:
         if (lo is not None and v < lo) or (hi is not None and v > hi):
             raise CaseError(path, f"{section}.{key} = {v} is outside [{lo}, {hi}]", column=f"{section}.{key}")
 
-    number("grid", "default_density", 0.1, 10)
+    number("grid", "default_density", 0, None)
+    fill = config["grid"]["fill_missing"]
+    if fill is not None and (not isinstance(fill, str) or not fill.strip()):
+        raise CaseError(path, f"grid.fill_missing must name a material (e.g. \"air\"), got {fill!r}",
+                        column="grid.fill_missing")
     number("flow", "n", 0, 50)
     number("flow", "drawpoint_width", 0.01, 1e4, optional=True)
     number("flow", "influence_radius", 0.01, 1e6, optional=True)
     number("shifts", "hours", 0.01, 1e4)
+    check_schedule_config(path, config)
     number("dilution_entry", "threshold_pct", 0, 100)
     number("dilution_entry", "window_shifts", 1, 1e6, integer=True)
     number("shut_off", "cutoff_grade", 0, None, optional=True)
@@ -238,8 +249,8 @@ def read_config(path: str | Path, overrides: list[str] | None = None) -> tuple[P
 
 # the parts of a configuration that the tables are read with: where two configurations agree
 # on these, their tables are the same (`CaseTables.key`)
-TABLE_INPUTS = ("tables", "columns")
-GRID_TABLE_INPUTS = ("cell_size", "default_density")
+TABLE_INPUTS = ("tables", "columns", "units", "timezone", "schedule", "shifts")
+GRID_TABLE_INPUTS = ("cell_size", "default_density", "fill_missing", "origin", "rotation_deg")
 
 
 @dataclass
@@ -258,7 +269,7 @@ class CaseTables:
         """What the tables depend on: the configuration's table inputs and each named file's
         size and modification time (so an edited file is read again)."""
         files = {}
-        for name in sorted(config["tables"]):
+        for name in sorted(k for k in config["tables"] if k not in ("date_format", "missing_values")):
             named = config["tables"][name]
             for i, n in enumerate(named if isinstance(named, list) else [named]):
                 f = toml_path.parent / str(n)
@@ -274,24 +285,60 @@ def read_tables(toml_path: Path, config: dict[str, Any]) -> CaseTables:
     (the dilution materials are checked by `assemble_case`, as they are configuration)."""
     folder = toml_path.parent
     cols = config["columns"]
+    reading = reading_of(toml_path, config)
+    length, density = reading.factor("length"), reading.factor("density")
     bm_path = folder / config["tables"]["block_model"]
-    cell_size = tuple(config["grid"]["cell_size"]) if config["grid"]["cell_size"] else None
-    bm = read_block_model(bm_path, cols["block_model"], cell_size, config["grid"]["default_density"])
+    cell_size = tuple(c * length for c in config["grid"]["cell_size"]) if config["grid"]["cell_size"] else None
+    default_density = check_density(toml_path, config["grid"]["default_density"] * density, reading,
+                                    "grid.default_density", config["grid"]["default_density"])
+    rotation = rotation_of(toml_path, config, length)
+    bm = read_block_model(bm_path, cols["block_model"], cell_size, default_density, reading=reading,
+                          fill_missing=config["grid"]["fill_missing"], rotation=rotation)
 
     dp_path = folder / config["tables"]["drawpoints"]
-    dps = read_drawpoints(dp_path, cols["drawpoints"])
+    dps = read_drawpoints(dp_path, cols["drawpoints"], reading)
+    if rotation is not None:  # given in the mine's coordinates, as the block model
+        dps["x_mine"], dps["y_mine"] = dps["x"], dps["y"]
+        dps["x"], dps["y"] = rotation.to_model(dps["x"].to_numpy(), dps["y"].to_numpy())
     check_drawpoints_inside(dp_path, dps, bm.geometry)
 
     sched_path = folder / config["tables"]["schedule"]
-    schedule = read_schedule(sched_path, cols["schedule"])
+    schedule = expand_periods(sched_path, read_schedule(sched_path, cols["schedule"], reading), config)
     check_references(sched_path, schedule, "drawpoint", set(dps["id"]), "drawpoint")
 
     recorded = None
     if config["tables"].get("recorded"):
         named = config["tables"]["recorded"]
         recorded = read_recordings([folder / str(n) for n in (named if isinstance(named, list) else [named])],
-                                   cols["recorded"], set(dps["id"]))
+                                   cols["recorded"], set(dps["id"]), reading)
     return CaseTables(bm, dps, schedule, recorded)
+
+
+def rotation_of(path: Path, config: dict[str, Any], length: float) -> Rotation | None:
+    """The block model's turn from the mine's coordinates (`grid.origin` in the case's length
+    unit, `grid.rotation_deg`), or None when the case gives neither."""
+    origin, deg = config["grid"]["origin"], config["grid"]["rotation_deg"]
+    if origin is None and deg is None:
+        return None
+    if deg is None or isinstance(deg, bool) or not isinstance(deg, int | float):
+        raise CaseError(path, f"grid.rotation_deg must be a number of degrees, got {deg!r}", column="grid.rotation_deg")
+    origin = origin if origin is not None else [0.0, 0.0]
+    if not (isinstance(origin, list) and len(origin) == 2 and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in origin)):
+        raise CaseError(path, f"grid.origin must be [x, y], the point the model turns about, got {origin!r}",
+                        column="grid.origin")
+    return Rotation((float(origin[0]) * length, float(origin[1]) * length), float(deg))
+
+
+def check_density(path: Path, value_t_m3: float, reading: Reading, key: str, given: float) -> float:
+    """`value_t_m3` if it is a plausible rock density (t/m3), else a CaseError with a hint at
+    the unit the number may be in."""
+    lo, hi = PLAUSIBLE_DENSITY
+    if lo <= value_t_m3 <= hi:
+        return value_t_m3
+    hint = density_hint(given, reading)
+    raise CaseError(path, f"{key} = {given:g} {reading.units['density']} is {value_t_m3:g} t/m3, not a rock "
+                    f"density ({lo:g}-{hi:g} t/m3){hint}", column=key)
 
 
 def check_dilution_materials(toml_path: Path, config: dict[str, Any], bm: BlockModel) -> None:

@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import CaseError
+from .reading import Reading, parse_dates
 
 ROW = "_row"
 
@@ -25,12 +26,14 @@ ROW = "_row"
 @dataclass(frozen=True)
 class ColumnSpec:
     """A contract column: its name, kind (`float`, `int`, `str`, `date`), whether required,
-    and whether a cell may be empty (`missing`: the value was not measured that row, NaN)."""
+    whether a cell may be empty (`missing`: the value was not measured that row, NaN), and
+    the kind of unit its numbers are in (`reading.UNIT_KINDS`: converted at reading)."""
 
     name: str
     kind: str
     required: bool = True
     missing: bool = False
+    unit: str | None = None
 
 
 # what a spreadsheet, a database export or pandas writes for "no value" in a numeric cell
@@ -47,16 +50,16 @@ BLOCK_MODEL_COLUMNS = (
 )
 DRAWPOINT_COLUMNS = (
     ColumnSpec("id", "str"),
-    ColumnSpec("x", "float"),
-    ColumnSpec("y", "float"),
-    ColumnSpec("z", "float"),
-    ColumnSpec("width", "float", required=False),
+    ColumnSpec("x", "float", unit="length"),
+    ColumnSpec("y", "float", unit="length"),
+    ColumnSpec("z", "float", unit="length"),
+    ColumnSpec("width", "float", required=False, unit="length"),
     ColumnSpec("cluster", "str", required=False),
 )
 SCHEDULE_COLUMNS = (
     ColumnSpec("shift", "int"),
     ColumnSpec("drawpoint", "str"),
-    ColumnSpec("tonnes", "float"),
+    ColumnSpec("tonnes", "float", unit="mass"),
     ColumnSpec("date", "date", required=False),
 )
 # a mine assays some shifts and reads dilution on every shift: a value left empty in a row was
@@ -65,18 +68,63 @@ RECORDED_VALUES = ("grade", "dilution_pct", "tonnes")
 RECORDED_COLUMNS = (
     ColumnSpec("shift", "int"),
     ColumnSpec("drawpoint", "str"),
-    *(ColumnSpec(name, "float", required=False, missing=True) for name in RECORDED_VALUES),
+    *(ColumnSpec(name, "float", required=False, missing=True, unit="mass" if name == "tonnes" else None)
+      for name in RECORDED_VALUES),
 )
 
 
+def csv_dialect(path: Path) -> dict[str, str]:
+    """How a CSV file is written, from its first bytes: `encoding` (UTF-8, with or without a
+    byte-order mark, else Windows-1252 as spreadsheets on Windows save), `sep` (the commonest
+    of `,` `;` and tab in the header line) and `decimal` (`,` in a file separated by `;`, as
+    European spreadsheets write numbers; else `.`)."""
+    head = path.read_bytes()[:65536]
+    if head.startswith(b"\xef\xbb\xbf"):
+        encoding = "utf-8-sig"
+    else:
+        try:
+            head.decode("utf-8")
+            encoding = "utf-8"
+        except UnicodeDecodeError as exc:
+            encoding = "utf-8" if exc.start > len(head) - 4 else "cp1252"  # a character cut at the 64 KB mark
+    first = head.decode(encoding if encoding != "utf-8-sig" else "utf-8", errors="replace").lstrip("\ufeff")
+    first = first.splitlines()[0] if first.strip() else ""
+    sep = max((",", ";", "\t"), key=lambda s: (first.count(s), s == ","))
+    return {"encoding": encoding, "sep": sep, "decimal": "," if sep == ";" else "."}
+
+
+NEGATIVE_HINT = " (if a number such as -99 marks a value not measured, list it in tables.missing_values)"
+
+
+def check_header(path: Path, dialect: dict[str, str]) -> None:
+    """A column named twice in a CSV's header is an error (a reader would rename one copy and
+    take the other, silently)."""
+    import csv
+
+    with open(path, newline="", encoding=dialect["encoding"]) as fh:
+        header = next(csv.reader(fh, delimiter=dialect["sep"]), [])
+    seen: dict[str, int] = {}
+    for i, name in enumerate(h.strip().lower() for h in header):
+        if name and name in seen:
+            raise CaseError(path, f"the header names column '{header[i].strip()}' twice (columns {seen[name] + 1} "
+                            f"and {i + 1}): which one is meant cannot be told", column=header[i].strip())
+        seen[name] = i
+
+
 def read_raw(path: Path) -> pd.DataFrame:
-    """Read a CSV or Parquet file as it is, every CSV column as text (types are checked later)."""
+    """Read a CSV or Parquet file as it is, every CSV column as text (types are checked later);
+    a CSV's dialect (`csv_dialect`) goes in `attrs["decimal"]` for the numbers."""
     if not path.exists():
         raise CaseError(path, "file not found (named in case.toml)")
     suffix = path.suffix.lower()
     try:
         if suffix == ".csv":
-            return pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
+            dialect = csv_dialect(path)
+            check_header(path, dialect)
+            df = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True,
+                             sep=dialect["sep"], encoding=dialect["encoding"])
+            df.attrs["decimal"] = dialect["decimal"]
+            return df
         if suffix in (".parquet", ".pq"):
             return pd.read_parquet(path)
     except (ValueError, OSError, pd.errors.ParserError) as exc:
@@ -88,12 +136,13 @@ def _first_bad(mask: np.ndarray) -> int:
     return int(np.flatnonzero(mask)[0])
 
 
-def coerce_column(path: Path, raw: pd.Series, spec: ColumnSpec, shown: str, offset: int = 0) -> pd.Series:
+def coerce_column(path: Path, raw: pd.Series, spec: ColumnSpec, shown: str, offset: int = 0, *,
+                  decimal: str = ".", missing_values: frozenset[str] = frozenset()) -> pd.Series:
     """Convert one column to its contract type; name the first row that does not convert.
 
     `offset` is the number of data rows before `raw` in the file (for chunked reading)."""
     try:
-        return _coerce(path, raw, spec, shown)
+        return _coerce(path, raw, spec, shown, decimal=decimal, missing_values=missing_values)
     except CaseError as exc:
         if offset and exc.row is not None:
             raise CaseError(exc.path, exc.message, row=exc.row + offset, column=exc.column) from None
@@ -128,7 +177,23 @@ def resolve_columns(path: Path, header: list[str], specs: tuple[ColumnSpec, ...]
     return found
 
 
-def _coerce(path: Path, raw: pd.Series, spec: ColumnSpec, shown: str) -> pd.Series:
+THOUSANDS = {".": r"^[+-]?\d{1,3}(?:,\d{3})+(?:\.\d+)?$", ",": r"^[+-]?\d{1,3}(?:\.\d{3})+(?:,\d+)?$"}
+
+
+def _numeric_text(text: pd.Series, decimal: str) -> pd.Series:
+    """Numbers as a spreadsheet writes them, in Python's form: thousands separators dropped
+    where a cell is grouped in threes (`1,234.5`, or `1.234,5` with a decimal comma), and a
+    decimal comma made a point."""
+    grouped = text.str.match(THOUSANDS[decimal])
+    if grouped.any():
+        text = text.where(~grouped, text.str.replace("," if decimal == "." else ".", "", regex=False))
+    if decimal == ",":
+        text = text.str.replace(",", ".", regex=False)
+    return text
+
+
+def _coerce(path: Path, raw: pd.Series, spec: ColumnSpec, shown: str, dates: tuple[str | None, str | None]
+            = (None, None), decimal: str = ".", missing_values: frozenset[str] = frozenset()) -> pd.Series:
     """Convert one column to its contract type; name the first row that does not convert."""
     if spec.kind == "str":
         values = raw.astype(str).str.strip()
@@ -139,16 +204,21 @@ def _coerce(path: Path, raw: pd.Series, spec: ColumnSpec, shown: str) -> pd.Seri
                             row=i + 1, column=shown)
         return values
     if spec.kind == "date":
-        values = pd.to_datetime(raw, errors="coerce")
-        bad = values.isna().to_numpy() & (raw.astype(str).str.strip() != "").to_numpy()
-        if bad.any():
-            i = _first_bad(bad)
-            raise CaseError(path, f"'{raw.iloc[i]}' is not a date (expected e.g. 2021-03-04 or "
-                            "2021-03-04T08:00)", row=i + 1, column=shown)
-        return values
-    text = raw.astype(str).str.strip() if raw.dtype == object else raw
+        return parse_dates(path, raw, shown, *dates)
+    as_text = raw.dtype == object or pd.api.types.is_string_dtype(raw.dtype)
+    text = raw.astype(str).str.strip() if as_text else raw
+    if as_text:
+        text = _numeric_text(text, decimal)
+    declared = (text.astype(str).str.strip().isin(missing_values).to_numpy() if missing_values
+                else np.zeros(len(text), bool))
     values = pd.to_numeric(text, errors="coerce")
-    bad = values.isna().to_numpy()
+    if declared.any():
+        if not spec.missing:
+            i = _first_bad(declared)
+            raise CaseError(path, f"'{raw.iloc[i]}' is a missing value (tables.missing_values) in {spec.name}, "
+                            "which needs a value on every row", row=i + 1, column=shown)
+        values = values.mask(declared)
+    bad = values.isna().to_numpy() & ~declared
     if spec.missing:
         absent = raw.isna().to_numpy() | text.astype(str).str.strip().str.lower().isin(MISSING_TEXT).to_numpy()
         bad = bad & ~absent
@@ -174,6 +244,8 @@ def read_table(
     mapping: Mapping[str, str] | None = None,
     *,
     what: str,
+    reading: Reading | None = None,
+    table: str = "",
 ) -> pd.DataFrame:
     """Read `path` and return its contract columns, typed, plus the `_row` column.
 
@@ -185,10 +257,16 @@ def read_table(
     raw.columns = [str(c).strip() for c in raw.columns]
     known = {s.name for s in specs}
     source = resolve_columns(path, list(raw.columns), specs, mapping, what=what)
+    reading = reading or Reading()
+    dates = (reading.date_format(table), reading.timezone)
+    decimal = raw.attrs.get("decimal", ".")
     out = pd.DataFrame(index=raw.index)
     for spec in specs:
         if spec.name in source:
-            out[spec.name] = _coerce(path, raw[source[spec.name]], spec, source[spec.name])
+            out[spec.name] = _coerce(path, raw[source[spec.name]], spec, source[spec.name], dates, decimal,
+                                     reading.missing_values)
+            if spec.unit is not None and reading.factor(spec.unit) != 1.0:
+                out[spec.name] = out[spec.name] * reading.factor(spec.unit)
             out.attrs.setdefault("source_columns", {})[spec.name] = source[spec.name]
     used = set(out.attrs.get("source_columns", {}).values())
     for c in raw.columns:
@@ -214,9 +292,10 @@ def fail_at(path: Path, df: pd.DataFrame, mask: np.ndarray, column: str, message
                         row=int(df[ROW].iloc[i]), column=source_column(df, column))
 
 
-def read_drawpoints(path: Path, mapping: Mapping[str, str] | None = None) -> pd.DataFrame:
+def read_drawpoints(path: Path, mapping: Mapping[str, str] | None = None, reading: Reading | None = None
+                    ) -> pd.DataFrame:
     """Drawpoints: unique ids, plan position and extraction level, optional width and cluster."""
-    df = read_table(path, DRAWPOINT_COLUMNS, mapping, what="drawpoints table")
+    df = read_table(path, DRAWPOINT_COLUMNS, mapping, what="drawpoints table", reading=reading, table="drawpoints")
     dup = df["id"].duplicated().to_numpy()
     if dup.any():
         i = _first_bad(dup)
@@ -228,9 +307,10 @@ def read_drawpoints(path: Path, mapping: Mapping[str, str] | None = None) -> pd.
     return df
 
 
-def read_schedule(path: Path, mapping: Mapping[str, str] | None = None) -> pd.DataFrame:
+def read_schedule(path: Path, mapping: Mapping[str, str] | None = None, reading: Reading | None = None
+                  ) -> pd.DataFrame:
     """Draw schedule: shifts >= 0, non-decreasing in the file; tonnes finite and >= 0."""
-    df = read_table(path, SCHEDULE_COLUMNS, mapping, what="draw schedule")
+    df = read_table(path, SCHEDULE_COLUMNS, mapping, what="draw schedule", reading=reading, table="schedule")
     shifts = df["shift"].to_numpy()
     fail_at(path, df, shifts < 0, "shift", "shift {value} is negative: expected an index >= 0")
     back = np.zeros(len(df), bool)
@@ -252,14 +332,15 @@ def read_schedule(path: Path, mapping: Mapping[str, str] | None = None) -> pd.Da
     return df
 
 
-def read_recorded(path: Path, mapping: Mapping[str, str] | None = None) -> pd.DataFrame:
+def read_recorded(path: Path, mapping: Mapping[str, str] | None = None, reading: Reading | None = None
+                  ) -> pd.DataFrame:
     """Recordings: sparse measured grade / dilution % / tonnes per (shift, drawpoint).
 
     An empty cell (`""`, `NA`, `nan`, ...) is a value not measured that row. Rows of one
     (shift, drawpoint) are merged, so grade and dilution kept on rows of their own (different
     cadences in one file) read as one record; two different values of one measurement for
     the same (shift, drawpoint) are an error naming the later row."""
-    df = read_table(path, RECORDED_COLUMNS, mapping, what="recordings")
+    df = read_table(path, RECORDED_COLUMNS, mapping, what="recordings", reading=reading, table="recorded")
     present = [c for c in RECORDED_VALUES if c in df]
     if not present:
         raise CaseError(path, f"the recordings have none of the measured columns {list(RECORDED_VALUES)}; "
@@ -269,21 +350,22 @@ def read_recorded(path: Path, mapping: Mapping[str, str] | None = None) -> pd.Da
     fail_at(path, df, df["shift"].to_numpy() < 0, "shift", "shift {value} is negative: expected an index >= 0")
     if "dilution_pct" in df:
         d = df["dilution_pct"].to_numpy()
-        fail_at(path, df, (d < 0) | (d > 100), "dilution_pct", "dilution {value} %: expected 0 to 100")
+        fail_at(path, df, (d < 0) | (d > 100), "dilution_pct", "dilution {value} %: expected 0 to 100" + NEGATIVE_HINT)
     if "grade" in df:
-        fail_at(path, df, df["grade"].to_numpy() < 0, "grade", "grade {value}: expected >= 0")
+        fail_at(path, df, df["grade"].to_numpy() < 0, "grade", "grade {value}: expected >= 0" + NEGATIVE_HINT)
     if "tonnes" in df:
-        fail_at(path, df, df["tonnes"].to_numpy() < 0, "tonnes", "tonnes {value}: expected >= 0")
+        fail_at(path, df, df["tonnes"].to_numpy() < 0, "tonnes", "tonnes {value}: expected >= 0" + NEGATIVE_HINT)
     return merge_recordings([(path, df)])
 
 
-def read_recordings(paths: list[Path], mapping: Mapping[str, str] | None, drawpoint_ids: set[str]) -> pd.DataFrame:
+def read_recordings(paths: list[Path], mapping: Mapping[str, str] | None, drawpoint_ids: set[str],
+                    reading: Reading | None = None) -> pd.DataFrame:
     """The recordings of one or more files (e.g. assays in one, dilution readings in another),
     each read by `read_recorded`, its drawpoints checked against `drawpoint_ids`, then merged
     (`merge_recordings`)."""
     tables = []
     for p in paths:
-        df = read_recorded(p, mapping)
+        df = read_recorded(p, mapping, reading)
         check_references(p, df, "drawpoint", drawpoint_ids, "drawpoint")
         tables.append((p, df))
     return tables[0][1] if len(tables) == 1 else merge_recordings(tables)

@@ -57,3 +57,10 @@ def tonnes_per_metre(grid: GridState, influence: np.ndarray, level: np.ndarray) 
     owner = influence[influence >= 0]
     height = (nz - level) * geom.cell_size[2]
     return np.where(np.bincount(owner, minlength=len(level)) > 0, mass / height, 0.0)
+
+
+def column_tonnes(grid: GridState, influence: np.ndarray, level: np.ndarray) -> np.ndarray:
+    """In-situ tonnes of every material at or above each drawpoint's level in its area of
+    influence (t): all its column holds to be drawn."""
+    cells = grid.insitu_mass.reshape(grid.geometry.shape)
+    return _tonnes_at_or_above_level(grid, influence, level, lambda i: cells[i])

@@ -1,16 +1,50 @@
-"""Which grid cells an opening covers: the cells of one level under a drawpoint's square opening,
-or under a rectangle (an opening lengthened along its drift). Geometry only, in metres."""
+"""Which grid cells an opening covers: a drawpoint's opening as laid (`opening_cells`: the
+nearest whole number of cells to its width, wherever it sits), an opening worn evenly
+(`square_cells`: a ring of cells at a time), or one lengthened along its drift
+(`rectangle_cells`). Geometry only, in metres."""
 
 from __future__ import annotations
 
 import numpy as np
 
 
-def opening_cells(geom, x: float, y: float, width: float, level: int) -> np.ndarray:
-    """Flat indices of the opening of a drawpoint at (x, y) m, `width` m wide, at level k.
+def _span(lower_edge: float, d: float, n_cells: int, position: float, width: float) -> np.ndarray:
+    """Along one axis: the n = round(width / d) cells (at least one, at most the grid's) in a
+    row whose span is centred nearest `position` (m); `lower_edge` is the grid's edge (m)."""
+    n = int(min(max(1, np.floor(width / d + 0.5)), n_cells))
+    start = int(np.floor((position - lower_edge) / d - n / 2 + 0.5))
+    start = min(max(start, 0), n_cells - n)
+    return np.arange(start, start + n)
 
-    The cells of that level whose centres lie within the square of side `width` centred on
-    (x, y), or the one cell under (x, y) when the opening is narrower than a cell."""
+
+def opening_cells(geom, x: float, y: float, width: float, level: int) -> np.ndarray:
+    """Flat indices of the opening of a drawpoint at (x, y) m, `width` m wide, at level k:
+    along each axis the round(width / cell) cells (at least one) whose span is centred nearest
+    the drawpoint, so the opening's area is within half a cell of width x width whatever the
+    drawpoint's offset from the cell centres (`opening_offset` says how far the span's centre
+    lies from it)."""
+    ii = _span(geom.lower_edge(0), geom.cell_size[0], geom.shape[0], x, width)
+    jj = _span(geom.lower_edge(1), geom.cell_size[1], geom.shape[1], y, width)
+    gi, gj = np.meshgrid(ii, jj, indexing="ij")
+    return geom.flat_index(gi.ravel(), gj.ravel(), np.full(gi.size, level))
+
+
+def opening_offset(geom, x: float, y: float, width: float) -> tuple[float, float]:
+    """How far (m, along x and y) the centre of the cells `opening_cells` lays for a
+    drawpoint at (x, y) lies from the drawpoint itself."""
+    out = []
+    for axis, pos in ((0, x), (1, y)):
+        d = geom.cell_size[axis]
+        cells = _span(geom.lower_edge(axis), d, geom.shape[axis], pos, width)
+        centre = geom.lower_edge(axis) + d * (cells[0] + cells[-1] + 1) / 2
+        out.append(float(centre - pos))
+    return out[0], out[1]
+
+
+def square_cells(geom, x: float, y: float, width: float, level: int) -> np.ndarray:
+    """Flat indices of the cells of level k whose centres lie within the square of side
+    `width` centred on (x, y) m (the one cell under it when narrower than a cell): an opening
+    worn evenly on every side, gaining a ring of cells at a time."""
     return rectangle_cells(geom, x, y, width, width, level)
 
 

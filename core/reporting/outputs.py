@@ -35,10 +35,18 @@ from mcap.writer import Writer
 from ..analysis.recovery import achieved_recovery, mixing_and_recovery
 from ..plugin.context import RunResult
 
+
+def _unit(name: str, unit: str) -> pa.Field:
+    return pa.field(name, pa.float64(), metadata={"unit": unit})
+
+
+# every output is in caveflow's units whatever the case's [units]: tonnes, metres, t/m3, %
+# (each float column's field metadata names its unit; the schema's says so once)
+UNITS_NOTE = {b"caveflow.units": b"SI: tonnes (t), metres (m), t/m3; percentages as %; grade in the block model's units"}
 DRAW_SCHEMA = pa.schema([
-    ("shift", pa.int64()), ("drawpoint", pa.string()), ("tonnes", pa.float64()),
-    ("grade", pa.float64()), ("dilution_pct", pa.float64()), ("cum_tonnes", pa.float64()),
-    ("pct_column", pa.float64()), ("status", pa.string()), ("scheduled_tonnes", pa.float64()),
+    ("shift", pa.int64()), ("drawpoint", pa.string()), _unit("tonnes", "t"),
+    _unit("grade", "block model grade"), _unit("dilution_pct", "%"), _unit("cum_tonnes", "t"),
+    _unit("pct_column", "%"), ("status", pa.string()), _unit("scheduled_tonnes", "t"),
 ])
 EVENT_SCHEMA = pa.schema([
     ("shift", pa.int64()), ("drawpoint", pa.string()), ("kind", pa.string()),
@@ -57,13 +65,13 @@ def _json_schema(title: str, schema: pa.Schema) -> bytes:
 
 def _arrow(df: pd.DataFrame, schema: pa.Schema) -> pa.Table:
     return pa.Table.from_pandas(df[schema.names], schema=schema, preserve_index=False) \
-        .replace_schema_metadata(None)
+        .replace_schema_metadata(UNITS_NOTE)
 
 
 def write_parquet(df: pd.DataFrame, schema: pa.Schema | None, path: Path) -> None:
     """Write `df` (columns as in `schema`, or as they are when it is None) without pandas metadata."""
     table = (_arrow(df, schema) if schema is not None
-             else pa.Table.from_pandas(df, preserve_index=False).replace_schema_metadata(None))
+             else pa.Table.from_pandas(df, preserve_index=False).replace_schema_metadata(UNITS_NOTE))
     pq.write_table(table, path, compression="zstd")
 
 
@@ -73,6 +81,8 @@ def _log_times(result: RunResult, shifts: np.ndarray) -> np.ndarray:
     ns = shifts.astype(np.int64) * int(hours * 3600e9)
     if "date" in draw:
         dates = draw.groupby("shift")["date"].first()
+        if getattr(dates.dtype, "tz", None) is not None:  # log times are UTC instants
+            dates = dates.dt.tz_convert("UTC").dt.tz_localize(None)
         known = pd.Series(shifts).map(dates)
         ok = known.notna().to_numpy()
         # explicit ns: pandas 3 parses dates at microsecond resolution by default
@@ -184,6 +194,11 @@ def write_mcap(result: RunResult, path: Path) -> None:
         w.finish()
 
 
+def _date_tz(result: RunResult):
+    """The time zone of the schedule's dates, if they carry one."""
+    return getattr(result.draw["date"].dtype, "tz", None) if "date" in result.draw else None
+
+
 def package_versions() -> dict[str, str]:
     out = {"python": platform.python_version()}
     for p in PACKAGES:
@@ -203,6 +218,9 @@ def run_record(result: RunResult, argv: list[str] | None = None) -> dict[str, An
         "seed": ctx.seed,
         "config": ctx.config,
         "grid": {"origin_m": g.origin, "cell_size_m": g.cell_size, "shape": g.shape, "cells": g.n_cells},
+        # the case's tables were converted from these at reading; every output is in t, m, t/m3
+        "units": {"input": dict(ctx.config["units"]), "outputs": {"length": "m", "density": "t/m3", "mass": "t"}},
+        "timezone": ctx.config.get("timezone") or (str(tz) if (tz := _date_tz(result)) else None),
         "drawpoints": len(ctx.footprint.ids),
         "shifts": int(result.draw["shift"].nunique()),
         "rules": result.rules,
@@ -250,7 +268,9 @@ def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         # the schedule's date of each shift goes along when it has one (`caveflow view`'s date time line)
-        draw_schema = DRAW_SCHEMA.append(pa.field("date", pa.timestamp("us"))) if "date" in result.draw else DRAW_SCHEMA
+        tz = getattr(result.draw["date"].dtype, "tz", None) if "date" in result.draw else None
+        draw_schema = (DRAW_SCHEMA.append(pa.field("date", pa.timestamp("us", tz=str(tz) if tz else None)))
+                       if "date" in result.draw else DRAW_SCHEMA)
         # the MCAP file on a second thread: its formatting (Arrow kernels) and compression
         # (zstd) run without the GIL, beside the tables and charts below (at mine scale,
         # one after the other, the outputs are a large share of a run's wall time)

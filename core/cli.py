@@ -27,6 +27,11 @@ def load_case_noting(path, overrides=None):
     from .inputs.notices import drawpoint_notices
 
     case = load_case(path, overrides)
+    grid = case.config["grid"]
+    if grid["regularise"]:
+        print(f"caveflow: note: {case.path}: the block model is regularised to parent cells of {grid['cell_size']} "
+              f"({case.config['units']['length']}): mass-weighted grade, majority material by mass, mean density "
+              "of each cell's blocks", file=sys.stderr)
     _warn(case.path, drawpoint_notices(case), "drawpoints laid more than a third of a cell off")
     return case
 

@@ -200,8 +200,8 @@ def test_a_mismatch_that_a_refit_removes_is_miscalibration(tmp_path):
     """Recordings made with an arching threshold of 7 (the case says 4), nothing concealed: the verdict
     is none, and the report names the refit as miscalibration, with the threshold raised and
     the held-out deviance lowered by more than the margin. (Not necessarily to 7: the refit
-    fits n and the threshold together, and on 2026-12-15 it found n 1.375 with threshold 5,
-    calibration deviance 276 -> 186.)"""
+    fits n and the threshold together, and a lower n with a threshold of 5 fits these
+    recordings about as well.)"""
     folder = caving_case(tmp_path / "case", seed=12, **SMALL_SECTOR)
     synthesize(folder, Concealment("none"), folder / "recorded.csv", tmp_path / "truth", noise_seed=6,
                overrides=("rules.arching.threshold=7",))

@@ -214,3 +214,53 @@ def test_a_rotated_model_in_mine_coordinates_replays_as_the_model_itself(tmp_pat
     for name, case in (("p", plain), ("t", turned)):
         assert run_cli("run", str(case), "--out", str(tmp_path / f"o{name}"), "--quiet").returncode == 0
     assert (tmp_path / "op" / "draw.parquet").read_bytes() == (tmp_path / "ot" / "draw.parquet").read_bytes()
+
+
+def test_a_sub_blocked_model_regularises_to_its_parent_grid(tmp_path):
+    """A model exported with every other parent cell split into 2 x 2 x 2 sub-blocks (grades
+    spread about the parent's, densities varying, sizes in dx, dy, dz columns) replays on the
+    parent grid as the parent model: mass-weighted grade, majority material, mean density."""
+    parent = write_case(tmp_path / "p", shifts=20)
+    sub = write_case(tmp_path / "s", shifts=20)
+    bm = pd.read_csv(parent / "block_model.csv")
+    bm["density"] = 2.0
+    bm.to_csv(parent / "block_model.csv", index=False)
+    rng = np.random.default_rng(3)
+    rows = []
+    for n, r in enumerate(bm.itertuples(index=False)):
+        if n % 2:
+            rows.append({"x": r.x, "y": r.y, "z": r.z, "grade": r.grade, "material": r.material,
+                         "density": 2.0, "dx": 1.0, "dy": 1.0, "dz": 0.5})
+            continue
+        spread = rng.uniform(-0.2, 0.2, 8) * r.grade
+        spread -= spread.mean()          # equal masses below: their mean grade is the parent's
+        for m, (ox, oy, oz) in enumerate(np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).T.reshape(-1, 3)):
+            rows.append({"x": r.x + ox * 0.25, "y": r.y + oy * 0.25, "z": r.z + oz * 0.125,
+                         "grade": r.grade + spread[m], "material": r.material, "density": 2.0,
+                         "dx": 0.5, "dy": 0.5, "dz": 0.25})
+    pd.DataFrame(rows).to_csv(sub / "block_model.csv", index=False)
+    with pytest.raises(CaseError, match="off the grid"):
+        load_case(sub)
+    text = (sub / "case.toml").read_text().replace("[grid]", "[grid]\nregularise = true\ncell_size = [1.0, 1.0, 0.5]")
+    (sub / "case.toml").write_text(text)
+    a, b = load_case(parent), load_case(sub)
+    assert a.geometry == b.geometry and a.block_model.materials == b.block_model.materials
+    assert np.array_equal(a.block_model.material, b.block_model.material)
+    np.testing.assert_allclose(b.block_model.grade, a.block_model.grade, atol=1e-6)
+    np.testing.assert_allclose(b.block_model.mass, a.block_model.mass, rtol=1e-6)
+
+
+def test_regularising_takes_the_majority_material_by_mass():
+    import tempfile
+    from pathlib import Path
+
+    from caveflow.core.inputs.regularise import regularised
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "bm.csv"
+        pd.DataFrame({"x": [0.25, 0.75, 0.25], "y": [0.5, 0.5, 0.5], "z": [0.5, 0.5, 0.5],
+                      "grade": [1.0, 0.0, 1.0], "material": ["ore", "waste", "ore"],
+                      "density": [2.0, 3.0, 2.0], "dx": [0.5, 0.5, 0.5], "dy": [1.0, 1.0, 1.0],
+                      "dz": [1.0, 1.0, 1.0]}).iloc[:2].to_csv(p, index=False)
+        out = regularised(p, {}, (1.0, 1.0, 1.0), [0.0, 0.0, 0.0], 1.0, 1.0, 2.0)
+    assert len(out) == 1 and out["material"].iloc[0] == "waste"          # 1.5 t of waste against 1.0 t of ore
+    assert out["grade"].iloc[0] == pytest.approx(1.0 / 2.5) and out["density"].iloc[0] == pytest.approx(2.5)

@@ -50,8 +50,13 @@ class BlockModel:
         return self.geometry.n_cells
 
 
-def _chunks(path: Path, columns: list[str] | None) -> Iterator[tuple[int, pd.DataFrame]]:
-    """(row offset, chunk) pairs; CSV values come as text, Parquet values as stored."""
+def _chunks(path: Path, columns: list[str] | None, table: pd.DataFrame | None = None
+            ) -> Iterator[tuple[int, pd.DataFrame]]:
+    """(row offset, chunk) pairs; CSV values come as text, Parquet values as stored; a
+    `table` already in memory as one chunk."""
+    if table is not None:
+        yield 0, (table[columns] if columns is not None else table)
+        return
     suffix = path.suffix.lower()
     try:
         if suffix == ".csv":
@@ -83,7 +88,9 @@ def _chunks(path: Path, columns: list[str] | None) -> Iterator[tuple[int, pd.Dat
     raise CaseError(path, f"unknown table format '{suffix}': expected .csv or .parquet")
 
 
-def _header(path: Path) -> list[str]:
+def _header(path: Path, table: pd.DataFrame | None = None) -> list[str]:
+    if table is not None:
+        return list(table.columns)
     if not path.exists():
         raise CaseError(path, "file not found (named in case.toml)")
     suffix = path.suffix.lower()
@@ -109,17 +116,18 @@ def _number(path: Path, chunk: pd.DataFrame, offset: int, spec: ColumnSpec, sour
 def read_block_model(path: Path, mapping: Mapping[str, str] | None,
                      cell_size: tuple[float, float, float] | None, default_density: float, *,
                      reading: Reading | None = None, fill_missing: str | None = None,
-                     rotation: Rotation | None = None) -> BlockModel:
+                     rotation: Rotation | None = None, table: pd.DataFrame | None = None) -> BlockModel:
     """Read and check the block model at `path` into a `BlockModel` (see the module docstring).
     `cell_size` (m) and `default_density` (t/m3) are already in caveflow's units; the table's
     coordinates and densities are converted by `reading`'s units. With `fill_missing`, cells of
     the grid that the table leaves out (an export without the air above the topography) are
     that material, grade 0, at the default density; without it, a missing cell is an error.
     With `rotation`, centroids are in the mine's coordinates and the model's axes turned from
-    them (`Rotation`): they are laid on the grid in the model's own frame."""
+    them (`Rotation`): they are laid on the grid in the model's own frame. `table`: the rows
+    already read (and regularised, `regularise`), in metres and t/m3, instead of the file's."""
     reading = reading or Reading()
     length, density = reading.factor("length"), reading.factor("density")
-    header = _header(path)
+    header = _header(path, table)
     source = resolve_columns(path, header, BLOCK_MODEL_COLUMNS, mapping, what="block model")
     specs = {s.name: s for s in BLOCK_MODEL_COLUMNS}
     xyz = [source[a] for a in "xyz"]
@@ -127,7 +135,7 @@ def read_block_model(path: Path, mapping: Mapping[str, str] | None,
     # pass 1: the grid
     unique: list[np.ndarray] = [np.zeros(0)] * 3
     n_rows = 0
-    for offset, chunk in _chunks(path, xyz):
+    for offset, chunk in _chunks(path, xyz, table):
         for axis, values in enumerate(_coords(path, chunk, offset, specs, source, length, rotation)):
             unique[axis] = np.union1d(unique[axis], pd.unique(values))  # hashing: O(rows)
         n_rows = offset + len(chunk)
@@ -164,7 +172,7 @@ def read_block_model(path: Path, mapping: Mapping[str, str] | None,
     n_placed = 0
     volume = geom.cell_volume
     wanted = list(dict.fromkeys(source.values()))
-    for offset, chunk in _chunks(path, wanted):
+    for offset, chunk in _chunks(path, wanted, table):
         idx = []
         for axis, (name, values) in enumerate(zip("xyz", _coords(path, chunk, offset, specs, source, length, rotation),
                                                   strict=True)):

@@ -43,6 +43,7 @@ from ..model.grid import AIR_MATERIAL, SOLID_MATERIAL, GridGeometry
 from .block_model import BlockModel, Rotation, read_block_model
 from .periods import check_schedule_config, expand_periods
 from .reading import PLAUSIBLE_DENSITY, Reading, density_hint, reading_of
+from .regularise import regularised
 from .tables import (
     ROW,
     check_references,
@@ -62,7 +63,8 @@ DEFAULTS: dict[str, Any] = {
                "missing_values": None},
     "units": {"length": "m", "density": "t/m3", "mass": "t"},
     "columns": {"block_model": {}, "drawpoints": {}, "schedule": {}, "recorded": {}},
-    "grid": {"cell_size": None, "default_density": 2.0, "fill_missing": None, "origin": None, "rotation_deg": None},
+    "grid": {"cell_size": None, "default_density": 2.0, "fill_missing": None, "origin": None, "rotation_deg": None,
+             "regularise": False, "lower_corner": None},
     "flow": {"n": 2.0, "drawpoint_width": None, "influence_radius": None},
     "shifts": {"hours": 8.0},
     "schedule": {"period": "shift", "shifts_per_day": None, "profile": None},
@@ -180,6 +182,13 @@ def resolve_config(path: Path, raw: Mapping[str, Any]) -> dict[str, Any]:
             raise CaseError(path, f"{section}.{key} = {v} is outside [{lo}, {hi}]", column=f"{section}.{key}")
 
     number("grid", "default_density", 0, None)
+    if not isinstance(config["grid"]["regularise"], bool):
+        raise CaseError(path, f"grid.regularise must be true or false, got {config['grid']['regularise']!r}",
+                        column="grid.regularise")
+    lc = config["grid"]["lower_corner"]
+    if lc is not None and not (isinstance(lc, list) and len(lc) == 3 and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in lc)):
+        raise CaseError(path, f"grid.lower_corner must be [x, y, z], got {lc!r}", column="grid.lower_corner")
     fill = config["grid"]["fill_missing"]
     if fill is not None and (not isinstance(fill, str) or not fill.strip()):
         raise CaseError(path, f"grid.fill_missing must name a material (e.g. \"air\"), got {fill!r}",
@@ -250,7 +259,8 @@ def read_config(path: str | Path, overrides: list[str] | None = None) -> tuple[P
 # the parts of a configuration that the tables are read with: where two configurations agree
 # on these, their tables are the same (`CaseTables.key`)
 TABLE_INPUTS = ("tables", "columns", "units", "timezone", "schedule", "shifts")
-GRID_TABLE_INPUTS = ("cell_size", "default_density", "fill_missing", "origin", "rotation_deg")
+GRID_TABLE_INPUTS = ("cell_size", "default_density", "fill_missing", "origin", "rotation_deg", "regularise",
+                     "lower_corner")
 
 
 @dataclass
@@ -292,8 +302,22 @@ def read_tables(toml_path: Path, config: dict[str, Any]) -> CaseTables:
     default_density = check_density(toml_path, config["grid"]["default_density"] * density, reading,
                                     "grid.default_density", config["grid"]["default_density"])
     rotation = rotation_of(toml_path, config, length)
-    bm = read_block_model(bm_path, cols["block_model"], cell_size, default_density, reading=reading,
-                          fill_missing=config["grid"]["fill_missing"], rotation=rotation)
+    grid = config["grid"]
+    if grid["regularise"]:
+        if cell_size is None:
+            raise CaseError(toml_path, "grid.regularise needs grid.cell_size, the parent cells [dx, dy, dz]",
+                            column="grid.cell_size")
+        if rotation is not None:
+            raise CaseError(toml_path, "grid.regularise and grid.rotation_deg together are not supported yet",
+                            column="grid.regularise")
+        table = regularised(bm_path, cols["block_model"], cell_size, grid["lower_corner"], length, density,
+                            default_density)
+        mapping = {}
+        bm = read_block_model(bm_path, mapping, cell_size, default_density, fill_missing=grid["fill_missing"],
+                              table=table)
+    else:
+        bm = read_block_model(bm_path, cols["block_model"], cell_size, default_density, reading=reading,
+                              fill_missing=grid["fill_missing"], rotation=rotation)
 
     dp_path = folder / config["tables"]["drawpoints"]
     dps = read_drawpoints(dp_path, cols["drawpoints"], reading)

@@ -30,8 +30,8 @@ check-science: $(BIN)/.installed # the slow scientific checks (blind trials of t
 	$(BIN)/python -m pytest -q -n 2 --maxschedchunk 1 -m science --durations=0
 
 lint: $(BIN)/.installed          # style, and core's layers (pyproject.toml, [tool.importlinter])
-	$(BIN)/ruff check core plugins tests benchmarks schedules examples
-	$(BIN)/lint-imports
+	$(BIN)/ruff check caveflow core plugins tests benchmarks schedules examples
+	$(BIN)/python -m pytest -q -p no:randomly tests/test_layers.py   # lint-imports on the package as installed
 
 bench: $(BIN)/.installed         # speed and memory figures of the README (several minutes)
 	$(BIN)/python benchmarks/run.py

@@ -56,14 +56,14 @@ def _print_summary(result, stream=sys.stdout) -> None:
     ctx = result.context
     print(f"\n{ctx.case.name}: {len(s)} drawpoints, {result.draw['shift'].nunique()} shifts, "
           f"{s['tonnes'].sum() / 1e3:,.1f} kt drawn, {result.wall_s:.1f} s", file=stream)
-    print(f"{'drawpoint':>9} {'cluster':>7} {'kt drawn':>9} {'grade':>6} {'PED %':>6} "
+    print(f"{'drawpoint':>9} {'cluster':>7} {'kt drawn':>9} {'grade':>6} {'HOD m':>6} {'PED %':>6} "
           f"{'PED shift':>9} {'shut shift':>10} {'% column':>8}  shut-off", file=stream)
     def shown(v, fmt):
         return "-" if pd.isna(v) else format(v, fmt)
 
     for r in s.itertuples():
         print(f"{r.drawpoint:>9} {r.cluster:>7} {r.tonnes / 1e3:9.1f} {shown(r.mean_grade, '6.3f'):>6} "
-              f"{shown(r.ped_pct, '6.1f'):>6} {shown(r.ped_shift, 'd'):>9} {shown(r.shut_shift, 'd'):>10} "
+              f"{shown(r.hod_m, '6.1f'):>6} {shown(r.ped_pct, '6.1f'):>6} {shown(r.ped_shift, 'd'):>9} {shown(r.shut_shift, 'd'):>10} "
               f"{shown(r.pct_column, '8.1f'):>8}  {r.shut_reason}", file=stream)
     peds = s["ped_pct"].dropna()
     if len(peds):
@@ -123,25 +123,109 @@ def _run(args: argparse.Namespace, early) -> int:
     if out.exists() and not out.is_dir():
         raise CaseError(out, "--out names a file; expected a folder for the run's outputs")
     registry = load_registry()
+    per_day, states = _run_extras(args, case)
+    saver = None
+    if states:
+        from .reporting.state import StateSaver
+
+        saver = StateSaver(states)
+        registry.register(saver, name="caveflow-state")
     sink = _rerun_sink(args, case.name, early)
     if sink is not None:
         registry.register(sink, name="caveflow-rerun")
     progress = False if args.quiet else None
+
+    def extra(folder: Path) -> list[str]:
+        from .reporting.outputs import write_parquet
+        from .reporting.periods import write_periods
+        from .reporting.state import residual_block_model
+
+        names = write_periods(result.draw, args.period, per_day, folder) if args.period else []
+        for shift, (state, origin) in sorted((saver.saved if saver else {}).items()):
+            write_parquet(residual_block_model(saver.grid, state, origin), None, folder / f"state_shift_{shift}.parquet")
+            names.append(f"state_shift_{shift}.parquet")
+        return names
+
     try:
         result = simulate(case, seed=args.seed, registry=registry, progress=progress)
         if sink is not None:
             sink.finish()  # a logging process ends the recording while the outputs are written
-        out = write_outputs(result, args.out, sys.argv, registry.problems)
+        out = write_outputs(result, args.out, sys.argv, registry.problems, extra=extra)
     finally:
         if sink is not None:
             sink.close()  # the recording is complete (footer written) even if the run failed
     if not args.quiet:
         _print_summary(result)
-        print(f"outputs in {out}/: draw.parquet, events.parquet, events.mcap, run.json, drawpoints.parquet, "
-              "mixing.parquet, recovery.parquet, recovery_curve.parquet, mixing.png, recovery.png")
+        print(f"outputs in {out}/: report.html, summary.parquet, draw.parquet, events.parquet, events.mcap, "
+              "run.json, drawpoints.parquet, mixing.parquet, recovery.parquet, recovery_curve.parquet, mixing.png, "
+              "recovery.png")
         if sink is not None:
             where = args.rerun_save or args.rerun_connect or "the viewer"
             print(f"rerun: {len(sink.frames)} frames to {where} ({sink.seconds:.2f} s of logging)")
+    return 0
+
+
+def _run_extras(args: argparse.Namespace, case) -> tuple[int, list[int]]:
+    """`--period` and `--save-state` checked before the run (exit 2 on a bad one): the shifts
+    of a day, and the shifts whose state to save."""
+    from .inputs.periods import shifts_per_day
+
+    per_day = shifts_per_day(case.path, case.config)
+    if args.period == "month" and not ("date" in case.schedule and case.schedule["date"].notna().all()):
+        raise CaseError(case.path, "--period month needs the schedule's dates (months differ in length); use day "
+                        "or week, or give the schedule a date column", column="--period")
+    states: list[int] = []
+    if args.save_state:
+        known = set(case.schedule["shift"].unique().tolist())
+        for text in args.save_state.split(","):
+            try:
+                shift = int(text)
+            except ValueError:
+                raise CaseError(case.path, f"--save-state {args.save_state!r}: expected shifts, e.g. 500,1000",
+                                column="--save-state") from None
+            if shift not in known:
+                raise CaseError(case.path, f"--save-state: shift {shift} is not in the schedule (its shifts run "
+                                f"{min(known)}-{max(known)})", column="--save-state")
+            states.append(shift)
+    return per_day, states
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """`caveflow export DIR`: periods and VTK from a finished run's outputs."""
+    import json
+
+    from .model.grid import GridGeometry
+    from .reporting.periods import write_periods
+    from .reporting.state import write_vtk
+
+    out = Path(args.dir)
+    if not (out / "draw.parquet").is_file() or not (out / "run.json").is_file():
+        raise CaseError(out, "not the outputs of a run: draw.parquet and run.json are needed")
+    run = json.loads((out / "run.json").read_text())
+    written: list[str] = []
+    if args.period:
+        import pandas as pd
+
+        from .inputs.periods import shifts_per_day
+
+        per_day = shifts_per_day(out / "run.json", run["config"])
+        try:
+            written += write_periods(pd.read_parquet(out / "draw.parquet"), args.period, per_day, out)
+        except ValueError as exc:
+            raise CaseError(out / "draw.parquet", str(exc), column="--period") from None
+    if args.vtk:
+        import pandas as pd
+
+        g = run["grid"]
+        geom = GridGeometry(tuple(g["origin_m"]), tuple(g["cell_size_m"]), tuple(g["shape"]))
+        states = sorted(out.glob("state_shift_*.parquet"))
+        if not states:
+            raise CaseError(out, "no saved state to export: run with --save-state SHIFT[,SHIFT...] first")
+        for p in states:
+            written.append(write_vtk(pd.read_parquet(p), geom, p.with_suffix(".vtk")).name)
+    if not written:
+        raise CaseError(out, "nothing to export: give --period and/or --vtk")
+    print(f"wrote in {out}/: {', '.join(written)}")
     return 0
 
 
@@ -189,7 +273,8 @@ def cmd_view(args: argparse.Namespace) -> int:
     finally:
         stream.disconnect()
     where = args.save or args.connect or "the viewer"
-    print(f"{args.out_dir}: {n['shifts']} shifts of {n['drawpoints']} drawpoints and {n['events']} events to {where}")
+    states = f" and {n['states']} saved states" if n['states'] else ""
+    print(f"{args.out_dir}: {n['shifts']} shifts of {n['drawpoints']} drawpoints, {n['events']} events{states} to {where}")
     return 0
 
 
@@ -510,8 +595,43 @@ def cmd_plugins(args: argparse.Namespace) -> int:
     return 0
 
 
+EXIT_CODES = """exit status: 0 done; 2 bad input (the message names the file, row and column) or a
+scheduler that cannot be reached; 3 a rule set failed during the run; 130 interrupted (Ctrl-C,
+SIGTERM), earlier outputs untouched"""
+EXAMPLES = {
+    "run": "caveflow run schedules/teniente_30x15 --out out/t --period week --save-state 600,1200",
+    "view": "caveflow view out/t --save out/t/run.rrd",
+    "compare": "caveflow compare schedules/salvador_55 --out out/s --realisations 8 --workers 2",
+    "strategies": "caveflow strategies schedules/teniente_30x15 --strategies schedules/teniente_30x15/strategies.toml --out out/st",
+    "design": "caveflow design --out out/d --drift-spacing 25,30 --drawpoint-spacing 15,20",
+    "calibrate": "caveflow calibrate schedules/salvador_55 --out out/c --params flow.n,rules.arching.threshold",
+    "diagnose": "caveflow diagnose schedules/concealed_demo --out out/dg",
+    "synth": "caveflow synth schedules/teniente_30x15 --mechanism brow_wear --out rec/recorded.csv",
+    "check": "caveflow check schedules/teniente_30x15",
+    "export": "caveflow export out/t --period week --vtk",
+    "plugins": "caveflow plugins",
+}
+
+
+def _finish_help(sub) -> None:
+    """Every command's --help ends with an example and the exit codes."""
+    for name, p in sub.choices.items():
+        p.formatter_class = argparse.RawDescriptionHelpFormatter
+        p.epilog = f"example:\n  {EXAMPLES[name]}\n\n{EXIT_CODES}"
+        if name in QUIETED:
+            p.add_argument("--quiet", action="store_true", help="print nothing but errors and warnings")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="caveflow", description="Draw-control simulator for block and panel caving.")
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        release = version("caveflow")
+    except PackageNotFoundError:  # pragma: no cover
+        release = "unknown"
+    ap = argparse.ArgumentParser(prog="caveflow", description="Draw-control simulator for block and panel caving.",
+                                 epilog=EXIT_CODES)
+    ap.add_argument("--version", action="version", version=f"caveflow {release}")
     sub = ap.add_subparsers(dest="command", required=True)
 
     def case_args(p: argparse.ArgumentParser) -> None:
@@ -524,6 +644,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: the case's)")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    p.add_argument("--period", choices=("day", "week", "month"), default=None,
+                   help="also write the draw table by period and drawpoint (draw_by_PERIOD.parquet and .csv)")
+    p.add_argument("--save-state", default=None, metavar="SHIFT[,SHIFT...]",
+                   help="write the cave's state at the end of these shifts (state_shift_N.parquet, block model "
+                        "columns: the residual block model)")
     p.add_argument("--shifts", type=int, default=None, metavar="N",
                    help="replay only the schedule's first N shifts (e.g. to try a case quickly)")
     live = p.add_argument_group("live view in Rerun (needs caveflow[rerun])")
@@ -637,12 +762,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "drawpoint drew nothing), grade and dilution only on the sampled ones")
     p.set_defaults(func=cmd_synth)
 
+    p = sub.add_parser("export", help="from a finished run's outputs: the draw by period, saved states as VTK")
+    p.add_argument("dir", help="the run's --out folder")
+    p.add_argument("--period", choices=("day", "week", "month"), default=None,
+                   help="write draw_by_PERIOD.parquet and .csv")
+    p.add_argument("--vtk", action="store_true", help="write each state_shift_N.parquet as state_shift_N.vtk")
+    p.set_defaults(func=cmd_export)
+
     p = sub.add_parser("check", help="validate a case without running it")
     case_args(p)
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("plugins", help="list the rule sets available and any plugin that was skipped")
     p.set_defaults(func=cmd_plugins)
+    _finish_help(sub)
     return ap
 
 
@@ -659,12 +792,29 @@ def _raise_interrupt(signum: int, _frame) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"caveflow: warning: {message}", file=sys.stderr)
+
+
+QUIETED = ("compare", "strategies", "design")  # their --quiet silences the printed summary
+
+
 def main(argv: list[str] | None = None) -> int:
+    import contextlib
+    import io
+
     args = build_parser().parse_args(argv)
     interrupt_on_sigterm()
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("default")
+            # caveflow's own warnings, in words; a library's (numpy, pandas, ...) never changes a
+            # result caveflow reports, and would only confuse the reader
+            warnings.simplefilter("ignore")
+            warnings.filterwarnings("default", module=r"caveflow(\.|$)")
+            warnings.showwarning = _show_warning
+            if args.command in QUIETED and args.quiet:
+                with contextlib.redirect_stdout(io.StringIO()):
+                    return args.func(args)
             return args.func(args)
     except CaseError as exc:
         print(f"caveflow: error: {exc.describe()}", file=sys.stderr)

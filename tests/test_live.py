@@ -132,6 +132,15 @@ def test_view_turns_a_finished_run_into_a_recording(tmp_path):
     assert from_mcap["/series/grade"] == n_shifts and from_mcap.get("/events", 0) == len(events)
 
 
+def test_view_shows_the_saved_states_of_a_run(tmp_path):
+    out, rrd = tmp_path / "run", tmp_path / "view.rrd"
+    assert main(["run", str(CASE), "--out", str(out), "--quiet", "--shifts", "60", "--save-state", "20,59"]) == 0
+    assert main(["view", str(out), "--save", str(rrd)]) == 0
+    shifts, components, _, rows = read_rrd(rrd)
+    assert rows["/cave/state"] == 2 and {20, 59} <= shifts["/cave/state"]
+    assert "Points3D:positions" in components["/cave/state"]
+
+
 def test_bad_live_options_are_errors_and_keep_earlier_outputs(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["run", str(CASE), "--out", str(out), "--quiet", "--shifts", "3"]) == 0

@@ -29,7 +29,8 @@ def test_files_and_columns(run_dir):
     _, out, res = run_dir
     assert {p.name for p in out.iterdir()} == {"draw.parquet", "events.parquet", "events.mcap", "run.json",
                                                "mixing.parquet", "recovery.parquet", "recovery_curve.parquet",
-                                               "drawpoints.parquet", "mixing.png", "recovery.png"}
+                                               "drawpoints.parquet", "mixing.png", "recovery.png", "report.html",
+                                               "summary.parquet"}
     for chart in ("mixing.png", "recovery.png"):
         assert (out / chart).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     dps = pd.read_parquet(out / "drawpoints.parquet")
@@ -133,7 +134,7 @@ def test_summary_prints_drawpoints_that_never_dilute_or_shut(tmp_path):
     res = run_cli("run", str(case), "--out", str(tmp_path / "o"))
     assert res.returncode == 0, res.stderr
     line = next(row for row in res.stdout.splitlines() if row.strip().startswith("DP1"))
-    assert line.split()[4:7] == ["-", "-", "-"]  # no PED, no PED shift, no shut-off
+    assert line.split()[5:8] == ["-", "-", "-"]  # no PED, no PED shift, no shut-off (after the HOD)
     assert "shut off: 0 of 2 drawpoints" in res.stdout
 
 
@@ -144,7 +145,7 @@ def test_mcap_draw_messages_escape_ids_write_null_and_batch_whole_shifts(monkeyp
                          "tonnes": [1.5, 0.1 + 0.2, 3.0, float("nan"), float("inf"), 1e-300],
                          "grade": [0.6, None, 1.0, 2.0, 3.0, 4.0], "dilution_pct": 0.0, "cum_tonnes": 1.0,
                          "pct_column": 2.0, "status": ["open", "shut", None, "open", "open", "open"],
-                         "scheduled_tonnes": 1.0})
+                         "scheduled_tonnes": 1.0, "hod_m": 0.5})
     for batch in (outputs.ROWS_PER_BATCH, 2):  # whole shifts per batch, however small the batch
         monkeypatch.setattr(outputs, "ROWS_PER_BATCH", batch)
         msgs = outputs._draw_messages(draw)

@@ -283,8 +283,10 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     entry_window = config["dilution_entry"]["window_shifts"]
     even = config["draw_control"]["mode"] == "even"  # only even draw needs extracted heights
     dps = case.drawpoints  # in footprint order (fp.ids is its id column)
+    # broken tonnes per metre of each drawpoint's column (t/m): height of draw is tonnes over it
+    t_per_m = tonnes_per_metre(grid, fp.influence, fp.level)
     control = DrawControl(config["draw_control"], dps["x"].to_numpy(float), dps["y"].to_numpy(float),
-                          tonnes_per_metre(grid, fp.influence, fp.level) if even else np.ones(n_dp))
+                          t_per_m if even else np.ones(n_dp))
     # looked up per drawn cell, never copied whole: a mine's grid has hundreds of millions
     mass, grade, material = (read_only(a) for a in (grid.insitu_mass, grid.insitu_grade, grid.insitu_material))
     ore_col = np.where(fp.ore_column_t > 0, fp.ore_column_t, np.nan)
@@ -389,7 +391,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         events.append((last_shift, d, "not_drawn", float(not_drawn_after_shut[d]),
                        "scheduled tonnes after shut-off, not drawn"))
 
-    draw = _draw_table(rows, fp, case)
+    draw = _draw_table(rows, fp, case, t_per_m)
     ev = _events_table(events, fp)
     extraction = pd.DataFrame({"shift": np.concatenate(ext_shift), "dp": np.concatenate(ext_dp),
                                "origin": np.concatenate(ext_origin)})
@@ -413,7 +415,10 @@ def _events_table(events: list[tuple[int, int, str, float, str]], fp: Footprint)
                          "detail": pd.Series(detail)})
 
 
-def _draw_table(rows: list[dict[str, np.ndarray]], fp: Footprint, case: Case) -> pd.DataFrame:
+def _draw_table(rows: list[dict[str, np.ndarray]], fp: Footprint, case: Case, t_per_m: np.ndarray) -> pd.DataFrame:
+    """The contract's draw table, with `hod_m`: the height of draw (m), cumulative tonnes over
+    the broken tonnes per metre of the drawpoint's column (its area of influence times the
+    column's mean broken density; FlowSim's extracted height)."""
     cols = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]} if rows else {}
     ids = np.array(fp.ids, dtype=object)
     out = pd.DataFrame({
@@ -426,6 +431,8 @@ def _draw_table(rows: list[dict[str, np.ndarray]], fp: Footprint, case: Case) ->
         "pct_column": cols["pct_column"],
         "status": np.array(STATUS, dtype=object)[cols["status"]],
         "scheduled_tonnes": cols["scheduled_tonnes"],
+        "hod_m": np.divide(cols["cum_tonnes"], t_per_m[cols["dp"]], out=np.zeros(len(cols["dp"])),
+                           where=t_per_m[cols["dp"]] > 0),
     })
     if "date" in case.schedule:
         dates = case.schedule.groupby("shift")["date"].first()

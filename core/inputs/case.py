@@ -103,6 +103,30 @@ class Case:
     def name(self) -> str:
         return self.config["name"] or self.folder.name
 
+    @classmethod
+    def from_frames(cls, *, block_model: pd.DataFrame, drawpoints: pd.DataFrame, schedule: pd.DataFrame,
+                    recorded: pd.DataFrame | None = None, config: Mapping[str, Any] | None = None,
+                    folder: str | Path | None = None) -> Case:
+        """A case from DataFrames in memory (the contract's columns) and a configuration
+        (case.toml's keys as nested dicts, e.g. {"rules": {"arching": {"threshold": 4}}}),
+        read and checked exactly as a case on disk: the tables are written as Parquet, with a
+        case.toml, into `folder` (default: a new temporary folder, which the case then names;
+        ensembles and diagnoses replay it from there)."""
+        import tempfile
+
+        where = Path(folder) if folder is not None else Path(tempfile.mkdtemp(prefix="caveflow-case-"))
+        where.mkdir(parents=True, exist_ok=True)
+        tables = {"block_model": block_model, "drawpoints": drawpoints, "schedule": schedule}
+        if recorded is not None:
+            tables["recorded"] = recorded
+        given = copy.deepcopy(dict(config or {}))
+        given.setdefault("tables", {})
+        for name, df in tables.items():
+            df.drop(columns=[ROW], errors="ignore").to_parquet(where / f"{name}.parquet", index=False)
+            given["tables"][name] = f"{name}.parquet"
+        (where / "case.toml").write_text(toml_text(given))
+        return load_case(where)
+
 
 FREE_FORM = ("columns", "rules")  # checked later: by the table readers and by the rule registry
 
@@ -352,6 +376,39 @@ def rotation_of(path: Path, config: dict[str, Any], length: float) -> Rotation |
         raise CaseError(path, f"grid.origin must be [x, y], the point the model turns about, got {origin!r}",
                         column="grid.origin")
     return Rotation((float(origin[0]) * length, float(origin[1]) * length), float(deg))
+
+
+def toml_text(config: Mapping[str, Any]) -> str:
+    """case.toml's text for nested dicts of numbers, text, booleans and lists of them."""
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int | float):
+            return repr(v)
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list | tuple):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{json.dumps(str(k))} = {value(x)}" for k, x in v.items()) + "}"
+        raise ValueError(f"cannot write {v!r} to case.toml")
+
+    lines: list[str] = []
+
+    def section(prefix: str, d: Mapping[str, Any]) -> None:
+        # a nested dict is a [section] of its own; inline tables only inside lists
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        tables = {k: v for k, v in d.items() if isinstance(v, dict)}
+        if prefix and scalars:
+            lines.append(f"[{prefix}]")
+        for k, v in scalars.items():
+            if v is not None:
+                lines.append(f"{k} = {value(v)}")
+        for k, v in tables.items():
+            section(f"{prefix}.{k}" if prefix else k, v)
+
+    section("", config)
+    return "\n".join(lines) + "\n"
 
 
 def check_density(path: Path, value_t_m3: float, reading: Reading, key: str, given: float) -> float:

@@ -424,5 +424,27 @@ def view_run(tables: RunTables, stream) -> dict[str, int]:
         ev_times = [rr.TimeColumn("shift", sequence=ev["shift"].to_numpy(np.int64))]
         st.send_columns("events", indexes=ev_times, columns=rr.TextLog.columns(text=text, level=level))
         n_events = len(ev)
+    n_states = _log_saved_states(rr, st, tables)
     st.flush()
-    return {"shifts": len(shifts), "drawpoints": len(ids), "events": n_events}
+    return {"shifts": len(shifts), "drawpoints": len(ids), "events": n_events, "states": n_states}
+
+
+def _log_saved_states(rr, st, tables: RunTables, max_points: int = 200_000) -> int:
+    """The run's saved states (`run --save-state`, `state_shift_N.parquet`) as ``cave/state``
+    at shift N: every cell whose rock has moved, at its centre, coloured by material
+    (dilution warm, ore cool), every k-th of them beyond `max_points`."""
+    states = sorted(tables.folder.glob("state_shift_*.parquet"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+    if not states:
+        return 0
+    dilution = list((tables.record.get("config") or {}).get("dilution_materials") or [])
+    for path in states:
+        s = pd.read_parquet(path)
+        moved = s[(s["material"] != "air") & s["origin_z"].notna() & ((s["origin_z"] - s["z"]).abs() > 1e-9)]
+        moved = moved.iloc[:: max(1, int(np.ceil(len(moved) / max_points)))]
+        names = sorted(moved["material"].unique())
+        colours = material_colours(names, dilution)
+        codes = moved["material"].map({n: i for i, n in enumerate(names)}).to_numpy(np.int64)
+        st.set_time("shift", sequence=int(path.stem.rsplit("_", 1)[1]))
+        st.log("cave/state", rr.Points3D(moved[["x", "y", "z"]].to_numpy(np.float32),
+                                         colors=colours[codes] if len(codes) else np.zeros((0, 3), np.uint8)))
+    return len(states)

@@ -12,6 +12,7 @@ import pandas as pd
 from ..analysis.compare import Comparison, compare_json
 from ..analysis.ensemble import BAND, Ensemble
 from . import report
+from .outputs import write_parquet
 
 
 def _fmt(v: Any, spec: str = ".2f") -> str:
@@ -87,11 +88,11 @@ def write_comparison(c: Comparison, ensemble: Ensemble, drawpoints: pd.DataFrame
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {
         "compare.json": lambda p: p.write_text(json.dumps(compare_json(c), indent=2)),
-        "compare_drawpoints.parquet": lambda p: c.per_drawpoint.to_parquet(p, index=False),
-        "compare_clusters.parquet": lambda p: c.per_cluster.to_parquet(p, index=False),
-        "compare_ped.parquet": lambda p: c.ped.to_parquet(p, index=False),
-        "compare_shifts.parquet": lambda p: c.aligned.to_parquet(p, index=False),
-        "ensemble.parquet": lambda p: ensemble.summary().to_parquet(p, index=False),
+        "compare_drawpoints.parquet": lambda p: write_parquet(c.per_drawpoint, None, p),
+        "compare_clusters.parquet": lambda p: write_parquet(c.per_cluster, None, p),
+        "compare_ped.parquet": lambda p: write_parquet(c.ped, None, p),
+        "compare_shifts.parquet": lambda p: write_parquet(c.aligned, None, p),
+        "ensemble.parquet": lambda p: write_parquet(ensemble.summary(), None, p),
         "report.html": lambda p: p.write_text(html_report(c, ensemble, drawpoints, case_name, recorded_name)),
     }
     for name, write in files.items():

@@ -13,6 +13,7 @@ import pandas as pd
 from ..planning.design import SpacingEffect, spacing_effects
 from . import report
 from .charts import ped_spacing_chart, recovery_cutoff_chart, save
+from .outputs import write_parquet
 
 COLUMNS = {"dc_m": "drift spacing (m)", "de_m": "drawpoint spacing (m)", "ore_column_m": "ore column (m)",
            "ped_pct": "PED %", "ped_std": "PED std", "ped_se": "PED s.e.", "height_at_cutoff_m": "height at cut-off (m)",
@@ -50,10 +51,10 @@ def trend(runs: pd.DataFrame, height: float, effects: dict[str, SpacingEffect]) 
 def write_design(runs: pd.DataFrame, layouts: pd.DataFrame, curves: dict[str, pd.DataFrame], cutoff_grade: float,
                  out: Path, wall_s: float, executor_name: str) -> list[str]:
     out.mkdir(parents=True, exist_ok=True)
-    runs.to_parquet(out / "design_runs.parquet", index=False)
-    layouts.to_parquet(out / "design.parquet", index=False)
-    pd.concat([c.assign(layout=name) for name, c in curves.items()], ignore_index=True) \
-        .to_parquet(out / "design_curves.parquet", index=False)
+    write_parquet(runs, None, out / "design_runs.parquet")
+    write_parquet(layouts, None, out / "design.parquet")
+    write_parquet(pd.concat([c.assign(layout=name) for name, c in curves.items()], ignore_index=True), None,
+                  out / "design_curves.parquet")
     ped_png = save(ped_spacing_chart(layouts), out / "ped_spacing.png")
     recovery_png = save(recovery_cutoff_chart(curves, layouts, cutoff_grade), out / "recovery_at_cutoff.png")
     table = layouts[list(COLUMNS)].rename(columns=COLUMNS)

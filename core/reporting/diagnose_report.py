@@ -14,6 +14,7 @@ import pandas as pd
 from ..analysis.ensemble import BAND
 from ..analysis.identifiability import parameters_text
 from ..diagnosis.diagnose import Diagnosis
+from .outputs import write_parquet
 from .report import MEASURED, SIMULATED, figure, footprint_map, page, png, table_html
 
 BASELINE = "#888888"
@@ -162,7 +163,7 @@ def write_diagnosis(d: Diagnosis, case_name: str, out: Path) -> list[str]:
         tmp.write_text(text)
         tmp.replace(out / name)
     tmp = out / ".residuals.parquet.tmp"
-    d.residuals.to_parquet(tmp, index=False)
+    write_parquet(d.residuals, None, tmp)
     tmp.replace(out / "residuals.parquet")
     return list(files) + ["residuals.parquet"]
 

@@ -46,7 +46,7 @@ UNITS_NOTE = {b"caveflow.units": b"SI: tonnes (t), metres (m), t/m3; percentages
 DRAW_SCHEMA = pa.schema([
     ("shift", pa.int64()), ("drawpoint", pa.string()), _unit("tonnes", "t"),
     _unit("grade", "block model grade"), _unit("dilution_pct", "%"), _unit("cum_tonnes", "t"),
-    _unit("pct_column", "%"), ("status", pa.string()), _unit("scheduled_tonnes", "t"),
+    _unit("pct_column", "%"), ("status", pa.string()), _unit("scheduled_tonnes", "t"), _unit("hod_m", "m"),
 ])
 EVENT_SCHEMA = pa.schema([
     ("shift", pa.int64()), ("drawpoint", pa.string()), ("kind", pa.string()),
@@ -68,11 +68,20 @@ def _arrow(df: pd.DataFrame, schema: pa.Schema) -> pa.Table:
         .replace_schema_metadata(UNITS_NOTE)
 
 
+def _plain_strings(table: pa.Table) -> pa.Table:
+    """Text columns as Arrow `string` (pandas 3 hands pyarrow `large_string`): every output's
+    ids are one type, so tables join in pyarrow, pandas and DuckDB alike."""
+    schema = pa.schema([pa.field(f.name, pa.string(), metadata=f.metadata) if pa.types.is_large_string(f.type) else f
+                        for f in table.schema], metadata=table.schema.metadata)
+    return table.cast(schema) if schema != table.schema else table
+
+
 def write_parquet(df: pd.DataFrame, schema: pa.Schema | None, path: Path) -> None:
-    """Write `df` (columns as in `schema`, or as they are when it is None) without pandas metadata."""
+    """Write `df` (columns as in `schema`, or as they are when it is None) without pandas
+    metadata, text as Arrow `string`."""
     table = (_arrow(df, schema) if schema is not None
              else pa.Table.from_pandas(df, preserve_index=False).replace_schema_metadata(UNITS_NOTE))
-    pq.write_table(table, path, compression="zstd")
+    pq.write_table(_plain_strings(table), path, compression="zstd")
 
 
 def _log_times(result: RunResult, shifts: np.ndarray) -> np.ndarray:
@@ -261,8 +270,9 @@ def write_charts(result: RunResult, tables: dict[str, pd.DataFrame], folder: Pat
 
 
 def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None = None,
-                  plugin_problems: list[str] | None = None) -> Path:
-    """Write all outputs into `out_dir`, replacing earlier ones only once all are written."""
+                  plugin_problems: list[str] | None = None, extra=None) -> Path:
+    """Write all outputs into `out_dir`, replacing earlier ones only once all are written;
+    `extra(folder)`, when given, writes more files into the same folder first."""
     out = Path(out_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -283,10 +293,17 @@ def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None
             for name, table in tables.items():
                 write_parquet(table, None, tmp / f"{name}.parquet")
             write_charts(result, tables, tmp)
+            summary = drawpoint_summary(result)
+            write_parquet(summary, None, tmp / "summary.parquet")
+            from .run_report import write_run_report
+
+            write_run_report(result, tables, summary, tmp)
             record = run_record(result, argv)
             record["recovery"] = achieved_recovery(result)
             mcap.result()
         record["plugin_problems"] = list(plugin_problems or [])
+        if extra is not None:
+            record["extra_outputs"] = list(extra(tmp))
         (tmp / "run.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
         out.mkdir(parents=True, exist_ok=True)
         for f in tmp.iterdir():
@@ -297,22 +314,33 @@ def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None
 
 
 def drawpoint_summary(result: RunResult) -> pd.DataFrame:
-    """Per drawpoint: tonnes, mean grade, PED, shut-off shift and % of column, status."""
+    """Per drawpoint: tonnes (t), mean grade and dilution (mass-weighted, %), height of draw
+    at the end (m), % of its ore column drawn, PED (% of column) and its shift, shut-off shift
+    and reason, hang-ups, and the ore recovered: the ore tonnes drawn (tonnes less their
+    dilution) as % of its in-situ ore column."""
     draw, ev = result.draw, result.events
     fp = result.context.footprint
     g = draw.groupby("drawpoint", sort=False)
     metal = (draw["tonnes"] * draw["grade"].fillna(0)).groupby(draw["drawpoint"]).sum()
+    diluting = (draw["tonnes"] * draw["dilution_pct"].fillna(0) / 100).groupby(draw["drawpoint"]).sum()
     tonnes = g["tonnes"].sum()
     entry = ev[ev["kind"] == "dilution_entry"].set_index("drawpoint")
     shut = ev[ev["kind"] == "shut_off"].set_index("drawpoint")
     hang = ev[ev["kind"] == "hang_up"].groupby("drawpoint").size()
+    drawn = tonnes.where(tonnes > 0)
     out = pd.DataFrame({"drawpoint": fp.ids, "cluster": fp.clusters})
     out["tonnes"] = out["drawpoint"].map(tonnes).fillna(0.0)
-    out["mean_grade"] = out["drawpoint"].map(metal / tonnes.where(tonnes > 0))
+    out["mean_grade"] = out["drawpoint"].map(metal / drawn)
+    out["mean_dilution_pct"] = out["drawpoint"].map(100 * diluting / drawn)
+    out["hod_m"] = out["drawpoint"].map(g["hod_m"].max()).fillna(0.0) if "hod_m" in draw else np.nan
     out["pct_column"] = out["drawpoint"].map(g["pct_column"].max())
+    ore_column = pd.Series(np.asarray(fp.ore_column_t, float), index=fp.ids)
+    ore_drawn = out["drawpoint"].map(tonnes - diluting).fillna(0.0).to_numpy()
+    out["ore_recovery_pct"] = np.where(ore_column.to_numpy() > 0, 100 * ore_drawn / ore_column.to_numpy(), np.nan)
     out["ped_pct"] = out["drawpoint"].map(entry["value"])
     out["ped_shift"] = out["drawpoint"].map(entry["shift"]).astype("Int64")
     out["shut_shift"] = out["drawpoint"].map(shut["shift"]).astype("Int64")
-    out["shut_reason"] = out["drawpoint"].map(shut["detail"]).fillna("")
+    # "" where a drawpoint never shut (mapping no event gives float NaN, not text)
+    out["shut_reason"] = [r if isinstance(r, str) else "" for r in out["drawpoint"].map(shut["detail"])]
     out["hang_ups"] = out["drawpoint"].map(hang).fillna(0).astype(int)
     return out

@@ -107,17 +107,26 @@ def ped_scatter(ped: pd.DataFrame) -> str:
 
 
 def footprint_map(per_dp: pd.DataFrame, drawpoints: pd.DataFrame, column: str, label: str,
-                  limit: float | None = None) -> str:
+                  limit: float | None = None, sequential: bool = False) -> str:
     """Drawpoints in plan coloured by `column` on a diverging scale from -`limit` to `limit`
-    (default: the largest magnitude shown; give one limit to maps that are to be compared)."""
+    (default: the largest magnitude shown; give one limit to maps that are to be compared),
+    or with `sequential` from the least value to the largest (PED, height of draw); drawpoints
+    with no value are grey."""
     fig = figure(4.6, 3.6)
     ax = fig.add_subplot(1, 1, 1)
     d = drawpoints.set_index("id").join(per_dp.set_index("drawpoint")[[column]])
     v = d[column].to_numpy(float)
-    lim = limit if limit is not None else (float(np.nanmax(np.abs(v))) if np.isfinite(v).any() else 1.0)
-    lim = lim if lim > 0 else 1.0
     ax.scatter(d["x"], d["y"], s=14, color="#ddd")
-    sc = ax.scatter(d["x"], d["y"], c=v, cmap="RdBu_r", vmin=-lim, vmax=lim, s=60, edgecolor="#444", lw=0.3)
+    if sequential:
+        finite = v[np.isfinite(v)]
+        lo, hi = (float(finite.min()), float(finite.max())) if len(finite) else (0.0, 1.0)
+        hi = hi if hi > lo else lo + 1.0
+        sc = ax.scatter(d["x"], d["y"], c=v, cmap="viridis", vmin=lo, vmax=hi, s=60, edgecolor="#444", lw=0.3,
+                        plotnonfinite=False)
+    else:
+        lim = limit if limit is not None else (float(np.nanmax(np.abs(v))) if np.isfinite(v).any() else 1.0)
+        lim = lim if lim > 0 else 1.0
+        sc = ax.scatter(d["x"], d["y"], c=v, cmap="RdBu_r", vmin=-lim, vmax=lim, s=60, edgecolor="#444", lw=0.3)
     for name, r in d.iterrows():
         ax.annotate(str(name), (r["x"], r["y"]), fontsize=5, ha="center", va="bottom", xytext=(0, 4),
                     textcoords="offset points")

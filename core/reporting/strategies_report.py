@@ -14,6 +14,7 @@ import pandas as pd
 from ..planning.strategies import METRICS, Study, wide
 from . import report
 from .charts import save
+from .outputs import write_parquet
 
 SHOWN = ["tonnes_t", "grade", "dilution_pct", "metal_recovery_pct", "dilution_at_shutoff_pct", "life_shifts",
          "drawpoints_shut", "value_musd"]
@@ -107,8 +108,8 @@ def html_page(summary: pd.DataFrame, runs: pd.DataFrame, study: Study, case_name
 def write_study(summary: pd.DataFrame, runs: pd.DataFrame, study: Study, case_name: str, out: Path,
                 wall_s: float, independent: bool) -> list[str]:
     out.mkdir(parents=True, exist_ok=True)
-    summary.to_parquet(out / "strategies.parquet", index=False)
-    runs.to_parquet(out / "strategy_runs.parquet", index=False)
+    write_parquet(summary, None, out / "strategies.parquet")
+    write_parquet(runs, None, out / "strategy_runs.parquet")
     fig_html = report.png_file(save(chart(summary, study), out / "strategies.png"))  # drawn once
     (out / "report.html").write_text(html_page(summary, runs, study, case_name, fig_html))
     record = {"case": case_name, "reference": study.reference, "realisations": study.realisations,

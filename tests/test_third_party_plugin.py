@@ -67,6 +67,7 @@ def test_without_the_package_the_case_names_the_missing_rule(tmp_path):
     assert res.returncode == 2 and "unknown rule set 'cave_back'" in res.stderr
 
 
+@pytest.mark.science
 @pytest.mark.long(40)
 def test_a_third_party_rule_is_concealed_and_found_like_a_built_in(plugin_env, tmp_path):
     """`synth` conceals the example plugin through its `conceal_at_random`, and `diagnose`

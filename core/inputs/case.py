@@ -359,6 +359,10 @@ def read_tables(toml_path: Path, config: dict[str, Any]) -> CaseTables:
         named = config["tables"]["recorded"]
         recorded = read_recordings([folder / str(n) for n in (named if isinstance(named, list) else [named])],
                                    cols["recorded"], set(dps["id"]), reading)
+    # the tables' row numbers served the checks' messages; a case holds the contract's columns only
+    dps, schedule = (df.drop(columns=[ROW], errors="ignore") for df in (dps, schedule))
+    if recorded is not None:
+        recorded = recorded.drop(columns=[ROW], errors="ignore")
     return CaseTables(bm, dps, schedule, recorded)
 
 

@@ -450,16 +450,28 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise CaseError(Path(rec_name), str(exc)) from exc
     finally:
         executor.close()
+    held_before, held_after = cal.holdout["before"]["misfit"], cal.holdout["after"]["misfit"]
+    improved = bool(held_after < held_before)
+    # the fit is offered as calibrated only where the shifts it did not see got better
+    fragment_name = "calibrated.toml" if improved else "not_improved.toml"
     record = {"case": str(case.path), "recorded": rec_name, "realisations": args.realisations,
+              "improved": improved, "fragment": fragment_name,
               "fit_shifts_to": cal.split_shift, "evaluations": cal.evaluations,
               "parameters": [{"key": p.key, "before": p.value, "after": v, "lower": p.lower, "upper": p.upper}
                              for p, v in zip(cal.parameters, cal.fitted, strict=True)],
               "calibration": cal.calibration, "holdout": cal.holdout, "history": cal.history,
               "wall_s": time.perf_counter() - t}
-    for name, text in (("calibration.json", json.dumps(record, indent=2)), ("calibrated.toml", cal.fragment())):
+    fragment = cal.fragment() if improved else (
+        f"# NOT AN IMPROVEMENT: on the held-out shifts the misfit rose from {held_before:.3f} to {held_after:.3f}.\n"
+        "# These are the values the calibration shifts preferred; the case as given does better on later ones.\n"
+        + cal.fragment())
+    for name, text in (("calibration.json", json.dumps(record, indent=2)), (fragment_name, fragment)):
         tmp = out / f".{name}.tmp"
         tmp.write_text(text)
         tmp.replace(out / name)
+    stale = out / ("not_improved.toml" if improved else "calibrated.toml")
+    if stale.exists():  # an earlier calibration's: it would be read as this one's
+        stale.unlink()
     for p, v in zip(cal.parameters, cal.fitted, strict=True):
         print(f"{p.key}: {p.value:g} -> {v:g}")
     for period, d in (("calibration", cal.calibration), ("held out", cal.holdout)):
@@ -467,8 +479,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"{period} shifts: misfit {b['misfit']:.3f} -> {a['misfit']:.3f}; grade RMSE "
               f"{b.get('grade_rmse') or float('nan'):.3f} -> {a.get('grade_rmse') or float('nan'):.3f}; dilution RMSE "
               f"{b.get('dilution_rmse') or float('nan'):.1f} -> {a.get('dilution_rmse') or float('nan'):.1f}")
+    if not improved:
+        print(f"the fit is not an improvement: on the held-out shifts the misfit rose from {held_before:.3f} to "
+              f"{held_after:.3f}; keep the case as it is (the fitted values are in {out}/not_improved.toml)")
     print(f"{cal.evaluations} candidates in {time.perf_counter() - t:.0f} s; wrote {out}/calibration.json, "
-          f"calibrated.toml")
+          f"{fragment_name}")
     return 0
 
 
@@ -632,6 +647,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="caveflow", description="Draw-control simulator for block and panel caving.",
                                  epilog=EXIT_CODES)
     ap.add_argument("--version", action="version", version=f"caveflow {release}")
+    ap.add_argument("--no-plugins", action="store_true",
+                    help="built-in rule sets only: no third-party plugin is imported (here and in worker processes; "
+                         "also $CAVEFLOW_NO_PLUGINS=1)")
     sub = ap.add_subparsers(dest="command", required=True)
 
     def case_args(p: argparse.ArgumentParser) -> None:
@@ -804,6 +822,10 @@ def main(argv: list[str] | None = None) -> int:
     import io
 
     args = build_parser().parse_args(argv)
+    if args.no_plugins:
+        from .plugin.registry import NO_PLUGINS_ENV
+
+        os.environ[NO_PLUGINS_ENV] = "1"  # inherited by the executor's worker processes
     interrupt_on_sigterm()
     try:
         with warnings.catch_warnings():

@@ -192,3 +192,31 @@ def test_configurations_that_tie_on_the_search_realisations_are_re_evaluated_onc
     own = {h["overrides"][0]: h["objective"] for h in hist if not h.get("reselect")}
     elite = [own[h["overrides"][0]] for h in hist if h.get("reselect")]
     assert len(elite) == 4 and len(set(elite)) == 4
+
+
+def test_a_fit_that_worsens_the_held_out_shifts_is_not_offered_as_calibrated(known, tmp_path, monkeypatch, capsys):
+    """Where the held-out misfit rises, calibrate says so, exits 0, writes the values as
+    not_improved.toml (never calibrated.toml) and removes an earlier run's calibrated.toml."""
+    import caveflow.core.analysis.calibrate as calibration
+
+    real = calibration.calibrate
+
+    def worse(*args, **kwargs):
+        cal = real(*args, **kwargs)
+        cal.holdout["after"]["misfit"] = cal.holdout["before"]["misfit"] + 0.5
+        return cal
+
+    monkeypatch.setattr(calibration, "calibrate", worse)
+    folder, rec = known
+    out = tmp_path / "cal"
+    out.mkdir()
+    (out / "calibrated.toml").write_text("# an earlier calibration's\n")
+    code = main(["calibrate", str(folder), "--recorded", str(rec), "--out", str(out), "--params", "flow.n",
+                 "--realisations", "2", "--max-evaluations", "4", "--workers", "1", "--quiet"])
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "the fit is not an improvement" in text and "not_improved.toml" in text
+    assert not (out / "calibrated.toml").exists()
+    assert (out / "not_improved.toml").read_text().startswith("# NOT AN IMPROVEMENT")
+    record = json.loads((out / "calibration.json").read_text())
+    assert record["improved"] is False and record["fragment"] == "not_improved.toml"

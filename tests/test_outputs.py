@@ -4,6 +4,8 @@ schemas readable by the standard reader, run.json; the same seed gives the same 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pandas as pd
@@ -157,3 +159,39 @@ def test_mcap_draw_messages_escape_ids_write_null_and_batch_whole_shifts(monkeyp
         assert recs[1]["grade"] is None and recs[2]["status"] is None
     odd = draw.assign(drawpoint=["a\tb", "c", "d", "x", "y", "z"])  # a control character: pandas' writer
     assert [r["drawpoint"] for _, m in outputs._draw_messages(odd) for r in json.loads(m)["records"]][0] == "a\tb"
+
+
+def test_a_killed_runs_work_folder_is_removed_by_the_next_run_and_a_live_ones_kept(tmp_path):
+    import os
+
+    from caveflow.core.reporting.outputs import remove_stray_work
+
+    out = tmp_path / "o"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stray = tmp_path / f".o.{dead.pid}.abcd1234"
+    live = tmp_path / f".o.{os.getpid()}.efgh5678"
+    other = tmp_path / ".other.123.x"
+    for f in (stray, live, other):
+        f.mkdir()
+    assert remove_stray_work(out) == [stray]
+    assert live.exists() and other.exists() and not stray.exists()
+
+
+def test_outputs_that_cannot_be_written_are_a_clear_error_and_the_earlier_ones_stay(tmp_path, monkeypatch, capsys):
+    import tempfile as tf
+
+    from caveflow.core.cli import main
+
+    case = write_case(tmp_path / "c", shifts=5)
+    out = tmp_path / "o"
+    assert main(["run", str(case), "--out", str(out), "--quiet"]) == 0
+    before = (out / "draw.parquet").read_bytes()
+
+    def full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(tf, "mkdtemp", full)
+    assert main(["run", str(case), "--out", str(out), "--quiet", "--seed", "9"]) == 2
+    assert "cannot write the outputs here: No space left on device" in capsys.readouterr().err
+    assert (out / "draw.parquet").read_bytes() == before

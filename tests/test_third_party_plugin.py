@@ -41,6 +41,11 @@ def test_entry_point_plugin_is_listed(plugin_env):
     assert ("cave_back  [cave_back, off by default; a diagnose candidate, synth can conceal it] "
             "(in the void kernel)") in res.stdout
     assert "level = 60 cells" in res.stdout
+    # --no-plugins (or $CAVEFLOW_NO_PLUGINS): the built-in rules only, no third-party code imported
+    bare = caveflow(plugin_env, "--no-plugins", "plugins")
+    assert bare.returncode == 0 and "cave_back" not in bare.stdout and "arching" in bare.stdout
+    env = dict(plugin_env, CAVEFLOW_NO_PLUGINS="1")
+    assert "cave_back" not in caveflow(env, "plugins").stdout
 
 
 def test_entry_point_plugin_changes_a_run(plugin_env, tmp_path):

@@ -152,9 +152,13 @@ def read_block_model(path: Path, mapping: Mapping[str, str] | None,
         else:
             raise CaseError(path, f"one layer of cells along {name}: the cell size cannot be inferred; "
                             "give grid.cell_size = [dx, dy, dz] in case.toml", column=source[name])
+        span = (u[-1] - u[0]) / d
+        if not np.isfinite(span) or span >= 2**31 or d <= 0:
+            raise CaseError(path, f"centroids along {name} run from {u[0]:g} to {u[-1]:g} m with cells of {d:g} m: "
+                            "not a grid caveflow can hold (a stray coordinate?)", column=source[name])
         origin.append(float(u[0]))
         sizes.append(d)
-        counts.append(int(np.round((u[-1] - u[0]) / d)) + 1)
+        counts.append(int(np.round(span)) + 1)
     geom = GridGeometry(tuple(origin), tuple(sizes), tuple(counts))
     n = geom.n_cells
     if n >= 2**31 - 1:
@@ -279,8 +283,15 @@ class Rotation:
 
 def _coords(path: Path, chunk: pd.DataFrame, offset: int, specs, source, length: float,
             rotation: Rotation | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A chunk's centroids in metres, in the model's frame."""
+    """A chunk's centroids in metres, in the model's frame (a coordinate that is not a finite
+    number is an error naming its row)."""
     x, y, z = (_number(path, chunk, offset, specs[a], source[a]) * length for a in "xyz")
+    for name, v in zip("xyz", (x, y, z), strict=True):
+        bad = ~np.isfinite(v)
+        if bad.any():
+            r = int(np.flatnonzero(bad)[0])
+            raise CaseError(path, f"centroid {name} = {v[r]}: expected a finite number (m)", row=offset + r + 1,
+                            column=source[name])
     if rotation is not None:
         x, y = rotation.to_model(x, y)
     return x, y, z

@@ -230,6 +230,11 @@ def _coerce(path: Path, raw: pd.Series, spec: ColumnSpec, shown: str, dates: tup
         raise CaseError(path, f"{what} {spec.name}: expected {expected}", row=i + 1, column=shown)
     values = values.astype(float)
     if spec.kind == "int":
+        v = values.to_numpy()
+        huge = ~np.isfinite(v) | (np.abs(np.nan_to_num(v)) > 2.0**53)
+        if huge.any():
+            i = _first_bad(huge)
+            raise CaseError(path, f"{raw.iloc[i]!s} {spec.name}: expected a whole number", row=i + 1, column=shown)
         frac = values.to_numpy() != np.round(values.to_numpy())
         if frac.any():
             i = _first_bad(frac)

@@ -10,6 +10,7 @@ later rule set with a taken name is reported and skipped.
 from __future__ import annotations
 
 import importlib
+import os
 import warnings
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
@@ -83,8 +84,15 @@ class Registry:
         self.collect_rule_sets()
 
 
-def load_registry(*, entry_point_plugins: bool = True) -> Registry:
-    """A registry with the built-in rule sets and, unless disabled, third-party entry points."""
+NO_PLUGINS_ENV = "CAVEFLOW_NO_PLUGINS"  # set (to anything but "" or "0"): built-in rules only
+
+
+def load_registry(*, entry_point_plugins: bool | None = None) -> Registry:
+    """A registry with the built-in rule sets and, unless disabled, third-party entry points:
+    by default they are loaded unless `$CAVEFLOW_NO_PLUGINS` is set (`caveflow --no-plugins`
+    sets it, so worker processes inherit it), for a run third-party code cannot touch."""
+    if entry_point_plugins is None:
+        entry_point_plugins = os.environ.get(NO_PLUGINS_ENV, "") in ("", "0")
     pm = pluggy.PluginManager(hookspecs.PROJECT)
     pm.add_hookspecs(hookspecs)
     registry = Registry(pm)

@@ -33,6 +33,7 @@ import pyarrow.parquet as pq
 from mcap.writer import Writer
 
 from ..analysis.recovery import achieved_recovery, mixing_and_recovery
+from ..errors import CaseError
 from ..plugin.context import RunResult
 
 
@@ -274,8 +275,12 @@ def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None
     """Write all outputs into `out_dir`, replacing earlier ones only once all are written;
     `extra(folder)`, when given, writes more files into the same folder first."""
     out = Path(out_dir)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        remove_stray_work(out)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.{os.getpid()}.", dir=out.parent))
+    except OSError as exc:
+        raise CaseError(out, f"cannot write the outputs here: {exc.strerror or exc}") from exc
     try:
         # the schedule's date of each shift goes along when it has one (`caveflow view`'s date time line)
         tz = getattr(result.draw["date"].dtype, "tz", None) if "date" in result.draw else None
@@ -308,9 +313,34 @@ def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None
         out.mkdir(parents=True, exist_ok=True)
         for f in tmp.iterdir():
             os.replace(f, out / f.name)
+    except OSError as exc:  # a full disk, a folder made read-only meanwhile: the earlier outputs stay
+        raise CaseError(out, f"cannot write the outputs here: {exc.strerror or exc}; the earlier outputs "
+                        "are as they were") from exc
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def remove_stray_work(out: Path) -> list[Path]:
+    """Remove the work folders (`.<out>.<pid>.<random>` beside `out`) of runs into `out`
+    that were killed before they finished: those whose process is gone. A live run's folder
+    is left alone."""
+    removed = []
+    for folder in out.parent.glob(f".{out.name}.*"):
+        parts = folder.name[len(out.name) + 2:].split(".")
+        if not folder.is_dir() or len(parts) != 2 or not parts[0].isdigit():
+            continue
+        pid = int(parts[0])
+        try:
+            os.kill(pid, 0)
+            continue  # the run that owns it is still going
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue  # another user's live process
+        shutil.rmtree(folder, ignore_errors=True)
+        removed.append(folder)
+    return removed
 
 
 def drawpoint_summary(result: RunResult) -> pd.DataFrame:

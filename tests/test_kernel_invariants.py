@@ -180,3 +180,25 @@ def test_the_drawers_compile_call_draws_nothing(tmp_path):
     state = r.context.grid.state
     assert (state == GRANULAR).all()
     assert (r.context.grid.origin.reshape(-1) == np.arange(state.size)).all()
+
+
+@pytest.mark.science
+@pytest.mark.long(90)
+def test_eight_processes_on_a_cold_kernel_cache_all_succeed_and_compile_it_once(tmp_path):
+    """Eight runs started together on an empty kernel cache (a batch of jobs on a fresh node):
+    every one succeeds, one compiles the kernel under the cache's lock, the others load it."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    case = write_case(tmp_path / "c", shifts=5)
+    env = dict(os.environ, CAVEFLOW_CACHE_DIR=str(tmp_path / "cache"))
+    exe = os.path.join(os.path.dirname(sys.executable), "caveflow")
+    procs = [subprocess.Popen([exe, "run", str(case), "--out", str(tmp_path / f"o{i}"), "--quiet"], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for i in range(8)]
+    codes = [p.wait(timeout=1200) for p in procs]
+    assert codes == [0] * 8, [p.stderr.read().decode()[-500:] for p in procs]
+    compiled = [json.loads((tmp_path / f"o{i}" / "run.json").read_text())["kernel"]["compiled"] for i in range(8)]
+    assert sum(1 for c in compiled if c) == 1, compiled
+    assert len(list((tmp_path / "cache" / "kernels").glob("caveflow_kernel_*.py"))) == 1

@@ -51,7 +51,7 @@ class FitParameter:
     upper: float
     value: float       # the case's value
     integer: bool = False
-    log: bool = False  # searched on the logarithm of the value (`RuleSet.diagnosis_log_scale`)
+    log: bool = False  # searched on the logarithm of the value (`DiagnosisHints.log_scale`)
 
     def from_unit(self, u: float) -> float:
         u = float(np.clip(u, 0.0, 1.0))
@@ -166,7 +166,7 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
     search), each candidate an ensemble of `realisations` replays of the first `n_shifts`
     shifts with the same seeds; returns (best values, best objective, history). The start
     (default: the parameters' values) is evaluated first. `sigma`: CMA-ES's first step, in
-    units of each parameter's range (the diagnosis passes each rule's `diagnosis_step`).
+    units of each parameter's range (the diagnosis passes each rule's hinted `step`).
     With `smooth`, the values returned are the minimum of a quadratic fitted to the
     evaluations (`surface_minimum`), replayed once more for their objective, where the
     quadratic fits well enough and that replay is no worse than the least evaluation, or is

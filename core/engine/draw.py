@@ -184,11 +184,15 @@ class ShiftDrawer:
             calls["wake_changed"] = lambda: self._wake_changed(none, 0, np.uint64(0))
         name = self.kernel.__name__
         todo = [c for c in calls if (name, c) not in _compiled]
+        self.compiled: list[str] = []  # entry points this process compiled (not loaded from numba's cache)
         if not todo:
             return
         with compile_lock(name):
             for c in todo:
                 calls[c]()
+                stats = getattr(getattr(self.kernel, c), "stats", None)
+                if stats is not None and sum(stats.cache_misses.values()):
+                    self.compiled.append(c)
         _compiled.update((name, c) for c in todo)
 
     def _draw_region(self, region: Region, order: np.ndarray, owed: np.ndarray, draw_count: np.ndarray,

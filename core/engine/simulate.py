@@ -399,7 +399,8 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
              "kernel_gate": r.kernel_gate} for r in rules]
     wall = time.perf_counter() - t0
     timing["tally"] = wall - sum(v for k, v in timing.items() if not k.startswith("void_walk_"))
-    result = RunResult(draw, ev, extraction, ctx, wall, steps_total, info, timing)
+    result = RunResult(draw, ev, extraction, ctx, wall, steps_total, info, timing,
+                       kernel={"module": kernel.__name__, "compiled": list(drawer.compiled)})
     registry.manager.hook.caveflow_run_finished(run=ctx, result=result)
     return result
 

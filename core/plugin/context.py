@@ -133,3 +133,6 @@ class RunResult:
     # where the wall time went (s): `setup` (grid, footprint, rules' set-up), `void_walk` (the
     # compiled kernel), `rule:NAME` (each rule's hooks between shifts), `tally` (the rest)
     timing: dict[str, float] = field(default_factory=dict)
+    # the compiled void walk: its module, and the entry points this process compiled rather
+    # than loaded from numba's cache (empty when every one loaded)
+    kernel: dict[str, Any] = field(default_factory=dict)

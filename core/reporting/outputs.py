@@ -238,6 +238,7 @@ def run_record(result: RunResult, argv: list[str] | None = None) -> dict[str, An
         "wall_time_s": round(result.wall_s, 3),
         "void_steps": int(result.void_steps),
         "timing_s": {k: round(v, 3) for k, v in result.timing.items()},
+        "kernel": result.kernel,
     }
 
 

@@ -202,13 +202,21 @@ def a_duplicated_header(case):
     return "drawpoints.csv", "", "'x'", "twice"
 
 
+def a_duplicated_block_model_header(case):
+    p = case / "block_model.csv"
+    lines = _lines(p)
+    p.write_text("\n".join([lines[0].replace("grade", "material", 1), *lines[1:]]) + "\n")
+    return "block_model.csv", "", "'material'", "twice"
+
+
 def a_density_in_lb_ft3(case):
     text = (case / "case.toml").read_text().replace("default_density = 2.0", "default_density = 124.9")
     (case / "case.toml").write_text(text)
     return "case.toml", "", "grid.default_density", 'units.density = "lb/ft3"'
 
 
-REFUSED = [minus_99_undeclared, a_units_row, ambiguous_dates, a_duplicated_header, a_density_in_lb_ft3]
+REFUSED = [minus_99_undeclared, a_units_row, ambiguous_dates, a_duplicated_header, a_duplicated_block_model_header,
+           a_density_in_lb_ft3]
 
 
 @pytest.mark.parametrize("variant", REFUSED, ids=lambda f: f.__name__)

@@ -25,7 +25,14 @@ import pandas as pd
 from ..errors import CaseError
 from ..model.grid import GridGeometry
 from .reading import PLAUSIBLE_DENSITY, Reading, density_hint
-from .tables import BLOCK_MODEL_COLUMNS, ColumnSpec, coerce_column, csv_dialect, resolve_columns
+from .tables import (
+    BLOCK_MODEL_COLUMNS,
+    ColumnSpec,
+    coerce_column,
+    csv_dialect,
+    read_csv_text,
+    resolve_columns,
+)
 
 CHUNK_ROWS = 2_000_000
 
@@ -62,9 +69,7 @@ def _chunks(path: Path, columns: list[str] | None, table: pd.DataFrame | None = 
         if suffix == ".csv":
             dialect = csv_dialect(path)
             # `with`: a reader left by an error in the caller is closed when the generator is
-            with pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True,
-                             chunksize=CHUNK_ROWS, usecols=columns, sep=dialect["sep"],
-                             encoding=dialect["encoding"]) as reader:
+            with read_csv_text(path, dialect, chunksize=CHUNK_ROWS, usecols=columns) as reader:
                 offset = 0
                 for chunk in reader:
                     chunk.columns = [str(c).strip() for c in chunk.columns]
@@ -96,9 +101,7 @@ def _header(path: Path, table: pd.DataFrame | None = None) -> list[str]:
     suffix = path.suffix.lower()
     try:
         if suffix == ".csv":
-            dialect = csv_dialect(path)
-            return [str(c).strip() for c in pd.read_csv(path, dtype=str, nrows=0, skipinitialspace=True,
-                                                        sep=dialect["sep"], encoding=dialect["encoding"]).columns]
+            return [str(c).strip() for c in read_csv_text(path, csv_dialect(path), nrows=0).columns]
         if suffix in (".parquet", ".pq"):
             import pyarrow.parquet as pq
 

@@ -111,6 +111,14 @@ def check_header(path: Path, dialect: dict[str, str]) -> None:
         seen[name] = i
 
 
+def read_csv_text(path: Path, dialect: dict[str, str], **kwargs):
+    """`pandas.read_csv` of `path` in its `dialect`, every cell as text, its header checked
+    (`check_header`); `kwargs` go to pandas (e.g. `nrows`, `chunksize`, `usecols`)."""
+    check_header(path, dialect)
+    return pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True, sep=dialect["sep"],
+                       encoding=dialect["encoding"], **kwargs)
+
+
 def read_raw(path: Path) -> pd.DataFrame:
     """Read a CSV or Parquet file as it is, every CSV column as text (types are checked later);
     a CSV's dialect (`csv_dialect`) goes in `attrs["decimal"]` for the numbers."""
@@ -120,9 +128,7 @@ def read_raw(path: Path) -> pd.DataFrame:
     try:
         if suffix == ".csv":
             dialect = csv_dialect(path)
-            check_header(path, dialect)
-            df = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True,
-                             sep=dialect["sep"], encoding=dialect["encoding"])
+            df = read_csv_text(path, dialect)
             df.attrs["decimal"] = dialect["decimal"]
             return df
         if suffix in (".parquet", ".pq"):

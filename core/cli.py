@@ -300,9 +300,23 @@ def _recorded(case, paths: list[str] | None):
 
 
 def _executor(args: argparse.Namespace):
-    from .analysis.executor import make_executor
+    """The command's executor; with an --out folder, journalled there (`JournalExecutor`), so
+    that `--resume` continues a search that was killed."""
+    from .analysis.executor import JOURNAL, JournalExecutor, make_executor
 
-    return make_executor(getattr(args, "scheduler", None), getattr(args, "workers", None))
+    inner = make_executor(getattr(args, "scheduler", None), getattr(args, "workers", None))
+    out = getattr(args, "out", None)
+    if not out:
+        return inner
+    return JournalExecutor(inner, Path(out) / JOURNAL, resume=getattr(args, "resume", False))
+
+
+def _finish(executor) -> None:
+    """A command completed: drop its replay journal."""
+    if hasattr(executor, "finish"):
+        executor.finish()
+        if executor.reused:
+            print(f"resumed: {executor.reused} replays taken from the journal of the interrupted run")
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -324,6 +338,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     entry = case.config["dilution_entry"]
     c = compare(ens, recorded, case.drawpoints, float(entry["threshold_pct"]), window=int(entry["window_shifts"]))
     files = write_comparison(c, ens, case.drawpoints, case.name, rec_name, Path(args.out))
+    _finish(executor)
     print_summary(c, case.name, sys.stdout)
     print(f"{args.realisations} realisations on {executor.name} in {time.perf_counter() - t:.1f} s; "
           f"outputs in {args.out}/: {', '.join(files)}")
@@ -355,6 +370,7 @@ def cmd_strategies(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t
     summary = summarise(runs, study)
     files = write_study(summary, runs, study, case.name, out, wall, args.independent)
+    _finish(executor)
     print_summary(summary, study, sys.stdout)
     print(f"{len(study.strategies)} strategies x {study.realisations} realisations on {executor.name} in "
           f"{wall:.1f} s; outputs in {args.out}/: {', '.join(files)}")
@@ -416,6 +432,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t
     table = summary(runs)
     files = write_design(runs, table, curves, args.cutoff, out, wall, executor.name)
+    _finish(executor)
     print_summary(table, runs, sys.stdout)
     print(f"{len(layouts)} layouts x {args.realisations} realisations on {executor.name} in {wall:.1f} s; "
           f"outputs in {args.out}/: {', '.join(files)} (the layouts' cases in layouts/)")
@@ -469,6 +486,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         tmp = out / f".{name}.tmp"
         tmp.write_text(text)
         tmp.replace(out / name)
+    _finish(executor)
     stale = out / ("not_improved.toml" if improved else "calibrated.toml")
     if stale.exists():  # an earlier calibration's: it would be read as this one's
         stale.unlink()
@@ -510,6 +528,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     finally:
         executor.close()
     files = write_diagnosis(d, case.name, Path(args.out))
+    _finish(executor)
     print_diagnosis(d, sys.stdout)
     print(f"{d.report['replays']} replays on {executor.name} in {time.perf_counter() - t:.0f} s; outputs in "
           f"{args.out}/: {', '.join(files)}")
@@ -694,6 +713,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
         p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                        help="run on a Dask distributed cluster, e.g. tcp://host:8786 (needs caveflow[dask])")
+        p.add_argument("--resume", action="store_true",
+                       help="continue an interrupted run into the same --out: replays it finished are taken "
+                            "from its journal (--out/.caveflow-journal), the result is the same")
 
     p = sub.add_parser("compare", help="replay an ensemble and compare it with the mine's recordings")
     case_args(p)
@@ -848,7 +870,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"caveflow: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print("caveflow: interrupted; earlier outputs are untouched", file=sys.stderr)
+        again = " (run it again with --resume to continue)" if hasattr(args, "resume") else ""
+        print(f"caveflow: interrupted; earlier outputs are untouched{again}", file=sys.stderr)
         return 130
     except BrokenPipeError:
         # the reader of our output went away (e.g. `| head`); outputs are already written

@@ -275,7 +275,10 @@ def test_a_killed_ensemble_closes_its_worker_processes(tiny, tmp_path):
                 os.kill(w, signal.SIGKILL)
     assert not left, "worker processes outlived the killed run"
     assert proc.returncode == 130 and "interrupted" in (tmp_path / "stderr.txt").read_text()
-    assert not (tmp_path / "out").exists()  # nothing half-written where outputs go
+    # nothing half-written where outputs go (a journal of finished replays, for --resume, at most)
+    from caveflow.core.analysis.executor import JOURNAL
+
+    assert not (tmp_path / "out").exists() or {p.name for p in (tmp_path / "out").iterdir()} <= {JOURNAL}
 
 
 def test_a_worker_reads_a_cases_tables_once_for_all_its_configurations(tiny_case, monkeypatch):

@@ -4,6 +4,7 @@ concealed mechanisms (the CI-sized confusion test; the full matrix is benchmarks
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tomllib
@@ -496,3 +497,44 @@ def test_a_production_record_keeps_the_tonnes_of_every_shift():
     measured = full.dropna(subset=["grade"])
     pd.testing.assert_frame_equal(measured.reset_index(drop=True), sparse.reset_index(drop=True), check_like=True)
     assert full["dilution_pct"].isna().sum() == len(draw) - len(sparse)
+
+
+@pytest.mark.science
+@pytest.mark.long(60)
+def test_a_diagnosis_killed_part_way_and_resumed_reaches_the_same_result(tmp_path):
+    """A diagnosis killed with SIGKILL part way (a batch system's time limit, a lost node) keeps
+    a journal of the replays it finished in --out, each written whole or not at all; started
+    again with --resume it takes them from there and writes the diagnosis an uninterrupted run
+    writes."""
+    import signal
+    import time
+
+    from caveflow.core.analysis.executor import JOURNAL
+
+    folder = caving_case(tmp_path / "case", seed=9, **SMALL_SECTOR)
+    synthesize(folder, Concealment("lateral_dilution", {"side": "east", "reach_m": 5.0}, ["P20", "P21", "P22"]),
+               folder / "recorded.csv", tmp_path / "truth", noise_seed=4)
+    args = ["diagnose", str(folder), "--recorded", str(folder / "recorded.csv"), "--realisations", "3",
+            "--max-evaluations", "4", "--workers", "1", "--quiet"]
+    assert caveflow([*args, "--out", str(tmp_path / "whole")]) == 0
+
+    exe = Path(sys.executable).parent / "caveflow"
+    journal = tmp_path / "again" / JOURNAL
+    proc = subprocess.Popen([str(exe), *args, "--out", str(tmp_path / "again")], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None and len(list(journal.glob("*.pkl.zst"))) < 60:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the diagnosis finished before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    kept = len(list(journal.glob("*.pkl.zst")))
+    assert kept >= 60 and not (tmp_path / "again" / "diagnosis.json").exists()
+    assert caveflow([*args, "--out", str(tmp_path / "again"), "--resume"]) == 0
+    assert not journal.exists()
+
+    def result(out):
+        d = json.loads((out / "diagnosis.json").read_text())
+        return {k: v for k, v in d.items() if k not in ("wall_s", "timing")}
+
+    assert result(tmp_path / "again") == result(tmp_path / "whole")

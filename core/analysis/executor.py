@@ -246,3 +246,81 @@ def make_executor(scheduler: str | None = None, workers: int | None = None) -> E
     if scheduler:
         return DaskExecutor(scheduler)
     return LocalExecutor(workers)
+
+
+JOURNAL = ".caveflow-journal"  # in a command's --out folder
+
+
+class JournalExecutor:
+    """An executor that keeps a journal of finished replays (`run_task` over `RunTask`s) in
+    `folder`, one compressed file a replay, keyed by the task and its case's files (case.toml's
+    text and each table's size and modification time), written as each batch of replays
+    finishes. With `resume`, replays the journal holds are taken from it, not run again, so a
+    search killed part way and started again reaches the result of an uninterrupted one (the
+    replays are deterministic by their seed). Without `resume`, an old journal is cleared.
+    Other functions pass through to `inner` unjournalled."""
+
+    def __init__(self, inner: Executor, folder, resume: bool = False) -> None:
+        import shutil
+        from pathlib import Path
+
+        self.inner, self.folder, self.resume = inner, Path(folder), resume
+        self.name = inner.name
+        self.reused = 0
+        if not resume and self.folder.exists():
+            shutil.rmtree(self.folder, ignore_errors=True)
+        self._case_keys: dict[str, str] = {}
+
+    def _case_key(self, case_path: str) -> str:
+        import hashlib
+        import json
+
+        if case_path not in self._case_keys:
+            from ..inputs.case import CaseTables, read_config
+
+            toml_path, config = read_config(case_path)
+            material = [toml_path.read_text(), CaseTables.key(toml_path, config)]
+            self._case_keys[case_path] = hashlib.sha256(json.dumps(material).encode()).hexdigest()
+        return self._case_keys[case_path]
+
+    def _key(self, task: RunTask) -> str:
+        import hashlib
+
+        return hashlib.sha256(f"{self._case_key(task.case_path)}|{task!r}".encode()).hexdigest()[:32]
+
+    def map(self, fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
+        import pickle
+
+        import zstandard
+
+        if fn is not run_task or not all(isinstance(t, RunTask) for t in items):
+            return self.inner.map(fn, items)
+        keys = [self._key(t) for t in items]
+        out: list[Any] = [None] * len(items)
+        todo = []
+        for i, k in enumerate(keys):
+            path = self.folder / f"{k}.pkl.zst"
+            if self.resume and path.is_file():
+                out[i] = pickle.loads(zstandard.decompress(path.read_bytes()))
+                self.reused += 1
+            else:
+                todo.append(i)
+        if todo:
+            done = self.inner.map(fn, [items[i] for i in todo])
+            self.folder.mkdir(parents=True, exist_ok=True)  # only once a replay has finished
+            for i, result in zip(todo, done, strict=True):
+                out[i] = result
+                path = self.folder / f"{keys[i]}.pkl.zst"
+                tmp = path.with_suffix(f".{os.getpid()}.tmp")
+                tmp.write_bytes(zstandard.compress(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL), 3))
+                os.replace(tmp, path)  # a replay journalled whole or not at all
+        return out
+
+    def finish(self) -> None:
+        """The command completed: its journal is no longer needed."""
+        import shutil
+
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+    def close(self) -> None:
+        self.inner.close()

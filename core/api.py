@@ -20,13 +20,13 @@ def simulate(case: Case, *, seed: int | None = None, shifts: int | None = None, 
              registry=None) -> RunResult:
     """Replay `case` (seed: the case's by default) for its first `shifts` shifts (all by
     default); `result.draw`, `result.events` are the contract's tables."""
+    import dataclasses
+
     from .engine.simulate import simulate as replay
+    from .inputs.tables import first_shifts
 
     if shifts is not None:
-        if shifts < 1:
-            raise ValueError(f"shifts = {shifts}: expected a whole number >= 1")
-        first = sorted(case.schedule["shift"].unique())[:shifts]
-        case = _with_schedule(case, case.schedule[case.schedule["shift"] <= first[-1]])
+        case = dataclasses.replace(case, schedule=first_shifts(case.schedule, shifts))
     return replay(case, seed=seed, progress=progress, registry=registry)
 
 
@@ -34,7 +34,7 @@ def compare(case: Case, recorded: pd.DataFrame | None = None, *, realisations: i
             workers: int | None = None) -> Comparison:
     """Measured against simulated on an ensemble of `realisations` (the `compare` command's
     work): `recorded` by default the case's recordings."""
-    from .analysis.compare import compare as comparison
+    from .analysis.compare import compare_case
     from .analysis.ensemble import run_ensemble
     from .analysis.executor import make_executor
 
@@ -44,9 +44,7 @@ def compare(case: Case, recorded: pd.DataFrame | None = None, *, realisations: i
         ens = run_ensemble(str(case.path), case.config["seed"] if seed is None else seed, realisations, executor)
     finally:
         executor.close()
-    entry = case.config["dilution_entry"]
-    return comparison(ens, recorded, case.drawpoints, float(entry["threshold_pct"]),
-                      window=int(entry["window_shifts"]))
+    return compare_case(ens, recorded, case)
 
 
 def diagnose(case: Case, recorded: pd.DataFrame | None = None, *, workers: int | None = None,
@@ -70,9 +68,3 @@ def _recorded(case: Case, recorded: pd.DataFrame | None) -> pd.DataFrame:
     if rec is None:
         raise ValueError(f"{case.path}: no recordings: pass recorded= or name them in the case's [tables]")
     return rec.drop(columns=[ROW], errors="ignore")
-
-
-def _with_schedule(case: Case, schedule: pd.DataFrame) -> Case:
-    import dataclasses
-
-    return dataclasses.replace(case, schedule=schedule.reset_index(drop=True))

@@ -115,10 +115,11 @@ def _run(args: argparse.Namespace, early) -> int:
 
     case = load_case_noting(args.case, args.set)
     if args.shifts is not None:
+        from .inputs.tables import first_shifts
+
         if args.shifts < 1:
             raise CaseError(case.path, f"--shifts {args.shifts}: expected a whole number >= 1")
-        first = sorted(case.schedule["shift"].unique())[: args.shifts]
-        case.schedule = case.schedule[case.schedule["shift"] <= first[-1]].reset_index(drop=True)
+        case.schedule = first_shifts(case.schedule, args.shifts)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CaseError(out, "--out names a file; expected a folder for the run's outputs")
@@ -168,12 +169,15 @@ def _run(args: argparse.Namespace, early) -> int:
 def _run_extras(args: argparse.Namespace, case) -> tuple[int, list[int]]:
     """`--period` and `--save-state` checked before the run (exit 2 on a bad one): the shifts
     of a day, and the shifts whose state to save."""
-    from .inputs.periods import shifts_per_day
+    from .inputs.periods import dated, shifts_per_day
+    from .reporting.periods import check_period
 
     per_day = shifts_per_day(case.path, case.config)
-    if args.period == "month" and not ("date" in case.schedule and case.schedule["date"].notna().all()):
-        raise CaseError(case.path, "--period month needs the schedule's dates (months differ in length); use day "
-                        "or week, or give the schedule a date column", column="--period")
+    if args.period:
+        try:
+            check_period(args.period, dated(case.schedule))
+        except ValueError as exc:
+            raise CaseError(case.path, str(exc), column="--period") from None
     states: list[int] = []
     if args.save_state:
         known = set(case.schedule["shift"].unique().tolist())
@@ -320,7 +324,7 @@ def _finish(executor) -> None:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from .analysis.compare import compare
+    from .analysis.compare import compare_case
     from .analysis.ensemble import run_ensemble
     from .reporting.compare_report import print_summary, write_comparison
 
@@ -335,8 +339,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         ens = run_ensemble(str(case.path), seed, args.realisations, executor, tuple(args.set))
     finally:
         executor.close()
-    entry = case.config["dilution_entry"]
-    c = compare(ens, recorded, case.drawpoints, float(entry["threshold_pct"]), window=int(entry["window_shifts"]))
+    c = compare_case(ens, recorded, case)
     files = write_comparison(c, ens, case.drawpoints, case.name, rec_name, Path(args.out))
     _finish(executor)
     print_summary(c, case.name, sys.stdout)

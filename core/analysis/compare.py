@@ -250,3 +250,10 @@ def compare_json(c: Comparison) -> dict[str, Any]:
     out["clusters"] = rows(c.per_cluster, ["cluster", "n_shifts", "mean_rel_error_pct", "std_rel_error_pct",
                                            "grade_rmse", "dilution_rmse"])
     return out
+
+
+def compare_case(ensemble: Ensemble, recorded: pd.DataFrame, case) -> Comparison:
+    """`compare` with the case's drawpoints and dilution-entry rule (threshold, window)."""
+    entry = case.config["dilution_entry"]
+    return compare(ensemble, recorded, case.drawpoints, float(entry["threshold_pct"]),
+                   window=int(entry["window_shifts"]))

@@ -22,15 +22,20 @@ Executors map `run_task` over a list of tasks and return the results in the task
 from __future__ import annotations
 
 import functools
+import hashlib
+import json
 import multiprocessing
 import os
+import pickle
+import shutil
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
-import numpy as np
 import pandas as pd
+import zstandard
 
 from ..errors import SchedulerError
 
@@ -127,8 +132,9 @@ def _first_shifts(schedule: pd.DataFrame, n: int) -> pd.DataFrame:
     for kept, k, rows in _FIRST:
         if kept is schedule and k == n:
             return rows
-    first = np.sort(schedule["shift"].unique())[:n]
-    rows = schedule[schedule["shift"] <= first[-1]].reset_index(drop=True)
+    from ..inputs.tables import first_shifts
+
+    rows = first_shifts(schedule, n)
     _FIRST.insert(0, (schedule, n, rows))
     del _FIRST[2 * TABLES_KEPT:]
     return rows
@@ -261,9 +267,6 @@ class JournalExecutor:
     Other functions pass through to `inner` unjournalled."""
 
     def __init__(self, inner: Executor, folder, resume: bool = False) -> None:
-        import shutil
-        from pathlib import Path
-
         self.inner, self.folder, self.resume = inner, Path(folder), resume
         self.name = inner.name
         self.reused = 0
@@ -272,9 +275,6 @@ class JournalExecutor:
         self._case_keys: dict[str, str] = {}
 
     def _case_key(self, case_path: str) -> str:
-        import hashlib
-        import json
-
         if case_path not in self._case_keys:
             from ..inputs.case import CaseTables, read_config
 
@@ -284,15 +284,9 @@ class JournalExecutor:
         return self._case_keys[case_path]
 
     def _key(self, task: RunTask) -> str:
-        import hashlib
-
         return hashlib.sha256(f"{self._case_key(task.case_path)}|{task!r}".encode()).hexdigest()[:32]
 
     def map(self, fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
-        import pickle
-
-        import zstandard
-
         if fn is not run_task or not all(isinstance(t, RunTask) for t in items):
             return self.inner.map(fn, items)
         keys = [self._key(t) for t in items]
@@ -318,8 +312,6 @@ class JournalExecutor:
 
     def finish(self) -> None:
         """The command completed: its journal is no longer needed."""
-        import shutil
-
         shutil.rmtree(self.folder, ignore_errors=True)
 
     def close(self) -> None:

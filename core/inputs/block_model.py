@@ -24,7 +24,7 @@ import pandas as pd
 
 from ..errors import CaseError
 from ..model.grid import GridGeometry
-from .reading import PLAUSIBLE_DENSITY, Reading, density_hint
+from .reading import PLAUSIBLE_DENSITY, Reading, density_problem
 from .tables import (
     BLOCK_MODEL_COLUMNS,
     ColumnSpec,
@@ -213,8 +213,7 @@ def read_block_model(path: Path, mapping: Mapping[str, str] | None,
             odd = (rho < lo) | (rho > hi)
             if odd.any():
                 r = int(np.flatnonzero(odd)[0])
-                raise CaseError(path, f"density {given[r]:g} {reading.units['density']} is {rho[r]:g} t/m3, not "
-                                f"a rock density ({lo:g}-{hi:g} t/m3){density_hint(float(given[r]), reading)}",
+                raise CaseError(path, f"density {density_problem(float(given[r]), reading)}",
                                 row=offset + r + 1, column=source["density"])
             m = rho * volume
         local, uniques = _material_codes(path, chunk[source["material"]], specs["material"],

@@ -42,7 +42,7 @@ from ..errors import CaseError
 from ..model.grid import AIR_MATERIAL, SOLID_MATERIAL, GridGeometry
 from .block_model import BlockModel, Rotation, read_block_model
 from .periods import check_schedule_config, expand_periods
-from .reading import PLAUSIBLE_DENSITY, Reading, density_hint, reading_of
+from .reading import Reading, density_problem, reading_of
 from .regularise import regularised
 from .tables import (
     ROW,
@@ -323,8 +323,7 @@ def read_tables(toml_path: Path, config: dict[str, Any]) -> CaseTables:
     length, density = reading.factor("length"), reading.factor("density")
     bm_path = folder / config["tables"]["block_model"]
     cell_size = tuple(c * length for c in config["grid"]["cell_size"]) if config["grid"]["cell_size"] else None
-    default_density = check_density(toml_path, config["grid"]["default_density"] * density, reading,
-                                    "grid.default_density", config["grid"]["default_density"])
+    default_density = check_density(toml_path, reading, "grid.default_density", config["grid"]["default_density"])
     rotation = rotation_of(toml_path, config, length)
     grid = config["grid"]
     if grid["regularise"]:
@@ -415,15 +414,13 @@ def toml_text(config: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def check_density(path: Path, value_t_m3: float, reading: Reading, key: str, given: float) -> float:
-    """`value_t_m3` if it is a plausible rock density (t/m3), else a CaseError with a hint at
-    the unit the number may be in."""
-    lo, hi = PLAUSIBLE_DENSITY
-    if lo <= value_t_m3 <= hi:
-        return value_t_m3
-    hint = density_hint(given, reading)
-    raise CaseError(path, f"{key} = {given:g} {reading.units['density']} is {value_t_m3:g} t/m3, not a rock "
-                    f"density ({lo:g}-{hi:g} t/m3){hint}", column=key)
+def check_density(path: Path, reading: Reading, key: str, given: float) -> float:
+    """`given` (in the case's density unit) in t/m3 if it is a plausible rock density, else a
+    CaseError naming `key`, with a hint at the unit the number may be in."""
+    problem = density_problem(given, reading)
+    if problem:
+        raise CaseError(path, f"{key} = {problem}", column=key)
+    return given * reading.factor("density")
 
 
 def check_dilution_materials(toml_path: Path, config: dict[str, Any], bm: BlockModel) -> None:

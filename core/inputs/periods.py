@@ -24,6 +24,16 @@ from .tables import ROW
 PERIODS = ("shift", "day", "week", "month")
 
 
+def dated(table: pd.DataFrame) -> bool:
+    """Does every row of `table` (a schedule or a draw table) carry a date?"""
+    return "date" in table and bool(table["date"].notna().all())
+
+
+def month_start(days: pd.Series) -> pd.Series:
+    """The first day of each day's month (days at midnight, as `Series.dt.normalize` gives)."""
+    return days - pd.to_timedelta(days.dt.day - 1, unit="D")
+
+
 def shifts_per_day(path: Path, config: Mapping[str, Any]) -> int:
     """The shifts of a day: `schedule.shifts_per_day`, else 24 h over `shifts.hours`."""
     given = config["schedule"]["shifts_per_day"]
@@ -63,16 +73,16 @@ def expand_periods(path: Path, schedule: pd.DataFrame, config: Mapping[str, Any]
         return schedule
     per_day = shifts_per_day(path, config)
     profile = np.asarray(config["schedule"]["profile"] or [1.0 / per_day] * per_day, float)
-    dated = "date" in schedule and schedule["date"].notna().all()
-    if period == "month" and not dated:
+    has_dates = dated(schedule)
+    if period == "month" and not has_dates:
         raise CaseError(path, "schedule.period = \"month\" needs a date column (the month's first day): "
                         "months differ in length", column="date")
-    if dated:
+    if has_dates:
         tz = getattr(schedule["date"].dtype, "tz", None)
         dates = schedule["date"].dt.tz_localize(None) if tz is not None else schedule["date"]  # local wall time
         day0 = dates.min().normalize()
         if period == "month":
-            starts = dates.dt.normalize() - pd.to_timedelta(dates.dt.day - 1, unit="D")
+            starts = month_start(dates.dt.normalize())
             days = dates.dt.days_in_month.to_numpy()
         else:
             starts = dates.dt.normalize()
@@ -89,7 +99,7 @@ def expand_periods(path: Path, schedule: pd.DataFrame, config: Mapping[str, Any]
     out = pd.DataFrame({"shift": np.repeat(first_day * per_day, n_shifts) + within,
                         "drawpoint": schedule["drawpoint"].to_numpy()[rep],
                         "tonnes": schedule["tonnes"].to_numpy()[rep] * share})
-    if dated:
+    if has_dates:
         local = pd.Series(starts.to_numpy()[rep]) + pd.to_timedelta(within * 24.0 / per_day, unit="h")
         out["date"] = (local.dt.tz_localize(tz, ambiguous="NaT", nonexistent="shift_forward")
                        if tz is not None else local)

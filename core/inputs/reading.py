@@ -181,6 +181,18 @@ def parse_dates(path: Path, raw: pd.Series, shown: str, fmt: str | None, tz: str
     return values
 
 
+def density_problem(given: float, reading: Reading) -> str | None:
+    """None if `given` (in the case's density unit) is a plausible rock density; else what is
+    wrong with it, and the unit it may be in ("125 t/m3 is 125 t/m3, not a rock density
+    (0.5-6 t/m3): is this lb/ft3? set units.density = ...")."""
+    lo, hi = PLAUSIBLE_DENSITY
+    t_m3 = given * reading.factor("density")
+    if lo <= t_m3 <= hi:
+        return None
+    return (f"{given:g} {reading.units['density']} is {t_m3:g} t/m3, not a rock density ({lo:g}-{hi:g} t/m3)"
+            + density_hint(given, reading))
+
+
 def density_hint(given: float, reading: Reading) -> str:
     """", is this lb/ft3? set units.density" when `given` is plausible in another unit."""
     lo, hi = PLAUSIBLE_DENSITY

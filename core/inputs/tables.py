@@ -343,6 +343,14 @@ def read_schedule(path: Path, mapping: Mapping[str, str] | None = None, reading:
     return df
 
 
+def first_shifts(schedule: pd.DataFrame, n: int) -> pd.DataFrame:
+    """The rows of `schedule`'s first `n` shifts (by shift number), index reset."""
+    if n < 1:
+        raise ValueError(f"{n} shifts: expected a whole number >= 1")
+    first = np.sort(schedule["shift"].unique())[:n]
+    return schedule[schedule["shift"] <= first[-1]].reset_index(drop=True)
+
+
 def read_recorded(path: Path, mapping: Mapping[str, str] | None = None, reading: Reading | None = None
                   ) -> pd.DataFrame:
     """Recordings: sparse measured grade / dilution % / tonnes per (shift, drawpoint).

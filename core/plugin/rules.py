@@ -125,7 +125,8 @@ class DiagnosisHints:
         return {p.name: (p.lower, p.upper) for p in parameters if p.fittable}
 
 
-# loose attributes of earlier versions, now fields of `DiagnosisHints`
+# attributes a rule set once declared one by one; `check_rule_set` refuses them, naming the
+# `DiagnosisHints` fields that hold the same settings
 _LOOSE_HINTS = ("diagnosis_parameters", "diagnosis_options", "diagnosis_scoped", "diagnosis_step",
                 "diagnosis_log_scale", "diagnosis_effort")
 

@@ -363,7 +363,7 @@ def drawpoint_summary(result: RunResult) -> pd.DataFrame:
     out["tonnes"] = out["drawpoint"].map(tonnes).fillna(0.0)
     out["mean_grade"] = out["drawpoint"].map(metal / drawn)
     out["mean_dilution_pct"] = out["drawpoint"].map(100 * diluting / drawn)
-    out["hod_m"] = out["drawpoint"].map(g["hod_m"].max()).fillna(0.0) if "hod_m" in draw else np.nan
+    out["hod_m"] = out["drawpoint"].map(g["hod_m"].max()).fillna(0.0)
     out["pct_column"] = out["drawpoint"].map(g["pct_column"].max())
     ore_column = pd.Series(np.asarray(fp.ore_column_t, float), index=fp.ids)
     ore_drawn = out["drawpoint"].map(tonnes - diluting).fillna(0.0).to_numpy()

@@ -14,15 +14,26 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..inputs.periods import dated, month_start
+
 PERIODS = ("day", "week", "month")
+
+
+def check_period(period: str, has_dates: bool) -> None:
+    """A ValueError with a plain message if `period` cannot be made of a run (with or without
+    dates)."""
+    if period not in PERIODS:
+        raise ValueError(f"--period {period!r}: expected one of {', '.join(PERIODS)}")
+    if period == "month" and not has_dates:
+        raise ValueError("--period month needs the schedule's dates (months differ in length); "
+                         "use day or week, or give the schedule a date column")
 
 
 def period_keys(draw: pd.DataFrame, period: str, shifts_per_day: int) -> pd.Series:
     """Each draw row's period: its first day as a date (when the run has dates), else the
     index of the period counted from shift 0."""
-    if period not in PERIODS:
-        raise ValueError(f"--period {period!r}: expected one of {', '.join(PERIODS)}")
-    if "date" in draw and draw["date"].notna().all():
+    check_period(period, dated(draw))
+    if dated(draw):
         d = draw["date"]
         if getattr(d.dtype, "tz", None) is not None:
             d = d.dt.tz_localize(None)  # the period of the local wall time
@@ -31,10 +42,7 @@ def period_keys(draw: pd.DataFrame, period: str, shifts_per_day: int) -> pd.Seri
             return day
         if period == "week":
             return day - pd.to_timedelta(day.dt.dayofweek, unit="D")
-        return day - pd.to_timedelta(day.dt.day - 1, unit="D")
-    if period == "month":
-        raise ValueError("--period month needs the schedule's dates (months differ in length); "
-                         "use day or week, or give the schedule a date column")
+        return month_start(day)
     days = draw["shift"].to_numpy() // shifts_per_day
     return pd.Series(days if period == "day" else days // 7, index=draw.index)
 

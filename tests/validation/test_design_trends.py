@@ -27,5 +27,5 @@ def test_ped_rises_with_column_height(tmp_path, record):
     worded it the other way round; FlowSim and Laubscher's practice agree on this one.)"""
     peds = {c: _mean_ped(tmp_path, f"c{c}", contact_m=c, column_m=c + 10) for c in (12, 20, 28)}
     record("mean PED vs ore column height (12, 20, 28 m)", " < ".join(f"{v:.1f} %" for v in peds.values()),
-           "rises with column height", "seed, text under Fig. 6")
+           "rises with column height", "FlowSim, text under Fig. 6")
     assert peds[12] < peds[20] < peds[28]

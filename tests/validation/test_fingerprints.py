@@ -82,7 +82,7 @@ def test_fines_move_about_11_percent_faster_than_the_bulk(tmp_path, record):
 
     speedup = ratio(0.18) / ratio(0.0) - 1
     record("fines migration (default percolation 0.18): fines faster than the bulk", f"{100 * speedup:.1f} %",
-           "11 %", "seed, after Castro 2006 (1/10 the mean size)")
+           "11 %", "FlowSim, after Castro 2006 (1/10 the mean size)")
     assert 0.06 <= speedup <= 0.16
 
 

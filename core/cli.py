@@ -108,11 +108,23 @@ def _early_rerun_writer(args: argparse.Namespace):
     return ProcessWriter()
 
 
+def _check_checkpoint_args(args: argparse.Namespace) -> None:
+    """--checkpoint-every and --resume checked before anything is read."""
+    if args.checkpoint_every is not None and args.checkpoint_every < 1:
+        raise CaseError(Path(args.case), f"--checkpoint-every {args.checkpoint_every}: expected a whole "
+                        "number of shifts >= 1", column="--checkpoint-every")
+    if args.resume and (args.rerun_save or args.rerun_connect):
+        raise CaseError(Path(args.case), "--resume with --rerun-save/--rerun-connect: a Rerun recording "
+                        "cannot be resumed; resume without it, then `caveflow view OUT --save FILE.rrd` "
+                        "records the finished run", column="--resume")
+
+
 def _run(args: argparse.Namespace, early) -> int:
     from .engine.simulate import simulate
     from .plugin.registry import load_registry
     from .reporting.outputs import write_outputs
 
+    _check_checkpoint_args(args)
     case = load_case_noting(args.case, args.set)
     if args.shifts is not None:
         from .inputs.tables import first_shifts
@@ -147,14 +159,17 @@ def _run(args: argparse.Namespace, early) -> int:
             names.append(f"state_shift_{shift}.parquet")
         return names
 
+    checkpoints = _checkpoints(args, out, {"state_saver": saver} if saver else None)
     try:
-        result = simulate(case, seed=args.seed, registry=registry, progress=progress)
+        result = simulate(case, seed=args.seed, registry=registry, progress=progress, checkpoints=checkpoints)
         if sink is not None:
             sink.finish()  # a logging process ends the recording while the outputs are written
-        out = write_outputs(result, args.out, sys.argv, registry.problems, extra=extra)
+        out = write_outputs(result, args.out, sys.argv, registry.problems, extra=extra,
+                            record_extra=_checkpoint_record(checkpoints))
     finally:
         if sink is not None:
             sink.close()  # the recording is complete (footer written) even if the run failed
+    checkpoints.finish()  # the outputs are whole: the checkpoint is no longer needed
     if not args.quiet:
         _print_summary(result)
         print(f"outputs in {out}/: report.html, summary.parquet, draw.parquet, events.parquet, events.mcap, "
@@ -164,6 +179,24 @@ def _run(args: argparse.Namespace, early) -> int:
             where = args.rerun_save or args.rerun_connect or "the viewer"
             print(f"rerun: {len(sink.frames)} frames to {where} ({sink.seconds:.2f} s of logging)")
     return 0
+
+
+def _checkpoints(args: argparse.Namespace, out: Path, keep: dict | None):
+    """The run's checkpoints in --out/.caveflow-checkpoint (`engine.checkpoint`)."""
+    from .engine.checkpoint import FOLDER, Checkpoints
+
+    checkpoints = Checkpoints(out / FOLDER, args.checkpoint_every or 0, resume=args.resume, keep=keep)
+    if args.resume and not checkpoints.resume:
+        print(f"--resume: no checkpoint in {out / FOLDER}; the run starts from its first shift", file=sys.stderr)
+    return checkpoints
+
+
+def _checkpoint_record(checkpoints) -> dict:
+    """run.json's account of the run's checkpoints."""
+    rec = {"checkpoints_written": checkpoints.written, "checkpoint_every_shifts": checkpoints.every or None}
+    if checkpoints.resumed_after is not None:
+        rec["resumed_after_shift"] = checkpoints.resumed_after
+    return {"checkpoints": rec}
 
 
 def _run_extras(args: argparse.Namespace, case) -> tuple[int, list[int]]:
@@ -691,6 +724,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "columns: the residual block model)")
     p.add_argument("--shifts", type=int, default=None, metavar="N",
                    help="replay only the schedule's first N shifts (e.g. to try a case quickly)")
+    p.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
+                   help="every N shifts, save the replay's whole state in --out/.caveflow-checkpoint "
+                        "(removed when the outputs are written)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue a killed run into the same --out from its last checkpoint; the outputs are "
+                        "byte for byte those of the run uninterrupted")
     live = p.add_argument_group("live view in Rerun (needs caveflow[rerun])")
     live.add_argument("--rerun", action="store_true", help="spawn the Rerun viewer and stream the replay to it")
     live.add_argument("--rerun-save", default=None, metavar="FILE.rrd", help="record the stream to a file (headless)")

@@ -40,6 +40,7 @@ from ..model.grid import GridState
 from ..plugin.context import RunContext, RunResult, ShiftTally, WalkLink
 from ..plugin.registry import Registry, load_registry
 from ..plugin.rules import RuleSet
+from .checkpoint import Checkpoints, replay_identity
 from .draw import ShiftDrawer, read_only
 from .draw_control import DrawControl
 from .footprint import Footprint, footprint_of
@@ -204,17 +205,46 @@ def _call(rule: RuleSet, hook: str, *args: Any, timing: dict[str, float] | None 
         timing[key] = timing.get(key, 0.0) + time.perf_counter() - t
 
 
+@dataclasses.dataclass
+class _Loop:
+    """What the shift loop carries from one shift to the next, besides the run context and
+    the rules (a checkpoint holds all three, see `checkpoint`): per drawpoint the tonnes owed
+    (t), draws so far (the walk's random streams are keyed by them), status, whether dilution
+    has entered, tonnes scheduled after shut-off (t); the shut-off windows and draw control;
+    the tallies and extraction log so far; the walk's void steps; the next shift's index."""
+
+    owed: np.ndarray
+    draw_count: np.ndarray
+    status: np.ndarray
+    entered: np.ndarray
+    not_drawn_after_shut: np.ndarray
+    window: DrawRules
+    control: DrawControl
+    t_per_m: np.ndarray
+    rule_params: tuple
+    rows: list[dict[str, np.ndarray]] = dataclasses.field(default_factory=list)
+    ext_shift: list[np.ndarray] = dataclasses.field(default_factory=list)
+    ext_dp: list[np.ndarray] = dataclasses.field(default_factory=list)
+    ext_origin: list[np.ndarray] = dataclasses.field(default_factory=list)
+    steps_total: int = 0
+    next_index: int = 0
+
+
 def simulate(case: Case, *, seed: int | None = None, registry: Registry | None = None,
-             progress: bool | None = False, threads: int | None = None) -> RunResult:
+             progress: bool | None = False, threads: int | None = None,
+             checkpoints: Checkpoints | None = None) -> RunResult:
     """Replay `case`'s schedule; `seed` overrides the case's. `progress=None` shows a bar on a TTY.
 
     `threads` caps the threads that draw a wide footprint's bands at once (default: all
-    cores); it never changes the result (see `draw`)."""
+    cores); it never changes the result (see `draw`). `checkpoints` takes a checkpoint every
+    so many shifts, or resumes from the last one (`checkpoint.Checkpoints`): a resumed
+    replay's result is the uninterrupted one's, to the bit."""
     t0 = time.perf_counter()
     registry = registry or load_registry()
     seed = int(case.config["seed"] if seed is None else seed)
     config = case.config
     rules = instantiate_rules(case, registry)
+    identity = replay_identity(case, seed, _rules_info(rules, registry)) if checkpoints is not None else {}
     # rules that extend the grid beyond the block model the user gave (an exhausted sector
     # the model leaves out) do so before it is laid: the run's case holds the padded model
     paddings = tuple(p for r in rules if (p := r.grid_padding(case)) is not None)
@@ -226,13 +256,14 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     fp = footprint_of(case, grid, dilution_codes)
     walk = WalkLink(touched_columns=np.zeros(grid.geometry.shape[0] * grid.geometry.shape[1], np.uint8))
     ctx = RunContext(case, config, grid, fp, seed, rules, dilution_codes, cum_tonnes=np.zeros(fp.n), _walk=walk)
-    is_dilution = ctx.dilution_by_code()
+    # what a checkpoint names rather than holds: the case as read, and the in-situ arrays of
+    # its block model unless rules rewrite them
+    named = {"case": case, "config": config, "registry": registry}
+    if not rewrites_insitu:
+        named |= {f"grid.{f}": getattr(grid, f) for f in ("insitu_material", "insitu_grade", "insitu_mass")}
 
     gates = [r for r in rules if r.kernel_gate]
     kernel = load_kernel([r.kernel_gate for r in gates], [r.gate_releasable for r in gates])
-    # one float64 array per gate, in a tuple: the composed gate indexes it with constants, so
-    # no array view is made per void step
-    rule_params = tuple(r.kernel_params() for r in gates) or (np.zeros(1),)
     counted = [r for r in rules if r.kernel_void_threshold]
     if len(counted) > 1:
         raise CaseError(case.path, f"rules {[r.name for r in counted]} both set the walk's arching "
@@ -240,25 +271,53 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     arch_threshold = int(counted[0][counted[0].kernel_void_threshold]) if counted else 0
     dx, dy, dz = grid.geometry.cell_size
     weights = climb_probabilities(config["flow"]["n"], dx, dy, dz).table()
+    n_dp = fp.n
 
-    for r in rules:
-        _call(r, "setup", ctx)
-    # a rule that declares it writes the in-situ rock (an exhausted sector) changes what
-    # counts as ore: recount the ore columns after set-up
-    if rewrites_insitu:
-        fp.ore_column_t = ore_columns(grid, dilution_codes, fp.influence, fp.level)
+    restored = None
+    if checkpoints is not None and checkpoints.resume:
+        restored = checkpoints.read(identity, named)
+        ctx, loop = restored.state["ctx"], restored.state["loop"]
+        grid, fp, walk, rules = ctx.grid, ctx.footprint, ctx._walk, ctx.rules
+        gates = [r for r in rules if r.kernel_gate]
+    else:
+        # one float64 array per gate, in a tuple: the composed gate indexes it with constants,
+        # so no array view is made per void step
+        rule_params = tuple(r.kernel_params() for r in gates) or (np.zeros(1),)
+        for r in rules:
+            _call(r, "setup", ctx)
+        # a rule that declares it writes the in-situ rock (an exhausted sector) changes what
+        # counts as ore: recount the ore columns after set-up
+        if rewrites_insitu:
+            fp.ore_column_t = ore_columns(grid, dilution_codes, fp.influence, fp.level)
+        even = config["draw_control"]["mode"] == "even"  # only even draw needs extracted heights
+        dps = case.drawpoints  # in footprint order (fp.ids is its id column)
+        # broken tonnes per metre of each drawpoint's column (t/m): height of draw is tonnes over it
+        t_per_m = tonnes_per_metre(grid, fp.influence, fp.level)
+        loop = _Loop(owed=np.zeros(n_dp), draw_count=np.zeros(n_dp, np.int64), status=np.full(n_dp, OPEN, np.int64),
+                     entered=np.zeros(n_dp, bool), not_drawn_after_shut=np.zeros(n_dp),
+                     window=DrawRules(config, n_dp),
+                     control=DrawControl(config["draw_control"], dps["x"].to_numpy(float),
+                                         dps["y"].to_numpy(float), t_per_m if even else np.ones(n_dp)),
+                     t_per_m=t_per_m, rule_params=rule_params)
+    is_dilution = ctx.dilution_by_code()
     registry.manager.hook.caveflow_run_started(run=ctx)
     writers = [r for r in rules if "state" in r.writes]
     walk.rules_keep_counts = bool(arch_threshold) and all(r.keeps_void_counts for r in writers)
-    drawer = ShiftDrawer(kernel, grid, fp, weights, rule_params, arch_threshold, np.uint64(seed),
+    drawer = ShiftDrawer(kernel, grid, fp, weights, loop.rule_params, arch_threshold, np.uint64(seed),
                          rules_write_state=bool(writers) and not walk.rules_keep_counts,
                          has_gates=bool(gates), threads=threads, touched=walk.touched_columns,
                          rule_wakes=bool(writers))
+    if restored is not None:
+        # the walk's memory as it was: the void counts (this very array, which rules may hold)
+        # and the grid state they count (the next draw brings them up to date), the wake queue
+        drawer.counts.counts = walk.void_counts if arch_threshold else drawer.counts.counts
+        if restored.state["counts_before"] is not None:
+            drawer.counts.before = restored.state["counts_before"]
+        np.copyto(drawer.queued, restored.state["queued"])
     walk.void_counts = drawer.counts.counts if arch_threshold else None
     walk.voids_stall = drawer.stalls
     timing: dict[str, float] = {"setup": time.perf_counter() - t0, "void_walk": 0.0}
 
-    n_dp = fp.n
     sched = case.schedule
     shifts = sched["shift"].to_numpy()
     # a hash look-up per row (a Series.map over a dict is far slower on a mine's schedule)
@@ -272,36 +331,27 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     starts = np.concatenate([[0], bounds])
     ends = np.concatenate([bounds, [len(shifts)]])
 
-    owed = np.zeros(n_dp)
-    draw_count = np.zeros(n_dp, np.int64)
+    owed, draw_count, status, entered = loop.owed, loop.draw_count, loop.status, loop.entered
+    not_drawn_after_shut, window, control = loop.not_drawn_after_shut, loop.window, loop.control
     cum = ctx.cum_tonnes
-    status = np.full(n_dp, OPEN, np.int64)
-    entered = np.zeros(n_dp, bool)
-    not_drawn_after_shut = np.zeros(n_dp)
-    window = DrawRules(config, n_dp)
     entry_threshold = config["dilution_entry"]["threshold_pct"]
     entry_window = config["dilution_entry"]["window_shifts"]
-    even = config["draw_control"]["mode"] == "even"  # only even draw needs extracted heights
-    dps = case.drawpoints  # in footprint order (fp.ids is its id column)
-    # broken tonnes per metre of each drawpoint's column (t/m): height of draw is tonnes over it
-    t_per_m = tonnes_per_metre(grid, fp.influence, fp.level)
-    control = DrawControl(config["draw_control"], dps["x"].to_numpy(float), dps["y"].to_numpy(float),
-                          t_per_m if even else np.ones(n_dp))
     # looked up per drawn cell, never copied whole: a mine's grid has hundreds of millions
     mass, grade, material = (read_only(a) for a in (grid.insitu_mass, grid.insitu_grade, grid.insitu_material))
     ore_col = np.where(fp.ore_column_t > 0, fp.ore_column_t, np.nan)
 
     # no observer of shifts (a replay in a worker, a diagnosis): no tally is made for it
     observed = bool(registry.manager.hook.caveflow_shift_finished.get_hookimpls())
-    rows: list[dict[str, np.ndarray]] = []
+    rows = loop.rows
     events = ctx.events
-    ext_shift, ext_dp, ext_origin = [], [], []
-    steps_total = 0
-    bar = None if progress is False else tqdm(total=len(starts), unit="shift", desc=case.name,
-                                              leave=False, disable=None if progress is None else False)
+    ext_shift, ext_dp, ext_origin = loop.ext_shift, loop.ext_dp, loop.ext_origin
+    bar = None if progress is False else tqdm(total=len(starts), initial=loop.next_index, unit="shift",
+                                              desc=case.name, leave=False,
+                                              disable=None if progress is None else False)
 
     phases = order_phases(seed, shifts[starts], n_dp)
-    for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
+    for k in range(loop.next_index, len(starts)):
+        a, b = starts[k], ends[k]
         shift = int(shifts[a])
         ctx.shift = shift
         for r in rules:
@@ -322,7 +372,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         t_walk = time.perf_counter()
         d_log, o_log, steps = drawer.draw(order, owed, draw_count, releases, blocked)
         timing["void_walk"] += time.perf_counter() - t_walk
-        steps_total += steps
+        loop.steps_total += steps
         ext_shift.append(np.full(len(d_log), shift, np.int32))
         ext_dp.append(d_log)
         ext_origin.append(o_log)
@@ -372,7 +422,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
             t_walk = time.perf_counter()
             cells = np.concatenate(walk.pending_wakes)
             walk.pending_wakes.clear()
-            steps_total += drawer.wake(cells, len(cells), shift)
+            loop.steps_total += drawer.wake(cells, len(cells), shift)
             timing["void_walk"] += time.perf_counter() - t_walk
         if observed:
             registry.manager.hook.caveflow_shift_finished(
@@ -380,6 +430,13 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
                                           pct, row_status))
         if bar is not None:
             bar.update(1)
+        if checkpoints is not None and checkpoints.due(k, len(starts)):
+            t_ck = time.perf_counter()
+            loop.next_index = k + 1
+            checkpoints.write(identity, k + 1, shift,
+                              {"ctx": ctx, "loop": loop, "counts_before": drawer.counts.before,
+                               "queued": drawer.queued}, {id(v): n for n, v in named.items()})
+            timing["checkpoint_write"] = timing.get("checkpoint_write", 0.0) + time.perf_counter() - t_ck
     if bar is not None:
         bar.close()
     drawer.close()
@@ -391,18 +448,23 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         events.append((last_shift, d, "not_drawn", float(not_drawn_after_shut[d]),
                        "scheduled tonnes after shut-off, not drawn"))
 
-    draw = _draw_table(rows, fp, case, t_per_m)
+    draw = _draw_table(rows, fp, case, loop.t_per_m)
     ev = _events_table(events, fp)
     extraction = pd.DataFrame({"shift": np.concatenate(ext_shift), "dp": np.concatenate(ext_dp),
                                "origin": np.concatenate(ext_origin)})
-    info = [{"name": r.name, "origin": registry.origins.get(r.name, ""), "parameters": r.values, "options": r.option_values,
-             "kernel_gate": r.kernel_gate} for r in rules]
+    info = _rules_info(rules, registry)
     wall = time.perf_counter() - t0
     timing["tally"] = wall - sum(v for k, v in timing.items() if not k.startswith("void_walk_"))
-    result = RunResult(draw, ev, extraction, ctx, wall, steps_total, info, timing,
+    result = RunResult(draw, ev, extraction, ctx, wall, loop.steps_total, info, timing,
                        kernel={"module": kernel.__name__, "compiled": list(drawer.compiled)})
     registry.manager.hook.caveflow_run_finished(run=ctx, result=result)
     return result
+
+
+def _rules_info(rules: list[RuleSet], registry: Registry) -> list[dict[str, Any]]:
+    """The run record's account of each active rule set: name, origin, parameters, options."""
+    return [{"name": r.name, "origin": registry.origins.get(r.name, ""), "parameters": r.values,
+             "options": r.option_values, "kernel_gate": r.kernel_gate} for r in rules]
 
 
 def _events_table(events: list[tuple[int, int, str, float, str]], fp: Footprint) -> pd.DataFrame:

@@ -272,9 +272,16 @@ def write_charts(result: RunResult, tables: dict[str, pd.DataFrame], folder: Pat
 
 
 def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None = None,
-                  plugin_problems: list[str] | None = None, extra=None) -> Path:
+                  plugin_problems: list[str] | None = None, extra=None,
+                  record_extra: dict[str, Any] | None = None) -> Path:
     """Write all outputs into `out_dir`, replacing earlier ones only once all are written;
-    `extra(folder)`, when given, writes more files into the same folder first."""
+    `extra(folder)`, when given, writes more files into the same folder first, and
+    `record_extra` adds keys to run.json.
+
+    Each file is written whole in a work folder beside `out_dir`, then moved in by rename:
+    the earlier run.json first removed, the new one moved in last, so an `out_dir` holding a
+    run.json holds that run's outputs, all of them (a run killed while moving them in leaves
+    no run.json beside a mix of old and new files, which its next run replaces)."""
     out = Path(out_dir)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -310,9 +317,11 @@ def write_outputs(result: RunResult, out_dir: str | Path, argv: list[str] | None
         record["plugin_problems"] = list(plugin_problems or [])
         if extra is not None:
             record["extra_outputs"] = list(extra(tmp))
+        record |= record_extra or {}
         (tmp / "run.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
         out.mkdir(parents=True, exist_ok=True)
-        for f in tmp.iterdir():
+        (out / "run.json").unlink(missing_ok=True)
+        for f in sorted(tmp.iterdir(), key=lambda f: f.name == "run.json"):
             os.replace(f, out / f.name)
     except OSError as exc:  # a full disk, a folder made read-only meanwhile: the earlier outputs stay
         raise CaseError(out, f"cannot write the outputs here: {exc.strerror or exc}; the earlier outputs "

@@ -180,3 +180,27 @@ def test_helpers():
     c = material_colours(["ore", "waste", "limonite"], ["waste", "limonite"])
     assert len({tuple(v) for v in c}) == 3 and c[1][0] > c[1][2]  # dilution warm
     assert np.issubdtype(c.dtype, np.uint8)
+
+
+def test_the_spawned_viewer_listens_on_loopback_only(monkeypatch):
+    """`--rerun` starts the viewer with `--bind 127.0.0.1` (Rerun's own default is every
+    interface) and streams to it there; a viewer already listening on the port is reused."""
+    import socket
+
+    from caveflow.core.live import rerun_log
+
+    started = []
+    listening = iter([False, False, True])
+    monkeypatch.setattr(rerun_log, "_listening", lambda port: next(listening))
+    monkeypatch.setattr(rerun_log.subprocess, "Popen", lambda args, **kw: started.append(args))
+    assert rerun_log.spawn_viewer(9999) == "rerun+http://127.0.0.1:9999/proxy"
+    args = started[0]
+    assert args[args.index("--bind") + 1] == "127.0.0.1" and args[args.index("--port") + 1] == "9999"
+    monkeypatch.undo()
+
+    with socket.socket() as server:  # something already listening on loopback: no second viewer
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        port = server.getsockname()[1]
+        monkeypatch.setattr(rerun_log.subprocess, "Popen", lambda *a, **k: pytest.fail("spawned a viewer"))
+        assert rerun_log.spawn_viewer(port) == f"rerun+http://127.0.0.1:{port}/proxy"

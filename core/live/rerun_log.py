@@ -18,9 +18,11 @@ import pickle
 import queue
 import re
 import shutil
+import socket
 import subprocess
 import sys
 import threading
+import time
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -85,18 +87,48 @@ def open_stream(application_id: str, *, spawn: bool = False, save: str | Path | 
     if connect is not None:
         stream.connect_grpc(connect, default_blueprint=bp)
     if spawn:
-        # the viewer binary comes with the SDK, beside this interpreter: found even when the
-        # environment is not activated (e.g. .venv/bin/caveflow run ... --rerun)
         require_display()
-        here = str(Path(sys.executable).parent)
-        if shutil.which("rerun") is None and shutil.which("rerun", path=here):
-            os.environ["PATH"] = here + os.pathsep + os.environ.get("PATH", "")
         try:
-            stream.spawn(default_blueprint=bp)
-        except Exception as exc:  # no viewer binary, no display
+            url = spawn_viewer()
+        except (OSError, TimeoutError) as exc:  # no viewer binary, it did not start listening
             raise CaseError("--rerun", f"could not start the Rerun viewer: {exc}. Record headless "
                             "with --rerun-save FILE.rrd and open it later with `rerun FILE.rrd`") from exc
+        stream.connect_grpc(url, default_blueprint=bp)
     return stream
+
+
+VIEWER_PORT = 9876  # Rerun's own default
+
+
+def spawn_viewer(port: int = VIEWER_PORT, timeout_s: float = 20.0) -> str:
+    """Start a Rerun viewer listening on loopback only, or find one already listening on
+    `port` there; return its gRPC URL. The SDK's own `spawn` starts the viewer with its
+    default bind address, every interface (0.0.0.0), which would let anyone on the network
+    stream into it; this passes `--bind 127.0.0.1`. The viewer binary comes with the SDK,
+    beside this interpreter: found even when the environment is not activated."""
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    if _listening(port):
+        return url
+    here = str(Path(sys.executable).parent)
+    exe = shutil.which("rerun") or shutil.which("rerun", path=here)
+    if exe is None:
+        raise OSError("no `rerun` executable (pip install 'caveflow[rerun]')")
+    subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--memory-limit", "75%",
+                      "--expect-data-soon"], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                     stderr=subprocess.DEVNULL, start_new_session=True)  # outlives the run, as rr.spawn's does
+    deadline = time.monotonic() + timeout_s
+    while not _listening(port):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the viewer was not listening on 127.0.0.1:{port} after {timeout_s:g} s")
+        time.sleep(0.1)
+    return url
+
+
+def _listening(port: int) -> bool:
+    """Is something listening on 127.0.0.1:`port`?"""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.5)
+        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 def require_display() -> None:

@@ -154,16 +154,33 @@ def test_random_concealments_vary_and_act_somewhere(small_case):
 
 @pytest.mark.long(60)
 def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp_path, capsys):
-    """The CLI, end to end, on a concealed strip of waste to the east: verdict, located
-    drawpoints on that side, diagnosis.json as in the contract, a fragment that loads, the
-    held-out error lower, and a self-contained report."""
+    """The CLI, end to end, on a concealed strip of waste to the east, killed with SIGKILL part
+    way and resumed (the science check compares the result with an uninterrupted run's):
+    verdict, located drawpoints on that side, diagnosis.json as in the contract, a fragment
+    that loads, the held-out error lower, and a self-contained report."""
+    import signal
+    import time
+
+    from caveflow.core.analysis.executor import JOURNAL
+
     folder = caving_case(tmp_path / "case", seed=9, **SMALL_SECTOR)
     synthesize(folder, Concealment("lateral_dilution", {"side": "east", "reach_m": 5.0}, ["P20", "P21", "P22"]),
                folder / "recorded.csv", tmp_path / "truth", noise_seed=4)
     out = tmp_path / "dg"
-    code = caveflow(["diagnose", str(folder), "--recorded", str(folder / "recorded.csv"), "--out", str(out),
-                     "--realisations", "3", "--max-evaluations", "4", "--workers", "2", "--quiet"])
-    assert code == 0
+    args = ["diagnose", str(folder), "--recorded", str(folder / "recorded.csv"), "--out", str(out),
+            "--realisations", "3", "--max-evaluations", "4", "--workers", "2", "--quiet"]
+    proc = subprocess.Popen([str(Path(sys.executable).parent / "caveflow"), *args], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    journal = out / JOURNAL
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None and len(list(journal.glob("*.pkl.zst"))) < 40:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the diagnosis finished before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "diagnosis.json").exists()
+    code = caveflow([*args, "--resume"])
+    assert code == 0 and not journal.exists()
     d = json.loads((out / "diagnosis.json").read_text())
     assert d["verdict"] == "lateral_dilution"
     assert {"verdict", "mismatches", "explanations", "fit"} <= set(d)
@@ -192,7 +209,9 @@ def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp
     assert "lateral" in page.lower()
     assert page.count('src="data:image/png;base64,') >= 6 and "base64,<img" not in page  # maps and series, whole
     assert "http://" not in page and "https://" not in page and "<script" not in page
-    assert "verdict: lateral_dilution" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "verdict: lateral_dilution" in printed
+    assert "resumed: " in printed and "replays taken from the journal" in printed
 
 
 @pytest.mark.science

@@ -232,6 +232,7 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
     counted = thr > 0      # FlowSim's arching rule, eq. 5, from maintained counts
     marks = touched.shape[0] > 1  # mark the columns whose pile top may change (surface rules)
     wakes = HAS_GATE_RULES or counted
+    whole = lo < 0 and hi >= nx  # the region is the whole grid: no walk is parked at its edge
     n_dp = owed.shape[0]
     n_open = openings.shape[1]
     log_cap = log_dp.shape[0]
@@ -345,13 +346,19 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
         # step, and may collapse the stalled voids above it; past that step it is ordinary
         released = (entry & 1) == 1
         f = entry >> 1
-        k = f % nz
-        j = (f // nz) % ny
-        i = f // sx
         if wakes:
             queued[f >> 3] &= np.uint8(255 - (1 << (f & 7)))
         if sflat[f] != VOID:
             continue
+        k = f % nz
+        if counted and not released and k < nz - 1 and np.int64(void_count[f]) + np.int64(void_count[f + 1]) < thr:
+            # most woken voids stall where they are (the void that woke them has climbed on):
+            # the arching test below, made before the cell's other coordinates are worked out
+            # (a void outside the region is parked first, as below)
+            if whole or lo <= f // sx <= hi:
+                continue
+        j = (f // nz) % ny
+        i = f // sx
         while True:
             if sp + 3 * WAKE_MAX > cap:
                 stack[sp] = f * 2 + (1 if released else 0)
@@ -493,28 +500,33 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
                     # several times the cost of the step itself
                     n_mid = tab[T_NFAR + c]
                     far = T_FAR + 9 * c
-                    for w in range(18 + n_mid):
-                        if w < 9:
+                    # the three rings one after the other, in this order (the order voids are
+                    # queued in is the walk's): round Y at k + 1, round Y but not X at k,
+                    # round X at k - 1
+                    for part in range(3):
+                        if part == 0:
                             if not scan_up:
                                 continue
-                            q = g + tab[T_LAT9 + w]
-                        elif w < 9 + n_mid:
+                            base, at, n_w = g, T_LAT9, 9
+                        elif part == 1:
                             if not scan_mid:
                                 continue
-                            q = g - 1 + tab[far + w - 9]
+                            base, at, n_w = g - 1, far, n_mid
                         else:
                             if not scan_low:
                                 continue
-                            q = f - 1 + tab[T_LAT9 + w - 9 - n_mid]
-                        if sflat[q] == VOID and q != g:
-                            if counted and np.int64(void_count[q]) + np.int64(void_count[q + 1]) < thr:
-                                continue
-                            byte = q >> 3
-                            bit = np.uint8(1 << (q & 7))
-                            if (queued[byte] & bit) == 0:
-                                queued[byte] |= bit
-                                stack[sp] = q * 2
-                                sp += 1
+                            base, at, n_w = f - 1, T_LAT9, 9
+                        for w in range(n_w):
+                            q = base + tab[at + w]
+                            if sflat[q] == VOID and q != g:
+                                if counted and np.int64(void_count[q]) + np.int64(void_count[q + 1]) < thr:
+                                    continue
+                                byte = q >> 3
+                                bit = np.uint8(1 << (q & 7))
+                                if (queued[byte] & bit) == 0:
+                                    queued[byte] |= bit
+                                    stack[sp] = q * 2
+                                    sp += 1
                 else:
                     # near the grid's sides: `_count_add` and three `_wake_level`s, with
                     # bounds, compiled into the walk (`_inlined`), not called (the calls, one

@@ -233,6 +233,7 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
     marks = touched.shape[0] > 1  # mark the columns whose pile top may change (surface rules)
     wakes = HAS_GATE_RULES or counted
     whole = lo < 0 and hi >= nx  # the region is the whole grid: no walk is parked at its edge
+    wake_cells = np.empty(16, np.int64)  # a wake ring's voids that may climb (at most 9 a ring)
     n_dp = owed.shape[0]
     n_open = openings.shape[1]
     log_cap = log_dp.shape[0]
@@ -516,17 +517,25 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
                             if not scan_low:
                                 continue
                             base, at, n_w = f - 1, T_LAT9, 9
+                        # which cells hold a void that may climb, found without a branch per
+                        # cell (a void or rock next door is a coin toss: branches on it miss
+                        # half the time), then queued in order
+                        n_c = 0
                         for w in range(n_w):
                             q = base + tab[at + w]
-                            if sflat[q] == VOID and q != g:
-                                if counted and np.int64(void_count[q]) + np.int64(void_count[q + 1]) < thr:
-                                    continue
-                                byte = q >> 3
-                                bit = np.uint8(1 << (q & 7))
-                                if (queued[byte] & bit) == 0:
-                                    queued[byte] |= bit
-                                    stack[sp] = q * 2
-                                    sp += 1
+                            keep = (sflat[q] == VOID) & (q != g)
+                            if counted:
+                                keep = keep & (np.int64(void_count[q]) + np.int64(void_count[q + 1]) >= thr)
+                            wake_cells[n_c] = q
+                            n_c += np.int64(keep)
+                        for m in range(n_c):
+                            q = wake_cells[m]
+                            byte = q >> 3
+                            bit = np.uint8(1 << (q & 7))
+                            if (queued[byte] & bit) == 0:
+                                queued[byte] |= bit
+                                stack[sp] = q * 2
+                                sp += 1
                 else:
                     # near the grid's sides: `_count_add` and three `_wake_level`s, with
                     # bounds, compiled into the walk (`_inlined`), not called (the calls, one

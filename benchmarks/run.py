@@ -4,8 +4,9 @@ Keys (all measured in this invocation, on this machine):
 
 * ``kernel_ratio_to_probe``: void steps per second of caveflow's walk (the bare FlowSim walk,
   one realisation per core, as ensembles and calibration run it) over those of
-  ``shared/bench/limit_probe.py`` (the simplest walk, on all cores), same grid size. Also
-  the ratio per thread of a single run, and with FlowSim's arching rule on;
+  ``shared/bench/limit_probe.py`` (the simplest walk, on all cores), same grid size, the best
+  of five runs of each (the probe's runs alone vary by up to 2x here). Also the ratio per
+  thread of a single run, and with FlowSim's arching rule on;
 * ``panel_cave_160mt_wall_s`` and ``panel_cave_160mt_peak_gb``: ``caveflow run`` on a
   generated 160 Mt panel cave (`scenarios.panel_cave`: 400 drawpoints, 2 m cells, 220 m
   column, five years of shifts), whole process: start-up, reading, replay, outputs;
@@ -127,6 +128,9 @@ def walk_throughput(cells: tuple[int, int, int], voids: int, threshold: int, thr
     return {"void_steps_per_s": steps / wall, "steps": int(steps), "seconds": wall, "threads": threads}
 
 
+REPEATS = 5  # runs of the probe and of each walk; the best of each is compared
+
+
 def kernel_figures(quick: bool) -> dict:
     import numba
 
@@ -134,17 +138,30 @@ def kernel_figures(quick: bool) -> dict:
     voids = 100_000 if quick else 400_000
     threads = numba.config.NUMBA_NUM_THREADS
     out: dict = {"cells": list(cells), "voids": voids}
-    res = subprocess.run([sys.executable, str(PROBE), "--cells", *map(str, cells), "--voids", str(voids)],
-                         capture_output=True, text=True, check=True)
-    probe = json.loads(res.stdout)
-    out["probe"] = probe
-    out["bare_all_threads"] = walk_throughput(cells, voids, 0, threads)
-    out["bare_one_thread"] = walk_throughput(cells, voids, 0, 1)
-    out["arching_all_threads"] = walk_throughput(cells, voids, 4, threads)
+    # the probe's half-second runs vary by up to 2x from one to the next on this machine:
+    # the ceiling is the best of several, and each walk is its best of as many
+    probes = [json.loads(subprocess.run([sys.executable, str(PROBE), "--cells", *map(str, cells), "--voids",
+                                         str(voids)], capture_output=True, text=True, check=True).stdout)
+              for _ in range(REPEATS)]
+    probe = max(probes, key=lambda p: p["void_steps_per_s"])
+    out["probe"] = probe | {"runs_void_steps_per_s": [round(p["void_steps_per_s"]) for p in probes]}
+
+    def best(threshold: int, n_threads: int) -> dict:
+        runs = [walk_throughput(cells, voids, threshold, n_threads) for _ in range(REPEATS)]
+        return max(runs, key=lambda r: r["void_steps_per_s"]) | {
+            "runs_void_steps_per_s": [round(r["void_steps_per_s"]) for r in runs]}
+
+    out["bare_all_threads"] = best(0, threads)
+    out["bare_one_thread"] = best(0, 1)
+    out["arching_all_threads"] = best(4, threads)
     p = probe["void_steps_per_s"]
     out["kernel_ratio_to_probe"] = out["bare_all_threads"]["void_steps_per_s"] / p
     out["kernel_ratio_per_thread"] = out["bare_one_thread"]["void_steps_per_s"] / (p / probe["threads"])
     out["arching_ratio_to_probe"] = out["arching_all_threads"]["void_steps_per_s"] / p
+    # against the probe's median run too: the ratios above are to its best, the conservative reading
+    median = float(np.median(out["probe"]["runs_void_steps_per_s"]))
+    out["to_probe_median"] = {"kernel": out["bare_all_threads"]["void_steps_per_s"] / median,
+                              "arching": out["arching_all_threads"]["void_steps_per_s"] / median}
     return out
 
 

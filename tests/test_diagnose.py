@@ -442,8 +442,10 @@ def test_refine_scope_takes_the_best_single_move_while_it_gains(monkeypatch):
 def test_a_rules_diagnosis_effort_multiplies_its_fit_and_polish_only(tmp_path, monkeypatch):
     """`diagnosis_effort` reaches the search: brow wear (3) is fitted and polished with three
     times `max_evaluations`, fines migration (1) and the base parameters' refit with it as
-    given. The search is stood in for (it records its budget), and stops the diagnosis at the
-    third fit; one probe a parameter and no scope moves keep the replays few."""
+    given; by successive halving, each candidate first on half its budget without the polish,
+    then the better half of them (here brow wear, the stand-in's better fit) on the whole. The search is
+    stood in for (it records its budget), and stops the diagnosis at the fourth fit; one probe
+    a parameter and no scope moves keep the replays few."""
     import caveflow.core.diagnosis.diagnose as dg
     from caveflow.plugins.brow_wear import BrowWear
     from caveflow.plugins.fines_migration import FinesMigration
@@ -454,14 +456,15 @@ def test_a_rules_diagnosis_effort_multiplies_its_fit_and_polish_only(tmp_path, m
     folder = caving_case(tmp_path / "case", seed=5, **SMALL_SECTOR)
     synthesize(folder, Concealment("none"), folder / "recorded.csv", tmp_path / "truth", noise_seed=1)
     case = load_case(folder, ['tables.recorded="recorded.csv"'])
-    budgets = {}
+    budgets = []
 
     def search(path, seed, K, executor, params, objective, *, max_evaluations, polish_evaluations, start,
                base_overrides=(), **kw):
-        budgets[base_overrides[0].split(".")[1] if base_overrides else "base"] = (max_evaluations, polish_evaluations)
-        if len(budgets) == 3:
+        budgets.append((base_overrides[0].split(".")[1] if base_overrides else "base",
+                        max_evaluations, polish_evaluations))
+        if len(budgets) == 4:
             raise Stop
-        return list(start), 1e9, []
+        return list(start), 1.0 if budgets[-1][0] == "brow_wear" else 1e9, []
 
     monkeypatch.setattr(dg, "search", search)
     monkeypatch.setattr(dg, "candidate_rules", lambda case, registry: [BrowWear, FinesMigration])
@@ -469,7 +472,7 @@ def test_a_rules_diagnosis_effort_multiplies_its_fit_and_polish_only(tmp_path, m
     monkeypatch.setattr(dg, "probes", lambda params: [[p.value for p in params]])
     with pytest.raises(Stop):
         dg.diagnose(case, case.recorded, realisations=2, max_evaluations=5, fit_top=1)
-    assert budgets == {"base": (5, 5), "brow_wear": (15, 15), "fines_migration": (5, 5)}
+    assert budgets == [("base", 5, 5), ("brow_wear", 7, 0), ("fines_migration", 2, 0), ("brow_wear", 15, 15)]
 
 
 def test_a_rule_set_registered_in_this_process_only_is_refused_before_any_replay(small_case):

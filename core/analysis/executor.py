@@ -257,6 +257,43 @@ def make_executor(scheduler: str | None = None, workers: int | None = None) -> E
 JOURNAL = ".caveflow-journal"  # in a command's --out folder
 
 
+class ReplayMemo:
+    """An executor that remembers replays for one later request each: while `keeping`, every
+    replay it runs is kept (zstd-compressed, in memory); a replay asked for again is served
+    from what was kept (`served` counts them) and then forgotten. The diagnosis's successive
+    halving keeps its first rung's replays this way, so a candidate's whole fit, which starts
+    with the same replays, runs only the ones the first rung did not."""
+
+    def __init__(self, inner: Executor) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.keeping = False
+        self.served = 0
+        self._kept: dict[str, bytes] = {}
+
+    def map(self, fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
+        if fn is not run_task or not all(isinstance(t, RunTask) for t in items):
+            return self.inner.map(fn, items)
+        keys = [repr(t) for t in items]
+        out: list[Any] = [None] * len(items)
+        todo = []
+        for i, k in enumerate(keys):
+            if k in self._kept:
+                out[i] = pickle.loads(zstandard.decompress(self._kept.pop(k)))
+                self.served += 1
+            else:
+                todo.append(i)
+        if todo:
+            for i, result in zip(todo, self.inner.map(fn, [items[i] for i in todo]), strict=True):
+                out[i] = result
+                if self.keeping:
+                    self._kept[keys[i]] = zstandard.compress(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL), 3)
+        return out
+
+    def forget(self) -> None:
+        self._kept.clear()
+
+
 class JournalExecutor:
     """An executor that keeps a journal of finished replays (`run_task` over `RunTask`s) in
     `folder`, one compressed file a replay, keyed by the task and its case's files (case.toml's

@@ -96,7 +96,7 @@ from ..analysis.calibrate import (
 from ..analysis.compare import measured_scales
 from ..analysis.drawn import falls_short, shortfall, with_scheduled_tonnes
 from ..analysis.ensemble import Ensemble, run_ensembles
-from ..analysis.executor import Executor, SerialExecutor
+from ..analysis.executor import Executor, ReplayMemo, SerialExecutor
 from ..analysis.identifiability import describe, parameters_text, unfixed
 from ..analysis.residuals import Deviance, bin_residuals
 from ..analysis.rmse_check import WORSE_SE, rmse_change
@@ -161,6 +161,8 @@ class Candidate:
     shortfall: dict[str, Any] | None = None
     rmse_holdout: dict[str, dict[str, Any]] | None = None
     rejected: str | None = None
+    # why the whole fit was not run (step 4's successive halving), if it was not
+    pruned: str | None = None
 
     def row(self) -> dict[str, Any]:
         return {"mechanism": self.mechanism, "drawpoints": self.drawpoints, "parameters": self.parameters,
@@ -169,7 +171,8 @@ class Candidate:
                 round(self.holdout_chi2, 2), "misfit_holdout": None if self.holdout_misfit is None else
                 round(self.holdout_misfit, 4), "evaluations": self.evaluations,
                 "alternatives": self.alternatives, "unfixed": self.unfixed, "shortfall": self.shortfall,
-                "rmse_holdout": self.rmse_holdout, "rejected": self.rejected}
+                "rmse_holdout": self.rmse_holdout, "rejected": self.rejected,
+                "pruned": self.pruned}
 
 
 @dataclass
@@ -519,13 +522,22 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
 
     scopes = scope_alternatives(loc["scores"], dps, loc["flagged"])
 
-    # 4. every candidate: its discrete alternatives, then its parameters
-    cands: list[Candidate] = []
-    for cls in candidate_rules(case, registry):
+    # 4. every candidate: its discrete alternatives, then its parameters, by successive
+    # halving (Karnin, Koren & Somekh 2013; Jamieson & Talwalkar 2016): each candidate first
+    # on half its fit (`half`), then the better half of them by evidence on the whole fit.
+    # The first rung is the start of the whole fit (the same probes, scope moves and search
+    # steps, replayed once: `ReplayMemo`), so a candidate kept is fitted exactly as it would
+    # be alone; one dropped keeps its half fit, and says so
+    def fit_candidate(cls, half: bool) -> tuple[Candidate | None, int]:
+        """Step 4 for rule set `cls`: its alternatives at the probes, the best `fit_top`
+        fitted (with `half`, on half the search's evaluations, without its polish, the scope
+        refined once); the candidate (None if the case can fit nothing of it) and the
+        replays asked for."""
+        runs = 0
         params = fit_parameters(cls, case)
         if not params:
             say(f"candidate {cls.name}: nothing this case can fit (RuleSet.fit_range); skipped")
-            continue
+            return None, 0
         alts = alternatives(cls, scopes)
         # each alternative at the same few points spread over the parameters' ranges (one
         # point may show no effect; a point on one axis can pick the wrong alternative when
@@ -533,7 +545,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         # that caved south fitted best caving east)
         points = probes(params)
         confs = [_option_overrides(cls.name, a) + overrides_for(params, v) for a in alts for v in points]
-        chis = np.array([chi2_cal(e) for e in run_ensembles(path, seed, K, confs, executor, n_fit)])
+        chis = np.array([chi2_cal(e) for e in run_ensembles(path, seed, K, confs, memo, n_fit)])
         runs += K * len(confs)
         by_alt = chis.reshape(len(alts), len(points))
         scored = by_alt.min(axis=1)
@@ -549,31 +561,35 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             # (the located ones are those out of bounds, the mechanism's edge often is not),
             # at the probe values, then its parameters fitted on that scope
             chosen, chosen_chi, tried, n_runs = refine_scope(cls.name, chosen, chosen_chi, overrides_for(params, start),
-                                                             dps, chi2_cal, (path, seed, K, executor, n_fit), say)
+                                                             dps, chi2_cal, (path, seed, K, memo, n_fit), say)
             n_choices, evals, runs = n_choices + tried, evals + tried, runs + n_runs
             say(f"candidate {cls.name}: {len(alts)} alternative(s); fitting {chosen or 'defaults'}: "
                 f"{', '.join(p.key.split('.')[-1] for p in params)}")
             budget = max_evaluations * cls.diagnosis.effort
-            values, chi, h = search(path, seed, K, executor, params, chi2_cal, n_shifts=n_fit,
+            values, chi, h = search(path, seed, K, memo, params, chi2_cal, n_shifts=n_fit,
                                     base_overrides=_option_overrides(cls.name, chosen),
-                                    max_evaluations=budget, start=start, sigma=cls.diagnosis.step,
-                                    smooth=SMOOTH, polish_evaluations=budget,
-                                    polish_min_gain=POLISH_MIN_GAIN, reselect=reselect,
+                                    max_evaluations=budget // 2 if half else budget, start=start,
+                                    sigma=cls.diagnosis.step, smooth=SMOOTH,
+                                    polish_evaluations=0 if half else budget,
+                                    polish_min_gain=POLISH_MIN_GAIN, reselect=0 if half else reselect,
                                     reselect_realisations=2 * K, log=say)
             runs += sum(e["realisations"] for e in h)
             evals += len(h)
+            if half:
+                fits.append((chi, chosen, values))
+                continue
             # 4c. and refined again at the fitted values: the probe's rate and width are not
             # the fit's, and a scope right for one is not for the other
             chosen, chi, tried, n_runs = refine_scope(cls.name, chosen, chi, overrides_for(params, values),
-                                                      dps, chi2_cal, (path, seed, K, executor, n_fit), say)
+                                                      dps, chi2_cal, (path, seed, K, memo, n_fit), say)
             n_choices, evals, runs = n_choices + tried, evals + tried, runs + n_runs
             fits.append((chi, chosen, values))
         # the better fit on 2K fresh realisations: on the fit's own K, each fit's deviance is
         # the least of its evaluations and of its scope moves, biased low by their noise
         by_conf = {_option_overrides(cls.name, ch) + overrides_for(params, v): (c, ch, v) for c, ch, v in fits}
-        if len(by_conf) > 1 and reselect > 1:
+        if len(by_conf) > 1 and reselect > 1 and not half:
             confs = list(by_conf)
-            fresh = reselect_elite(path, seed, 2 * K, executor, confs, chi2_cal, n_fit, log=say)
+            fresh = reselect_elite(path, seed, 2 * K, memo, confs, chi2_cal, n_fit, log=say)
             runs, evals = runs + 2 * K * len(confs), evals + len(confs)
             chi, chosen, values = by_conf[confs[int(np.argmin(fresh))]]
         else:
@@ -586,7 +602,30 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         c = Candidate(cls.name, chosen, {p.key: v for p, v in zip(params, values, strict=True)},
                       fixed + overrides_for(params, values), chi, k, evidence, evaluations=evals,
                       alternatives=[{"options": a, "deviance": round(float(s), 2)} for a, s in zip(alts, scored, strict=True)])
+        return c, runs
+
+    memo = ReplayMemo(executor)
+    memo.keeping = True
+    first = [(cls, *fit_candidate(cls, half=True)) for cls in candidate_rules(case, registry)]
+    memo.keeping = False
+    runs += sum(n for _, _, n in first)
+    halved = [(cls, c) for cls, c, _ in first if c is not None]
+    ranked = sorted(halved, key=lambda t: -t[1].evidence)
+    kept = {cls.name for cls, _ in ranked[:math.ceil(len(ranked) / 2)]}
+    cands: list[Candidate] = []
+    for cls, c in halved:
+        if cls.name in kept:
+            say(f"candidate {cls.name}: among the {len(kept)} best on half a fit (evidence {c.evidence:.1f}): "
+                "the whole fit")
+            c, n = fit_candidate(cls, half=False)
+            runs += n
+        else:
+            c.pruned = (f"fitted on half its evaluations only (successive halving): its evidence there, "
+                        f"{c.evidence:.1f}, was behind the {len(kept)} best")
+            say(f"candidate {cls.name}: {c.pruned}")
         cands.append(c)
+    runs -= memo.served
+    memo.forget()
     cands.sort(key=lambda c: -c.evidence)
 
     # 5. the held-out check of the leaders, then the verdict: the baseline and each leader

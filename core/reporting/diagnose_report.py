@@ -91,7 +91,9 @@ def html_report(d: Diagnosis, case_name: str) -> str:
                            "options": ", ".join(f"{k}={v}" for k, v in e["options"].items()),
                            "drawpoints": e["drawpoints"] if isinstance(e["drawpoints"], str)
                            else ", ".join(e["drawpoints"]),
-                           "why not selected": e.get("rejected") or ""} for e in r["explanations"]])
+                           "why not selected": e.get("rejected") or "",
+                           "fit": "half (successive halving)" if e.get("pruned") else "whole"}
+                          for e in r["explanations"]])
     mism = pd.DataFrame([{**m, "drawpoints": m["drawpoints"] if isinstance(m["drawpoints"], str)
                           else ", ".join(m["drawpoints"])} for m in r["mismatches"]])
     fit = r["fit"]

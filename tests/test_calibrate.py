@@ -222,25 +222,6 @@ def test_a_fit_that_worsens_the_held_out_shifts_is_not_offered_as_calibrated(kno
     assert record["improved"] is False and record["fragment"] == "not_improved.toml"
 
 
-@pytest.mark.parametrize("n_params", [1, 2])
-def test_a_search_cut_to_half_its_budget_is_the_start_of_the_whole_search(n_params):
-    """The diagnosis's successive halving relies on it: the configurations a search on half
-    its evaluations (no polish) replays on its own realisations, but for its last (the fitted
-    surface's minimum), are the first the whole search replays, so the whole fit runs only what
-    the half did not."""
-    from caveflow.core.analysis.calibrate import FitParameter, search
-
-    params = [FitParameter(f"a.x{i}", 0.0, 1.0, 0.2 + 0.1 * i) for i in range(n_params)]
-    kw = {"smooth": True, "sigma": 0.3}
-    _, _, half = search("case", 7, 4, _EchoExecutor(), params, _rough_bowl(3, sd=5.0), max_evaluations=6, **kw)
-    _, _, whole = search("case", 7, 4, _EchoExecutor(), params, _rough_bowl(3, sd=5.0), max_evaluations=12,
-                         polish_evaluations=12, **kw)
-    half_confs = [h["overrides"] for h in half if not h.get("reselect")]  # not the fresh replays'
-    whole_confs = [h["overrides"] for h in whole if not h.get("reselect")]
-    assert len(half_confs) >= 6
-    assert whole_confs[:len(half_confs) - 1] == half_confs[:-1]
-
-
 def test_the_replay_memo_serves_a_kept_replay_once_and_only_what_it_kept():
     from caveflow.core.analysis.executor import ReplayMemo, RunTask, run_task
 
@@ -267,3 +248,9 @@ def test_the_replay_memo_serves_a_kept_replay_once_and_only_what_it_kept():
     memo.map(run_task, tasks)  # served once: now replayed
     assert memo.served == 2 and len(inner.ran) == 5
     assert memo.map(len, [[1, 2]]) == [2] and len(inner.ran) == 6  # not a replay: passed through
+    memo.keeping = True
+    memo.map(run_task, tasks)
+    folder = memo._folder
+    assert folder.is_dir() and len(list(folder.iterdir())) == 2  # kept on disk, not in memory
+    memo.forget()
+    assert not folder.exists()

@@ -263,6 +263,8 @@ def test_fast_confusion_one_blind_trial_per_class(tmp_path, concealed):
     assert t.verdict == concealed, (t.verdict, t.evidence)
     if concealed != "none":
         assert t.overlap(), (t.true_drawpoints, t.explained)
+    else:  # the successive halving's way back: with no candidate passing, every one is fitted whole
+        assert not any(c["pruned"] for c in t.candidates), t.candidates
 
 
 def test_confusion_counts_verdicts_by_concealed_class():
@@ -442,10 +444,9 @@ def test_refine_scope_takes_the_best_single_move_while_it_gains(monkeypatch):
 def test_a_rules_diagnosis_effort_multiplies_its_fit_and_polish_only(tmp_path, monkeypatch):
     """`diagnosis_effort` reaches the search: brow wear (3) is fitted and polished with three
     times `max_evaluations`, fines migration (1) and the base parameters' refit with it as
-    given; by successive halving, each candidate first on half its budget without the polish,
-    then the better half of them (here brow wear, the stand-in's better fit) on the whole. The search is
-    stood in for (it records its budget), and stops the diagnosis at the fourth fit; one probe
-    a parameter and no scope moves keep the replays few."""
+    given. The search is stood in for (it records its budget), and stops the diagnosis at the
+    candidate's fit (the only candidate, so successive halving keeps it); one probe a
+    parameter and no scope moves keep the replays few."""
     import caveflow.core.diagnosis.diagnose as dg
     from caveflow.plugins.brow_wear import BrowWear
     from caveflow.plugins.fines_migration import FinesMigration
@@ -462,17 +463,49 @@ def test_a_rules_diagnosis_effort_multiplies_its_fit_and_polish_only(tmp_path, m
                base_overrides=(), **kw):
         budgets.append((base_overrides[0].split(".")[1] if base_overrides else "base",
                         max_evaluations, polish_evaluations))
-        if len(budgets) == 4:
+        if len(budgets) == 2:
             raise Stop
-        return list(start), 1.0 if budgets[-1][0] == "brow_wear" else 1e9, []
+        return list(start), 1e9, []
 
     monkeypatch.setattr(dg, "search", search)
-    monkeypatch.setattr(dg, "candidate_rules", lambda case, registry: [BrowWear, FinesMigration])
     monkeypatch.setattr(dg, "refine_scope", lambda mechanism, chosen, chi, *a: (chosen, chi, 0, 0))
     monkeypatch.setattr(dg, "probes", lambda params: [[p.value for p in params]])
+    for rule, budget in ((BrowWear, 15), (FinesMigration, 5)):
+        budgets.clear()
+        monkeypatch.setattr(dg, "candidate_rules", lambda case, registry, rule=rule: [rule])
+        with pytest.raises(Stop):
+            dg.diagnose(case, case.recorded, realisations=2, max_evaluations=5, fit_top=1)
+        assert budgets == [("base", 5, 5), (rule.name, budget, budget)]
+
+
+def test_successive_halving_fits_the_better_half_at_the_probes_whole(tmp_path, monkeypatch):
+    """Step 4 on two candidates: both at their probes on half the realisations, then only the
+    better there fitted whole (the search is stood in for, and stops the diagnosis there)."""
+    import caveflow.core.diagnosis.diagnose as dg
+    from caveflow.plugins.brow_wear import BrowWear
+    from caveflow.plugins.lateral_dilution import LateralDilution
+
+    class Stop(Exception):
+        pass
+
+    folder = caving_case(tmp_path / "case", seed=9, **SMALL_SECTOR)
+    synthesize(folder, Concealment("lateral_dilution", {"side": "east", "reach_m": 5.0}, ["P20", "P21", "P22"]),
+               folder / "recorded.csv", tmp_path / "truth", noise_seed=4)
+    case = load_case(folder, ['tables.recorded="recorded.csv"'])
+    fitted = []
+
+    def search(path, seed, K, executor, params, objective, *, start, base_overrides=(), **kw):
+        fitted.append((base_overrides[0].split(".")[1] if base_overrides else "base", K))
+        if len(fitted) == 2:
+            raise Stop
+        return list(start), 1e9, []
+
+    monkeypatch.setattr(dg, "search", search)
+    monkeypatch.setattr(dg, "refine_scope", lambda mechanism, chosen, chi, *a: (chosen, chi, 0, 0))
+    monkeypatch.setattr(dg, "candidate_rules", lambda case, registry: [BrowWear, LateralDilution])
     with pytest.raises(Stop):
-        dg.diagnose(case, case.recorded, realisations=2, max_evaluations=5, fit_top=1)
-    assert budgets == [("base", 5, 5), ("brow_wear", 7, 0), ("fines_migration", 2, 0), ("brow_wear", 15, 15)]
+        dg.diagnose(case, case.recorded, realisations=2, max_evaluations=4, fit_top=1)
+    assert fitted == [("base", 2), ("lateral_dilution", 2)]
 
 
 def test_a_rule_set_registered_in_this_process_only_is_refused_before_any_replay(small_case):

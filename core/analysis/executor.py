@@ -28,6 +28,8 @@ import multiprocessing
 import os
 import pickle
 import shutil
+import tempfile
+import weakref
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -259,17 +261,19 @@ JOURNAL = ".caveflow-journal"  # in a command's --out folder
 
 class ReplayMemo:
     """An executor that remembers replays for one later request each: while `keeping`, every
-    replay it runs is kept (zstd-compressed, in memory); a replay asked for again is served
-    from what was kept (`served` counts them) and then forgotten. The diagnosis's successive
-    halving keeps its first rung's replays this way, so a candidate's whole fit, which starts
-    with the same replays, runs only the ones the first rung did not."""
+    replay it runs is kept (zstd-compressed, in a temporary folder: at mine scale a replay's
+    tables are tens of MB); a replay asked for again is served from what was kept (`served`
+    counts them) and then forgotten. The diagnosis's successive halving keeps its first
+    rung's replays this way: a candidate's whole fit, whose probes start with the same
+    replays, runs only the ones the first rung did not."""
 
     def __init__(self, inner: Executor) -> None:
         self.inner = inner
         self.name = inner.name
         self.keeping = False
         self.served = 0
-        self._kept: dict[str, bytes] = {}
+        self._kept: dict[str, Path] = {}
+        self._folder: Path | None = None
 
     def map(self, fn: Callable[[Any], Any], items: list[Any]) -> list[Any]:
         if fn is not run_task or not all(isinstance(t, RunTask) for t in items):
@@ -279,7 +283,9 @@ class ReplayMemo:
         todo = []
         for i, k in enumerate(keys):
             if k in self._kept:
-                out[i] = pickle.loads(zstandard.decompress(self._kept.pop(k)))
+                path = self._kept.pop(k)
+                out[i] = pickle.loads(zstandard.decompress(path.read_bytes()))
+                path.unlink()
                 self.served += 1
             else:
                 todo.append(i)
@@ -287,11 +293,20 @@ class ReplayMemo:
             for i, result in zip(todo, self.inner.map(fn, [items[i] for i in todo]), strict=True):
                 out[i] = result
                 if self.keeping:
-                    self._kept[keys[i]] = zstandard.compress(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL), 3)
+                    if self._folder is None:
+                        self._folder = Path(tempfile.mkdtemp(prefix="caveflow-memo-"))
+                        # removed when forgotten, or with the memo, or at exit if a run fails
+                        weakref.finalize(self, shutil.rmtree, self._folder, True)
+                    path = self._folder / f"{hashlib.sha256(keys[i].encode()).hexdigest()[:32]}.zst"
+                    path.write_bytes(zstandard.compress(pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL), 3))
+                    self._kept[keys[i]] = path
         return out
 
     def forget(self) -> None:
         self._kept.clear()
+        if self._folder is not None:
+            shutil.rmtree(self._folder, ignore_errors=True)
+            self._folder = None
 
 
 class JournalExecutor:

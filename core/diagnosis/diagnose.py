@@ -523,21 +523,16 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     scopes = scope_alternatives(loc["scores"], dps, loc["flagged"])
 
     # 4. every candidate: its discrete alternatives, then its parameters, by successive
-    # halving (Karnin, Koren & Somekh 2013; Jamieson & Talwalkar 2016): each candidate first
-    # on half its fit (`half`), then the better half of them by evidence on the whole fit.
-    # The first rung is the start of the whole fit (the same probes, scope moves and search
-    # steps, replayed once: `ReplayMemo`), so a candidate kept is fitted exactly as it would
-    # be alone; one dropped keeps its half fit, and says so
-    def fit_candidate(cls, half: bool) -> tuple[Candidate | None, int]:
+    # halving with realisations as the budget (Karnin, Koren & Somekh 2013; Li et al. 2018's
+    # Hyperband): every candidate's alternatives at the probes on K0 = K / 2 realisations
+    # first, then the better half of the candidates by that evidence fitted whole on K. The
+    # first rung's replays are the first K0 of the whole fit's probes (`ReplayMemo`), and
+    # the whole fit does not depend on them, so a candidate kept is fitted to the bit as it
+    # would be alone; one dropped keeps its best probe, replayed on K, and says so
+    def fit_candidate(cls, params: list[FitParameter]) -> tuple[Candidate, int]:
         """Step 4 for rule set `cls`: its alternatives at the probes, the best `fit_top`
-        fitted (with `half`, on half the search's evaluations, without its polish, the scope
-        refined once); the candidate (None if the case can fit nothing of it) and the
-        replays asked for."""
+        fitted; the candidate and the replays asked for."""
         runs = 0
-        params = fit_parameters(cls, case)
-        if not params:
-            say(f"candidate {cls.name}: nothing this case can fit (RuleSet.fit_range); skipped")
-            return None, 0
         alts = alternatives(cls, scopes)
         # each alternative at the same few points spread over the parameters' ranges (one
         # point may show no effect; a point on one axis can pick the wrong alternative when
@@ -568,16 +563,12 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             budget = max_evaluations * cls.diagnosis.effort
             values, chi, h = search(path, seed, K, memo, params, chi2_cal, n_shifts=n_fit,
                                     base_overrides=_option_overrides(cls.name, chosen),
-                                    max_evaluations=budget // 2 if half else budget, start=start,
-                                    sigma=cls.diagnosis.step, smooth=SMOOTH,
-                                    polish_evaluations=0 if half else budget,
-                                    polish_min_gain=POLISH_MIN_GAIN, reselect=0 if half else reselect,
+                                    max_evaluations=budget, start=start, sigma=cls.diagnosis.step,
+                                    smooth=SMOOTH, polish_evaluations=budget,
+                                    polish_min_gain=POLISH_MIN_GAIN, reselect=reselect,
                                     reselect_realisations=2 * K, log=say)
             runs += sum(e["realisations"] for e in h)
             evals += len(h)
-            if half:
-                fits.append((chi, chosen, values))
-                continue
             # 4c. and refined again at the fitted values: the probe's rate and width are not
             # the fit's, and a scope right for one is not for the other
             chosen, chi, tried, n_runs = refine_scope(cls.name, chosen, chi, overrides_for(params, values),
@@ -587,7 +578,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         # the better fit on 2K fresh realisations: on the fit's own K, each fit's deviance is
         # the least of its evaluations and of its scope moves, biased low by their noise
         by_conf = {_option_overrides(cls.name, ch) + overrides_for(params, v): (c, ch, v) for c, ch, v in fits}
-        if len(by_conf) > 1 and reselect > 1 and not half:
+        if len(by_conf) > 1 and reselect > 1:
             confs = list(by_conf)
             fresh = reselect_elite(path, seed, 2 * K, memo, confs, chi2_cal, n_fit, log=say)
             runs, evals = runs + 2 * K * len(confs), evals + len(confs)
@@ -605,27 +596,51 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         return c, runs
 
     memo = ReplayMemo(executor)
+    K0 = max(1, K // 2)
     memo.keeping = True
-    first = [(cls, *fit_candidate(cls, half=True)) for cls in candidate_rules(case, registry)]
+    (base0,) = run_ensembles(path, seed, K0, [()], memo, n_fit)
+    chi_base0 = chi2_cal(base0)
+    runs += K0
+    first = []  # (rule set, its parameters, evidence at the probes on K0, best alternative, best probe, configurations)
+    for cls in candidate_rules(case, registry):
+        params = fit_parameters(cls, case)
+        if not params:
+            say(f"candidate {cls.name}: nothing this case can fit (RuleSet.fit_range); skipped")
+            continue
+        alts, points = alternatives(cls, scopes), probes(params)
+        confs = [_option_overrides(cls.name, a) + overrides_for(params, v) for a in alts for v in points]
+        chis = np.array([chi2_cal(e) for e in run_ensembles(path, seed, K0, confs, memo, n_fit)])
+        runs += K0 * len(confs)
+        best = int(np.argmin(chis))
+        k = len(params) + (1 if len(alts) > 1 else 0)
+        evidence0 = _bic(chi_base0, float(chis[best]), k, n_cal) - math.log(len(alts))
+        first.append((cls, params, evidence0, alts[best // len(points)], points[best % len(points)], len(confs)))
     memo.keeping = False
-    runs += sum(n for _, _, n in first)
-    halved = [(cls, c) for cls, c, _ in first if c is not None]
-    ranked = sorted(halved, key=lambda t: -t[1].evidence)
-    kept = {cls.name for cls, _ in ranked[:math.ceil(len(ranked) / 2)]}
+    ranked = sorted(first, key=lambda t: -t[2])
+    kept = {t[0].name for t in ranked[:math.ceil(len(ranked) / 2)]}
     cands: list[Candidate] = []
-    for cls, c in halved:
+    pending = []  # the candidates dropped, best first: fitted whole after all if none kept passes step 5
+    for cls, params, evidence0, alt, point, n_confs in first:
         if cls.name in kept:
-            say(f"candidate {cls.name}: among the {len(kept)} best on half a fit (evidence {c.evidence:.1f}): "
-                "the whole fit")
-            c, n = fit_candidate(cls, half=False)
+            say(f"candidate {cls.name}: among the {len(kept)} best at the probes on {K0} realisation(s) "
+                f"(evidence {evidence0:.1f}): fitted whole")
+            c, n = fit_candidate(cls, params)
             runs += n
         else:
-            c.pruned = (f"fitted on half its evaluations only (successive halving): its evidence there, "
-                        f"{c.evidence:.1f}, was behind the {len(kept)} best")
+            conf = _option_overrides(cls.name, alt) + overrides_for(params, point)
+            (ens,) = run_ensembles(path, seed, K, [conf], memo, n_fit)
+            runs += K
+            n_alts = n_confs // len(probes(params))
+            k = len(params) + (1 if n_alts > 1 else 0)
+            chi = float(chi2_cal(ens))
+            c = Candidate(cls.name, alt, {p.key: v for p, v in zip(params, point, strict=True)}, conf, chi, k,
+                          _bic(chi_base, chi, k, n_cal) - math.log(n_alts), evaluations=n_confs + 1)
+            c.pruned = (f"tried at its probes only (successive halving): its evidence there on {K0} "
+                        f"realisation(s), {evidence0:.1f}, was behind the {len(kept)} best")
             say(f"candidate {cls.name}: {c.pruned}")
+            pending.append((evidence0, cls, params))
         cands.append(c)
-    runs -= memo.served
-    memo.forget()
+    pending.sort(key=lambda t: -t[0])
     cands.sort(key=lambda c: -c.evidence)
 
     # 5. the held-out check of the leaders, then the verdict: the baseline and each leader
@@ -644,7 +659,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     held_misfit_base = errors_of(base_full, recorded, held_shifts, scales)["misfit"]
     base_short = shortfall(base_full)
     held_by_metric_base = chi2_held.by_metric(base_full)
-    for c in leaders:
+
+    def check(c: Candidate) -> None:
         ens = full_of[c.mechanism]
         held_by_metric = chi2_held.by_metric(ens)
         c.holdout_chi2 = sum(held_by_metric.values())
@@ -652,6 +668,27 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         c.shortfall = shortfall(ens)
         c.rmse_holdout = rmse_change(base_full, ens, rec_held)
         c.rejected = _rejection(c.shortfall, base_short, held_by_metric, held_by_metric_base, c.rmse_holdout)
+
+    for c in leaders:
+        check(c)
+    # successive halving's way back: while no candidate fitted whole passes, the best of those
+    # dropped at the probes is fitted whole and checked, so the halving saves replays only
+    # where a kept candidate explains the mismatch (on noise every candidate is fitted whole)
+    while pending and not any(c.rejected is None for c in leaders):
+        _, cls, params = pending.pop(0)
+        say(f"candidate {cls.name}: no candidate fitted whole passes the held-out checks: fitted whole after all")
+        c, n = fit_candidate(cls, params)
+        runs += n
+        cands = [c if d.mechanism == c.mechanism else d for d in cands]
+        if c.evidence > EVIDENCE_MIN:
+            (full_of[c.mechanism],) = run_ensembles(path, seed, KH, [c.overrides], executor)
+            runs += KH
+            check(c)
+            leaders = [d for d in leaders if d.mechanism != c.mechanism] + [c]
+    runs -= memo.served
+    memo.forget()
+    cands.sort(key=lambda c: -c.evidence)
+    leaders.sort(key=lambda c: -c.evidence)
     for c in cands:
         if c not in leaders:
             c.rejected = f"evidence {c.evidence:.1f} is not above {EVIDENCE_MIN:g}"

@@ -92,7 +92,7 @@ def html_report(d: Diagnosis, case_name: str) -> str:
                            "drawpoints": e["drawpoints"] if isinstance(e["drawpoints"], str)
                            else ", ".join(e["drawpoints"]),
                            "why not selected": e.get("rejected") or "",
-                           "fit": "half (successive halving)" if e.get("pruned") else "whole"}
+                           "fit": "its probes only (successive halving)" if e.get("pruned") else "whole"}
                           for e in r["explanations"]])
     mism = pd.DataFrame([{**m, "drawpoints": m["drawpoints"] if isinstance(m["drawpoints"], str)
                           else ", ".join(m["drawpoints"])} for m in r["mismatches"]])
@@ -182,6 +182,6 @@ def print_diagnosis(d: Diagnosis, stream: TextIO) -> None:
         held = "-" if e["deviance_holdout"] is None else f"{e['deviance_holdout']:.1f}"
         params = parameters_text(e["parameters"], e.get("unfixed") or {})
         opts = ", ".join(f"{k}={v}" for k, v in e["options"].items())
-        half = " (half a fit)" if e.get("pruned") else ""
+        half = " (probes only)" if e.get("pruned") else ""
         print(f"{mark}{e['mechanism']:>17} {e['evidence']:9.1f} {e['deviance_calibration']:9.1f} {held:>9}  {params}"
               f"{'; ' + opts if opts else ''}{half}", file=stream)

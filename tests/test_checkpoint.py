@@ -82,12 +82,19 @@ def test_a_resumed_replay_is_the_uninterrupted_one_to_the_bit(tmp_path, monkeypa
     _same(whole, resumed)
 
 
-def test_a_checkpoint_of_another_replay_is_refused_naming_what_differs(tmp_path, monkeypatch):
+def _interrupted(tmp_path, monkeypatch):
+    """A 40-shift case whose seed-3 run stopped after its first checkpoint (every 10 shifts,
+    into tmp_path / "ck"); returns the case folder."""
     folder = write_case(tmp_path / "case", shifts=40)
     with monkeypatch.context() as m:
         _stop_after(m, 1)
         with pytest.raises(_Stopped):
             simulate(load_case(folder), seed=3, checkpoints=Checkpoints(tmp_path / "ck", every=10))
+    return folder
+
+
+def test_a_checkpoint_of_another_replay_is_refused_naming_what_differs(tmp_path, monkeypatch):
+    folder = _interrupted(tmp_path, monkeypatch)
     with pytest.raises(CaseError, match="its seed differs"):
         simulate(load_case(folder), seed=4, checkpoints=Checkpoints(tmp_path / "ck", resume=True))
     with pytest.raises(CaseError, match="configuration differs"):
@@ -102,11 +109,7 @@ def test_a_checkpoint_of_another_replay_is_refused_naming_what_differs(tmp_path,
 
 
 def test_a_damaged_checkpoint_is_refused(tmp_path, monkeypatch):
-    folder = write_case(tmp_path / "case", shifts=40)
-    with monkeypatch.context() as m:
-        _stop_after(m, 1)
-        with pytest.raises(_Stopped):
-            simulate(load_case(folder), seed=3, checkpoints=Checkpoints(tmp_path / "ck", every=10))
+    folder = _interrupted(tmp_path, monkeypatch)
     path = tmp_path / "ck" / ck.FILE
     path.write_bytes(path.read_bytes()[:-200])
     with pytest.raises(CaseError, match="damaged checkpoint"):

@@ -153,15 +153,32 @@ def test_random_concealments_vary_and_act_somewhere(small_case):
 
 
 @pytest.mark.long(60)
+def _killed_after_journalling(args: list[str], out: Path, replays: int, timeout_s: float) -> Path:
+    """`caveflow ARGS` started in its own session and SIGKILLed once its journal in `out`
+    holds `replays` finished replays; returns the journal folder."""
+    import signal
+    import time
+
+    from caveflow.core.analysis.executor import JOURNAL
+
+    proc = subprocess.Popen([str(Path(sys.executable).parent / "caveflow"), *args], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    journal = out / JOURNAL
+    deadline = time.time() + timeout_s
+    while time.time() < deadline and proc.poll() is None and len(list(journal.glob("*.pkl.zst"))) < replays:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the diagnosis finished before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    return journal
+
+
 def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp_path, capsys):
     """The CLI, end to end, on a concealed strip of waste to the east, killed with SIGKILL part
     way and resumed (the science check compares the result with an uninterrupted run's):
     verdict, located drawpoints on that side, diagnosis.json as in the contract, a fragment
     that loads, the held-out error lower, and a self-contained report."""
-    import signal
-    import time
 
-    from caveflow.core.analysis.executor import JOURNAL
 
     folder = caving_case(tmp_path / "case", seed=9, **SMALL_SECTOR)
     synthesize(folder, Concealment("lateral_dilution", {"side": "east", "reach_m": 5.0}, ["P20", "P21", "P22"]),
@@ -169,15 +186,7 @@ def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp
     out = tmp_path / "dg"
     args = ["diagnose", str(folder), "--recorded", str(folder / "recorded.csv"), "--out", str(out),
             "--realisations", "3", "--max-evaluations", "4", "--workers", "2", "--quiet"]
-    proc = subprocess.Popen([str(Path(sys.executable).parent / "caveflow"), *args], start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    journal = out / JOURNAL
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None and len(list(journal.glob("*.pkl.zst"))) < 40:
-        time.sleep(0.05)
-    assert proc.poll() is None, "the diagnosis finished before it could be killed"
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    journal = _killed_after_journalling(args, out, 40, timeout_s=300)
     assert not (out / "diagnosis.json").exists()
     code = caveflow([*args, "--resume"])
     assert code == 0 and not journal.exists()
@@ -561,10 +570,7 @@ def test_a_diagnosis_killed_part_way_and_resumed_reaches_the_same_result(tmp_pat
     a journal of the replays it finished in --out, each written whole or not at all; started
     again with --resume it takes them from there and writes the diagnosis an uninterrupted run
     writes."""
-    import signal
-    import time
 
-    from caveflow.core.analysis.executor import JOURNAL
 
     folder = caving_case(tmp_path / "case", seed=9, **SMALL_SECTOR)
     synthesize(folder, Concealment("lateral_dilution", {"side": "east", "reach_m": 5.0}, ["P20", "P21", "P22"]),
@@ -573,16 +579,8 @@ def test_a_diagnosis_killed_part_way_and_resumed_reaches_the_same_result(tmp_pat
             "--max-evaluations", "4", "--workers", "1", "--quiet"]
     assert caveflow([*args, "--out", str(tmp_path / "whole")]) == 0
 
-    exe = Path(sys.executable).parent / "caveflow"
-    journal = tmp_path / "again" / JOURNAL
-    proc = subprocess.Popen([str(exe), *args, "--out", str(tmp_path / "again")], start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 600
-    while time.time() < deadline and proc.poll() is None and len(list(journal.glob("*.pkl.zst"))) < 60:
-        time.sleep(0.05)
-    assert proc.poll() is None, "the diagnosis finished before it could be killed"
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    journal = _killed_after_journalling([*args, "--out", str(tmp_path / "again")], tmp_path / "again", 60,
+                                        timeout_s=600)
     kept = len(list(journal.glob("*.pkl.zst")))
     assert kept >= 60 and not (tmp_path / "again" / "diagnosis.json").exists()
     assert caveflow([*args, "--out", str(tmp_path / "again"), "--resume"]) == 0

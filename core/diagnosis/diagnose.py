@@ -524,7 +524,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
 
     # 4. every candidate: its discrete alternatives, then its parameters, by successive
     # halving with realisations as the budget (Karnin, Koren & Somekh 2013; Li et al. 2018's
-    # Hyperband): every candidate's alternatives at the probes on K0 = K / 2 realisations
+    # Hyperband): every candidate's alternatives at the probes on K0 = K / 2 realisations (2 at least)
     # first, then the better half of the candidates by that evidence fitted whole on K. The
     # first rung's replays are the first K0 of the whole fit's probes (`ReplayMemo`), and
     # the whole fit does not depend on them, so a candidate kept is fitted to the bit as it
@@ -596,7 +596,9 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         return c, runs
 
     memo = ReplayMemo(executor)
-    K0 = max(1, K // 2)
+    # at least two realisations: on one the ranking is noise (with K = 3 it dropped a
+    # concealed cave back in the fast blind trials, docs/diagnosis.md)
+    K0 = min(K, max(2, K // 2))
     memo.keeping = True
     (base0,) = run_ensembles(path, seed, K0, [()], memo, n_fit)
     chi_base0 = chi2_cal(base0)

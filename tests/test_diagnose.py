@@ -152,7 +152,6 @@ def test_random_concealments_vary_and_act_somewhere(small_case):
         random_concealment(small_case, "gremlins", rng)
 
 
-@pytest.mark.long(60)
 def _killed_after_journalling(args: list[str], out: Path, replays: int, timeout_s: float) -> Path:
     """`caveflow ARGS` started in its own session and SIGKILLed once its journal in `out`
     holds `replays` finished replays; returns the journal folder."""
@@ -173,13 +172,12 @@ def _killed_after_journalling(args: list[str], out: Path, replays: int, timeout_
     return journal
 
 
+@pytest.mark.long(60)
 def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp_path, capsys):
     """The CLI, end to end, on a concealed strip of waste to the east, killed with SIGKILL part
     way and resumed (the science check compares the result with an uninterrupted run's):
     verdict, located drawpoints on that side, diagnosis.json as in the contract, a fragment
     that loads, the held-out error lower, and a self-contained report."""
-
-
     folder = caving_case(tmp_path / "case", seed=9, **SMALL_SECTOR)
     synthesize(folder, Concealment("lateral_dilution", {"side": "east", "reach_m": 5.0}, ["P20", "P21", "P22"]),
                folder / "recorded.csv", tmp_path / "truth", noise_seed=4)
@@ -194,7 +192,7 @@ def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp
     assert d["verdict"] == "lateral_dilution"
     assert {"verdict", "mismatches", "explanations", "fit"} <= set(d)
     sel = [e for e in d["explanations"] if e["selected"]]
-    assert len(sel) == 1 and sel[0]["mechanism"] == "lateral_dilution"
+    assert len(sel) == 1 and sel[0]["mechanism"] == "lateral_dilution" and sel[0]["pruned"] is None
     assert {"mechanism", "drawpoints", "parameters", "evidence", "selected"} <= set(sel[0])
     assert sel[0]["options"]["side"] == "east"
     assert set(d["explanations"][0]) >= {"mechanism", "evidence"}
@@ -274,6 +272,7 @@ def test_fast_confusion_one_blind_trial_per_class(tmp_path, concealed):
         assert t.overlap(), (t.true_drawpoints, t.explained)
     else:  # the successive halving's way back: with no candidate passing, every one is fitted whole
         assert not any(c["pruned"] for c in t.candidates), t.candidates
+    assert not any(c["pruned"] for c in t.candidates if c["mechanism"] == t.verdict)  # named only fitted whole
 
 
 def test_confusion_counts_verdicts_by_concealed_class():
@@ -570,8 +569,6 @@ def test_a_diagnosis_killed_part_way_and_resumed_reaches_the_same_result(tmp_pat
     a journal of the replays it finished in --out, each written whole or not at all; started
     again with --resume it takes them from there and writes the diagnosis an uninterrupted run
     writes."""
-
-
     folder = caving_case(tmp_path / "case", seed=9, **SMALL_SECTOR)
     synthesize(folder, Concealment("lateral_dilution", {"side": "east", "reach_m": 5.0}, ["P20", "P21", "P22"]),
                folder / "recorded.csv", tmp_path / "truth", noise_seed=4)

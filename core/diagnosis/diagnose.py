@@ -373,6 +373,14 @@ def _bic(chi2_base: float, chi2: float, k: int, n: int) -> float:
     return (chi2_base - chi2) / 2 - k * math.log(max(n, 2)) / 2
 
 
+def _candidate_evidence(chi2_base: float, chi2: float, n_params: int, n_choices: int, n: int) -> tuple[float, int]:
+    """A candidate's evidence and its k: its parameters plus one for a discrete choice, and a
+    choice among A alternatives (the scope moves tried among them) costing ln A more (a
+    uniform prior over them)."""
+    k = n_params + (1 if n_choices > 1 else 0)
+    return _bic(chi2_base, chi2, k, n) - math.log(n_choices), k
+
+
 def _explained(before: pd.DataFrame, after: pd.DataFrame, ids: list[str]) -> list[str] | str:
     """Drawpoints whose chi-square the mechanism lowers by 4 or more (two standard errors);
     "all" when that is most of them."""
@@ -586,24 +594,21 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         else:
             chi, chosen, values = min(fits, key=lambda f: f[0])
         fixed = _option_overrides(cls.name, chosen)
-        k = len(params) + (1 if n_choices > 1 else 0)
-        # a choice among A alternatives (the scope moves tried among them) costs ln A more
-        # (a uniform prior over them)
-        evidence = _bic(chi_base, chi, k, n_cal) - math.log(n_choices)
+        evidence, k = _candidate_evidence(chi_base, chi, len(params), n_choices, n_cal)
         c = Candidate(cls.name, chosen, {p.key: v for p, v in zip(params, values, strict=True)},
                       fixed + overrides_for(params, values), chi, k, evidence, evaluations=evals,
                       alternatives=[{"options": a, "deviance": round(float(s), 2)} for a, s in zip(alts, scored, strict=True)])
         return c, runs
 
     memo = ReplayMemo(executor)
-    # at least two realisations: on one the ranking is noise (with K = 3 it dropped a
-    # concealed cave back in the fast blind trials, docs/diagnosis.md)
+    # at least two realisations: on one, a probe's deviance is the luck of a single walk, and
+    # the mechanism at work can rank below one that is not
     K0 = min(K, max(2, K // 2))
     memo.keeping = True
     (base0,) = run_ensembles(path, seed, K0, [()], memo, n_fit)
     chi_base0 = chi2_cal(base0)
     runs += K0
-    first = []  # (rule set, its parameters, evidence at the probes on K0, best alternative, best probe, configurations)
+    first = []  # (rule set, its parameters, evidence at the probes on K0, best alternative, best probe, alternatives)
     for cls in candidate_rules(case, registry):
         params = fit_parameters(cls, case)
         if not params:
@@ -614,15 +619,14 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         chis = np.array([chi2_cal(e) for e in run_ensembles(path, seed, K0, confs, memo, n_fit)])
         runs += K0 * len(confs)
         best = int(np.argmin(chis))
-        k = len(params) + (1 if len(alts) > 1 else 0)
-        evidence0 = _bic(chi_base0, float(chis[best]), k, n_cal) - math.log(len(alts))
-        first.append((cls, params, evidence0, alts[best // len(points)], points[best % len(points)], len(confs)))
+        evidence0, _ = _candidate_evidence(chi_base0, float(chis[best]), len(params), len(alts), n_cal)
+        first.append((cls, params, evidence0, alts[best // len(points)], points[best % len(points)], len(alts)))
     memo.keeping = False
     ranked = sorted(first, key=lambda t: -t[2])
     kept = {t[0].name for t in ranked[:math.ceil(len(ranked) / 2)]}
     cands: list[Candidate] = []
-    pending = []  # the candidates dropped, best first: fitted whole after all if none kept passes step 5
-    for cls, params, evidence0, alt, point, n_confs in first:
+    pending = {}  # the candidates dropped, best first: fitted whole if step 5 would otherwise name none or one of them
+    for cls, params, evidence0, alt, point, n_alts in ranked:
         if cls.name in kept:
             say(f"candidate {cls.name}: among the {len(kept)} best at the probes on {K0} realisation(s) "
                 f"(evidence {evidence0:.1f}): fitted whole")
@@ -632,17 +636,15 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             conf = _option_overrides(cls.name, alt) + overrides_for(params, point)
             (ens,) = run_ensembles(path, seed, K, [conf], memo, n_fit)
             runs += K
-            n_alts = n_confs // len(probes(params))
-            k = len(params) + (1 if n_alts > 1 else 0)
             chi = float(chi2_cal(ens))
+            evidence, k = _candidate_evidence(chi_base, chi, len(params), n_alts, n_cal)
             c = Candidate(cls.name, alt, {p.key: v for p, v in zip(params, point, strict=True)}, conf, chi, k,
-                          _bic(chi_base, chi, k, n_cal) - math.log(n_alts), evaluations=n_confs + 1)
+                          evidence, evaluations=n_alts * len(probes(params)) + 1)
             c.pruned = (f"tried at its probes only (successive halving): its evidence there on {K0} "
                         f"realisation(s), {evidence0:.1f}, was behind the {len(kept)} best")
             say(f"candidate {cls.name}: {c.pruned}")
-            pending.append((evidence0, cls, params))
+            pending[cls.name] = (cls, params)
         cands.append(c)
-    pending.sort(key=lambda t: -t[0])
     cands.sort(key=lambda c: -c.evidence)
 
     # 5. the held-out check of the leaders, then the verdict: the baseline and each leader
@@ -673,12 +675,18 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
 
     for c in leaders:
         check(c)
-    # successive halving's way back: while no candidate fitted whole passes, the best of those
-    # dropped at the probes is fitted whole and checked, so the halving saves replays only
-    # where a kept candidate explains the mismatch (on noise every candidate is fitted whole)
-    while pending and not any(c.rejected is None for c in leaders):
-        _, cls, params = pending.pop(0)
-        say(f"candidate {cls.name}: no candidate fitted whole passes the held-out checks: fitted whole after all")
+    # successive halving's way back: a candidate tried at its probes only is never named as it
+    # is. While the best candidate passing the held-out checks is one of those, it is fitted
+    # whole and checked again; while none passes, so is the best of those left. The halving
+    # saves replays only where a candidate fitted whole explains the mismatch (on noise every
+    # candidate is fitted whole)
+    while pending:
+        top = max((c for c in leaders if c.rejected is None), key=lambda c: c.evidence, default=None)
+        if top is not None and top.pruned is None:
+            break
+        cls, params = pending.pop(top.mechanism if top is not None else next(iter(pending)))
+        say(f"candidate {cls.name}: fitted whole after all, "
+            f"{'it passes the held-out checks at its probe' if top is not None else 'no candidate passes them'}")
         c, n = fit_candidate(cls, params)
         runs += n
         cands = [c if d.mechanism == c.mechanism else d for d in cands]

@@ -182,6 +182,6 @@ def print_diagnosis(d: Diagnosis, stream: TextIO) -> None:
         held = "-" if e["deviance_holdout"] is None else f"{e['deviance_holdout']:.1f}"
         params = parameters_text(e["parameters"], e.get("unfixed") or {})
         opts = ", ".join(f"{k}={v}" for k, v in e["options"].items())
-        half = " (probes only)" if e.get("pruned") else ""
+        probes_only = " (probes only)" if e.get("pruned") else ""
         print(f"{mark}{e['mechanism']:>17} {e['evidence']:9.1f} {e['deviance_calibration']:9.1f} {held:>9}  {params}"
-              f"{'; ' + opts if opts else ''}{half}", file=stream)
+              f"{'; ' + opts if opts else ''}{probes_only}", file=stream)

@@ -11,13 +11,21 @@ This rule is a boundary condition: at set-up, the in-situ rock of the sector bec
 dilution (material `material`, grade `grade`), granular, from `floor_m` above the extraction
 level to the top of the grid (solid rock there too: the sector has caved), so it flows into the draw zones of the drawpoints beside it as
 freely as the broken ore. The sector is either a strip `reach_m` wide along one `side` of the
-grid ("west" = low x, "east" = high x, "south" = low y, "north" = high y) or a `polygon` in
-plan (x, y in m). The drawpoints' ore columns are recounted without it.
+grid ("west" = low x, "east" = high x, "south" = low y, "north" = high y), or along the two
+sides that meet at a corner (`side = "south-west"` and so on: a footprint with old workings on
+two sides, as a panel's corner between two exhausted ones), or a `polygon` in plan (x, y in m).
+The drawpoints' ore columns are recounted without it.
 
 A block model seldom holds the old sector beside the footprint: it is mined out, and the
 current model stops at its edge. With `sector = "outside"` the sector lies beyond the grid's
 `side`: the grid is extended there by `reach_m` (whole cells) of broken dilution, over the
-grid's whole height (`block_model.Padding`), and the user's cells are left as they are.
+grid's whole height (`block_model.Padding`; at a corner, on both sides, the corner's square
+included), and the user's cells are left as they are.
+
+The diagnosis tries each side, in the grid and beyond it, at its probes; a corner is tried
+only where the two sides that are best there meet at one (`diagnosis_alternatives`): a
+sector round a corner improves both of its sides' fits, and 8 more alternatives at every
+diagnosis would cost 12 replays each.
 """
 
 from __future__ import annotations
@@ -32,12 +40,27 @@ from caveflow.core.plugin.rules import DiagnosisHints, Option, Parameter, RuleSe
 from caveflow.core.plugin.scope import Scope, points_in_polygon
 
 SIDES = ("west", "east", "south", "north")
+CORNERS = ("south-west", "south-east", "north-west", "north-east")
 
 
 def _side(value):
-    if value not in SIDES:
-        raise ValueError(f"side must be one of {list(SIDES)}, got {value!r}")
+    if value not in SIDES + CORNERS:
+        raise ValueError(f"side must be one of {list(SIDES + CORNERS)}, got {value!r}")
     return value
+
+
+def sides_of(side: str) -> tuple[str, ...]:
+    """The grid sides a `side` setting names: one side, or a corner's two (north-south first)."""
+    return tuple(side.split("-"))
+
+
+def corner_of(a: str, b: str) -> str | None:
+    """The corner where sides `a` and `b` meet, or None (the same side, or opposite sides)."""
+    ns = {a, b} & {"south", "north"}
+    ew = {a, b} & {"west", "east"}
+    if len(ns) == 1 and len(ew) == 1:
+        return f"{ns.pop()}-{ew.pop()}"
+    return None
 
 
 def _polygon(value):
@@ -62,20 +85,24 @@ def _material(value):
 
 
 def sector_columns(geometry, side: str, reach_m: float, polygon: np.ndarray | None) -> np.ndarray:
-    """Mask (nx, ny) of the columns of the exhausted sector."""
+    """Mask (nx, ny) of the columns of the exhausted sector: within `reach_m` (m) of the side
+    (of either side of a corner), or inside `polygon`."""
     X, Y = np.meshgrid(geometry.centres(0), geometry.centres(1), indexing="ij")
     if polygon is not None:
         return points_in_polygon(X, Y, polygon)
     distance = {"west": X - geometry.lower_edge(0), "east": geometry.upper_edge(0) - X,
-                "south": Y - geometry.lower_edge(1), "north": geometry.upper_edge(1) - Y}[side]
-    return distance < reach_m
+                "south": Y - geometry.lower_edge(1), "north": geometry.upper_edge(1) - Y}
+    mask = np.zeros(X.shape, bool)
+    for one in sides_of(side):
+        mask |= distance[one] < reach_m
+    return mask
 
 
 class LateralDilution(RuleSet):
-    """Broken waste of an exhausted neighbouring sector, on one side or in a polygon."""
+    """Broken waste of an exhausted neighbouring sector, on one side, round a corner or in a polygon."""
 
     name = "lateral_dilution"
-    summary = "a strip `reach_m` wide along one side (or a polygon) holds broken waste free to flow in"
+    summary = "a strip `reach_m` wide along one side (or two, at a corner; or a polygon) holds broken waste free to flow in"
     source = "Castro & Paredes (2014), J. SAIMM 114(6): lateral dilution from an exhausted adjacent sector"
     parameters = (
         Parameter("reach_m", "m", default=5.0, lower=0.0, upper=1000.0,
@@ -87,7 +114,8 @@ class LateralDilution(RuleSet):
                   doc="grade of the sector's broken waste"),
     )
     options = (
-        Option("side", "west", "side of the grid the sector lies on: west, east, south or north", _side),
+        Option("side", "west", "side of the grid the sector lies on: west, east, south or north, or the two "
+               "sides of a corner: south-west, south-east, north-west or north-east", _side),
         Option("polygon", None, "the sector in plan, [[x, y], ...] (m); overrides side and reach_m", _polygon),
         Option("material", None, "material of the broken waste (default: the first dilution material)",
                _material),
@@ -96,9 +124,25 @@ class LateralDilution(RuleSet):
     )
     reads = ("state", "insitu_material")
     writes = ("state", "insitu_material", "insitu_grade")
-    # the diagnosis tries each side, the sector in the grid or beyond it, then fits how far
-    # the sector reaches
+    # the diagnosis tries each side, the sector in the grid or beyond it (and a corner, see
+    # `diagnosis_alternatives`), then fits how far the sector reaches
     diagnosis = DiagnosisHints(parameters={"reach_m": (1.0, 12.0)}, options={"side": SIDES, "sector": SECTORS})
+
+    @classmethod
+    def diagnosis_alternatives(cls, tried):
+        """The corner where the two best sides at the probes meet, with the best one's sector:
+        waste round a corner lowers the deviance of a strip along either of its sides. None
+        when they are the same side or opposite ones."""
+        sides = []
+        for settings, _ in tried:
+            side = settings.get("side")
+            if side in SIDES and side not in sides:
+                sides.append(side)
+        corner = corner_of(*sides[:2]) if len(sides) >= 2 else None
+        if corner is None:
+            return []
+        best = next(s for s, _ in tried if s.get("side") in SIDES)
+        return [{**best, "side": corner}]
 
     @classmethod
     def conceal_at_random(cls, case, rng):
@@ -108,12 +152,15 @@ class LateralDilution(RuleSet):
 
     @classmethod
     def acts_on(cls, case, settings):
-        """The row of drawpoints along the sector's side."""
+        """The row of drawpoints along the sector's side (both rows at a corner)."""
         drawpoints = case.drawpoints
         x, y = drawpoints["x"].to_numpy(float), drawpoints["y"].to_numpy(float)
-        coord = {"west": x, "east": -x, "south": y, "north": -y}[settings.get("side", "west")]
         ids = [str(i) for i in drawpoints["id"]]
-        return [ids[i] for i in np.flatnonzero(coord <= coord.min() + 1e-6)]
+        near = np.zeros(len(ids), bool)
+        for side in sides_of(settings.get("side", "west")):
+            coord = {"west": x, "east": -x, "south": y, "north": -y}[side]
+            near |= coord <= coord.min() + 1e-6
+        return [ids[i] for i in np.flatnonzero(near)]
 
     def _material_of(self, case, materials: list[str]) -> str:
         material = self.settings["material"] or (case.config["dilution_materials"] or [None])[0]
@@ -126,12 +173,14 @@ class LateralDilution(RuleSet):
     def grid_padding(self, case):
         if self.settings["sector"] != "outside" or self.settings["polygon"] is not None:
             return None
-        axis = 0 if self.settings["side"] in ("west", "east") else 1
-        cells = int(np.ceil(self["reach_m"] / case.block_model.geometry.cell_size[axis] - 1e-9))
-        if cells < 1:
-            return None
-        return Padding(self.settings["side"], cells, self._material_of(case, case.block_model.materials),
-                       float(self["grade"]))
+        pads = []
+        for side in sides_of(self.settings["side"]):
+            axis = 0 if side in ("west", "east") else 1
+            cells = int(np.ceil(self["reach_m"] / case.block_model.geometry.cell_size[axis] - 1e-9))
+            if cells >= 1:
+                pads.append(Padding(side, cells, self._material_of(case, case.block_model.materials),
+                                    float(self["grade"])))
+        return tuple(pads) or None
 
     def setup(self, run) -> None:
         grid = run.grid

@@ -51,6 +51,7 @@ def test_bad_side_is_a_case_error(tmp_path):
     folder = write_case(tmp_path / "c", rules='[rules.lateral_dilution]\nenabled = true\nside = "up"\n')
     p = run_cli("check", str(folder))
     assert p.returncode == 2 and "side must be one of" in p.stderr and "rules.lateral_dilution" in p.stderr
+    assert "south-west" in p.stderr
 
 
 def test_a_sector_outside_the_block_model_extends_the_grid_and_leaves_the_users_cells(tmp_path):
@@ -91,3 +92,46 @@ def test_a_sector_outside_the_block_model_extends_the_grid_and_leaves_the_users_
     dil = {name: r.draw[r.draw["drawpoint"] == "DP1"]["dilution_pct"].mean()
            for name, r in (("base", base), ("inside", inside), ("outside", outside))}
     assert dil["outside"] > dil["base"] + 5, dil  # DP1, 1.5 m from the west edge, draws the old sector's waste
+
+
+def test_a_corner_sector_is_both_sides_strips_inside_and_both_sides_padding_outside(tmp_path):
+    """`side = "south-west"`: the strips along the south and the west side; beyond the grid,
+    both sides are extended (north-south first, so the corner's square is held too)."""
+    from caveflow.core.inputs.block_model import Padding, padded
+    from caveflow.plugins.lateral_dilution import LateralDilution, sector_columns
+
+    case_dir = write_case(tmp_path / "case", nx=12, ny=10, nz=12, contact_k=8, shifts=20,
+                          drawpoints=((1.5, 1.5), (6.0, 1.5), (1.5, 6.0), (9.0, 8.0)))
+    case = load_case(case_dir)
+    geom = case.block_model.geometry
+    sw = sector_columns(geom, "south-west", 2.0, None)
+    assert (sw == (sector_columns(geom, "south", 2.0, None) | sector_columns(geom, "west", 2.0, None))).all()
+    assert sw[:2].all() and sw[:, :2].all() and not sw[2:, 2:].any()
+    assert LateralDilution.acts_on(case, {"side": "south-west"}) == ["DP1", "DP2", "DP3"]
+    assert LateralDilution.acts_on(case, {"side": "north-east"}) == ["DP4"]
+
+    on = ["rules.lateral_dilution.enabled=true", 'rules.lateral_dilution.side="south-west"',
+          "rules.lateral_dilution.reach_m=2", 'rules.lateral_dilution.sector="outside"']
+    run = simulate(load_case(case_dir, on), seed=1)
+    nx, ny, nz = geom.shape
+    g = run.context.grid
+    assert g.geometry.shape == (nx + 2, ny + 2, nz)
+    expected = padded(case.block_model, (Padding("south", 2, "waste", 0.0), Padding("west", 2, "waste", 0.0)))
+    assert g.geometry.shape == expected.geometry.shape and g.geometry.origin == expected.geometry.origin
+    mat = g.insitu_material.reshape(g.geometry.shape)
+    waste = g.material_code("waste")
+    assert (mat[:2] == waste).all() and (mat[:, :2] == waste).all()      # both strips and the corner square
+    user = case.block_model.material.reshape(geom.shape)
+    assert (mat[2:, 2:] == user).all()                                   # the user's cells as they were
+
+
+def test_the_diagnosis_tries_a_corner_only_where_the_two_best_sides_meet():
+    from caveflow.plugins.lateral_dilution import LateralDilution, corner_of
+
+    assert corner_of("west", "south") == "south-west" and corner_of("north", "east") == "north-east"
+    assert corner_of("west", "east") is None and corner_of("north", "north") is None
+    tried = [({"side": "west", "sector": "outside"}, 10.0), ({"side": "west", "sector": "inside"}, 11.0),
+             ({"side": "north", "sector": "inside"}, 12.0), ({"side": "east", "sector": "inside"}, 30.0)]
+    assert LateralDilution.diagnosis_alternatives(tried) == [{"side": "north-west", "sector": "outside"}]
+    opposite = [tried[0], ({"side": "east", "sector": "inside"}, 11.5), tried[2]]
+    assert LateralDilution.diagnosis_alternatives(opposite) == []

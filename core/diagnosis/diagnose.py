@@ -537,22 +537,35 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     # first rung's replays are the first K0 of the whole fit's probes (`ReplayMemo`), and
     # the whole fit does not depend on them, so a candidate kept is fitted to the bit as it
     # would be alone; one dropped keeps its best probe, replayed on K, and says so
+    def at_probes(cls, params: list[FitParameter], k: int) -> tuple[list[dict], list[list[float]], np.ndarray, int]:
+        """Each alternative of `cls` at the same few points spread over the parameters' ranges
+        (one point may show no effect; a point on one axis can pick the wrong alternative when
+        the others are far from the truth: at probe rates all above its own, a cave back that
+        caved south fitted best caving east), then those the rule proposes from the first
+        (`RuleSet.diagnosis_alternatives`), on `k` realisations: (alternatives, probes,
+        deviance by alternative and probe, replays asked for)."""
+        alts, points = alternatives(cls, scopes), probes(params)
+
+        def deviances(some: list[dict]) -> np.ndarray:
+            confs = [_option_overrides(cls.name, a) + overrides_for(params, v) for a in some for v in points]
+            return np.array([chi2_cal(e) for e in run_ensembles(path, seed, k, confs, memo, n_fit)]).reshape(
+                len(some), len(points))
+
+        by_alt = deviances(alts)
+        order = np.argsort(by_alt.min(axis=1), kind="stable")
+        more = [a for a in cls.diagnosis_alternatives([(alts[i], float(by_alt[i].min())) for i in order])
+                if a not in alts]
+        if more:
+            by_alt = np.vstack([by_alt, deviances(more)])
+            alts = alts + more
+        return alts, points, by_alt, k * len(alts) * len(points)
+
     def fit_candidate(cls, params: list[FitParameter]) -> tuple[Candidate, int]:
         """Step 4 for rule set `cls`: its alternatives at the probes, the best `fit_top`
         fitted; the candidate and the replays asked for."""
-        runs = 0
-        alts = alternatives(cls, scopes)
-        # each alternative at the same few points spread over the parameters' ranges (one
-        # point may show no effect; a point on one axis can pick the wrong alternative when
-        # the others are far from the truth: at probe rates all above its own, a cave back
-        # that caved south fitted best caving east)
-        points = probes(params)
-        confs = [_option_overrides(cls.name, a) + overrides_for(params, v) for a in alts for v in points]
-        chis = np.array([chi2_cal(e) for e in run_ensembles(path, seed, K, confs, memo, n_fit)])
-        runs += K * len(confs)
-        by_alt = chis.reshape(len(alts), len(points))
+        alts, points, by_alt, runs = at_probes(cls, params, K)
         scored = by_alt.min(axis=1)
-        n_choices, evals = len(alts), len(confs)
+        n_choices, evals = len(alts), by_alt.size
         fits = []
         # the FIT_TOP best alternatives are each fitted, and the better fit kept: at the
         # probes two alternatives can be close, and the better one after fitting is not
@@ -614,10 +627,9 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         if not params:
             say(f"candidate {cls.name}: nothing this case can fit (RuleSet.fit_range); skipped")
             continue
-        alts, points = alternatives(cls, scopes), probes(params)
-        confs = [_option_overrides(cls.name, a) + overrides_for(params, v) for a in alts for v in points]
-        chis = np.array([chi2_cal(e) for e in run_ensembles(path, seed, K0, confs, memo, n_fit)])
-        runs += K0 * len(confs)
+        alts, points, by_alt, n = at_probes(cls, params, K0)
+        runs += n
+        chis = by_alt.reshape(-1)
         best = int(np.argmin(chis))
         evidence0, _ = _candidate_evidence(chi_base0, float(chis[best]), len(params), len(alts), n_cal)
         first.append((cls, params, evidence0, alts[best // len(points)], points[best % len(points)], len(alts)))

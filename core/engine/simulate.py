@@ -247,7 +247,8 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
     identity = replay_identity(case, seed, _rules_info(rules, registry)) if checkpoints is not None else {}
     # rules that extend the grid beyond the block model the user gave (an exhausted sector
     # the model leaves out) do so before it is laid: the run's case holds the padded model
-    paddings = tuple(p for r in rules if (p := r.grid_padding(case)) is not None)
+    paddings = tuple(q for r in rules if (p := r.grid_padding(case)) is not None
+                     for q in (p if isinstance(p, tuple) else (p,)))
     if paddings:
         case = dataclasses.replace(case, block_model=padded(case.block_model, paddings))
     rewrites_insitu = any(set(r.writes) & {"insitu_material", "insitu_grade", "insitu_mass"} for r in rules)

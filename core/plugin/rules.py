@@ -187,10 +187,21 @@ class RuleSet:
         return np.array([self.values[p.name] for p in self.parameters], dtype=np.float64)
 
     def grid_padding(self, case) -> Any:
-        """Cells this rule adds beyond `case`'s block model, as a `block_model.Padding` (an
-        exhausted sector the user's model leaves out), or None (the default). Asked before
-        the grid is laid; the run's grid and case then hold the padded model."""
+        """Cells this rule adds beyond `case`'s block model, as a `block_model.Padding` or a
+        tuple of them, laid in order (an exhausted sector the user's model leaves out), or None
+        (the default). Asked before the grid is laid; the run's grid and case then hold the
+        padded model."""
         return None
+
+    @classmethod
+    def diagnosis_alternatives(cls, tried: list[tuple[dict[str, Any], float]]) -> list[dict[str, Any]]:
+        """More alternatives for `caveflow diagnose` to try, given those of
+        `DiagnosisHints.options` (and scopes) tried at the probes: (settings, the least
+        calibration deviance at their probes), best first. They are tried at the same probes
+        and compete with the rest, and count among the alternatives the evidence pays for.
+        For a setting worth trying only where the first tries point to it (a corner where
+        the two best sides meet). Default: none."""
+        return []
 
     @classmethod
     def fit_range(cls, case, parameter: Parameter) -> tuple[float, float] | None:

@@ -22,10 +22,10 @@ current model stops at its edge. With `sector = "outside"` the sector lies beyon
 grid's whole height (`block_model.Padding`; at a corner, on both sides, the corner's square
 included), and the user's cells are left as they are.
 
-The diagnosis tries each side, in the grid and beyond it, at its probes; a corner is tried
-only where the two sides that are best there meet at one (`diagnosis_alternatives`): a
-sector round a corner improves both of its sides' fits, and 8 more alternatives at every
-diagnosis would cost 12 replays each.
+The diagnosis tries each side, in the grid and beyond it, at its probes; a corner is tried,
+and fitted after the best side, only where the two sides that are best there meet at one
+(`diagnosis_alternatives`): a sector round a corner improves both of its sides' fits, and 8
+more alternatives at every diagnosis would cost 12 replays each.
 """
 
 from __future__ import annotations

@@ -195,6 +195,12 @@ def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp
     assert len(sel) == 1 and sel[0]["mechanism"] == "lateral_dilution" and sel[0]["pruned"] is None
     assert {"mechanism", "drawpoints", "parameters", "evidence", "selected"} <= set(sel[0])
     assert sel[0]["options"]["side"] == "east"
+    # every side in and beyond the grid at the probes, and a corner only where the two best sides meet
+    from caveflow.plugins.lateral_dilution import LateralDilution
+    alts = [(a["options"], a["deviance"]) for a in sel[0]["alternatives"]]
+    first = sorted(alts[:8], key=lambda a: a[1])
+    assert len(alts) == 8 + len(LateralDilution.diagnosis_alternatives(first))
+    assert [a[0] for a in alts[8:]] == LateralDilution.diagnosis_alternatives(first)
     assert set(d["explanations"][0]) >= {"mechanism", "evidence"}
     assert {e["mechanism"] for e in d["explanations"]} >= {"brow_wear", "fines_migration", "cave_direction"}
     assert set(d["locate"]["flagged"]) & {"P20", "P21", "P22"}

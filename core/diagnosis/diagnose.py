@@ -542,8 +542,9 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         (one point may show no effect; a point on one axis can pick the wrong alternative when
         the others are far from the truth: at probe rates all above its own, a cave back that
         caved south fitted best caving east), then those the rule proposes from the first
-        (`RuleSet.diagnosis_alternatives`), on `k` realisations: (alternatives, probes,
-        deviance by alternative and probe, replays asked for)."""
+        (`RuleSet.diagnosis_alternatives`, last in the list), on `k` realisations:
+        (alternatives, probes, deviance by alternative and probe, how many the rule proposed,
+        replays asked for)."""
         alts, points = alternatives(cls, scopes), probes(params)
 
         def deviances(some: list[dict]) -> np.ndarray:
@@ -558,19 +559,24 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         if more:
             by_alt = np.vstack([by_alt, deviances(more)])
             alts = alts + more
-        return alts, points, by_alt, k * len(alts) * len(points)
+        return alts, points, by_alt, len(more), k * len(alts) * len(points)
 
     def fit_candidate(cls, params: list[FitParameter]) -> tuple[Candidate, int]:
         """Step 4 for rule set `cls`: its alternatives at the probes, the best `fit_top`
         fitted; the candidate and the replays asked for."""
-        alts, points, by_alt, runs = at_probes(cls, params, K)
+        alts, points, by_alt, n_proposed, runs = at_probes(cls, params, K)
         scored = by_alt.min(axis=1)
         n_choices, evals = len(alts), by_alt.size
         fits = []
         # the FIT_TOP best alternatives are each fitted, and the better fit kept: at the
         # probes two alternatives can be close, and the better one after fitting is not
-        # always the better one before
-        for a in np.argsort(scored, kind="stable")[:max(1, fit_top)]:
+        # always the better one before. Those the rule proposed from the first tries come
+        # right after the best: they are the hypothesis the first tries point to (a corner
+        # where the two best sides meet), and their probes were spread for the others
+        ranked = [int(a) for a in np.argsort(scored, kind="stable")]
+        proposed = [a for a in ranked if a >= len(alts) - n_proposed]
+        ranked = ranked[:1] + [a for a in proposed if a != ranked[0]] + [a for a in ranked[1:] if a not in proposed]
+        for a in ranked[:max(1, fit_top)]:
             start = points[int(np.argmin(by_alt[a]))]
             chosen, chosen_chi = alts[a], float(scored[a])
             # 4b. a scope found from the located drawpoints is refined one drawpoint at a time
@@ -627,7 +633,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         if not params:
             say(f"candidate {cls.name}: nothing this case can fit (RuleSet.fit_range); skipped")
             continue
-        alts, points, by_alt, n = at_probes(cls, params, K0)
+        alts, points, by_alt, _, n = at_probes(cls, params, K0)
         runs += n
         chis = by_alt.reshape(-1)
         best = int(np.argmin(chis))

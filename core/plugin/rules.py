@@ -197,8 +197,9 @@ class RuleSet:
     def diagnosis_alternatives(cls, tried: list[tuple[dict[str, Any], float]]) -> list[dict[str, Any]]:
         """More alternatives for `caveflow diagnose` to try, given those of
         `DiagnosisHints.options` (and scopes) tried at the probes: (settings, the least
-        calibration deviance at their probes), best first. They are tried at the same probes
-        and compete with the rest, and count among the alternatives the evidence pays for.
+        calibration deviance at their probes), best first. They are tried at the same probes,
+        fitted right after the best alternative (before the next best), and count among the
+        alternatives the evidence pays for.
         For a setting worth trying only where the first tries point to it (a corner where
         the two best sides meet). Default: none."""
         return []

@@ -537,7 +537,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     # first rung's replays are the first K0 of the whole fit's probes (`ReplayMemo`), and
     # the whole fit does not depend on them, so a candidate kept is fitted to the bit as it
     # would be alone; one dropped keeps its best probe, replayed on K, and says so
-    def at_probes(cls, params: list[FitParameter], k: int) -> tuple[list[dict], list[list[float]], np.ndarray, int]:
+    def at_probes(cls, params: list[FitParameter], k: int) -> tuple[list[dict], list[list[float]], np.ndarray, int, int]:
         """Each alternative of `cls` at the same few points spread over the parameters' ranges
         (one point may show no effect; a point on one axis can pick the wrong alternative when
         the others are far from the truth: at probe rates all above its own, a cave back that

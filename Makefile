@@ -42,7 +42,7 @@ bench-quick: $(BIN)/.installed   # the same, small, under a minute
 confusion: $(BIN)/.installed     # the diagnosis's full confusion matrix (5 trials x 5 classes, about an hour)
 	$(BIN)/python benchmarks/confusion.py --trials 5 --markdown
 
-foreign: $(BIN)/.installed       # the foreign-form trials (8 laws x 5 seeds + 10 of noise, about 40 min)
+foreign: $(BIN)/.installed       # the foreign-form trials (8 laws x 5 seeds + 10 of noise, about 2 h on 2 cores)
 	$(BIN)/python benchmarks/foreign.py
 
 validate: $(BIN)/.installed      # the long validation sweeps and their charts (out/validation)

@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 CASE := schedules/teniente_30x15
 
-.PHONY: demo test check-science lint bench bench-quick confusion foreign validate clean
+.PHONY: demo test check-science lint bench bench-quick confusion foreign mine-scale validate clean
 
 # Byte code: pip does not compile the ~7,300 modules it installs (95 s of a 2.6-minute
 # install here); Python compiles the ~2,500 that caveflow and its tests import, on first
@@ -44,6 +44,9 @@ confusion: $(BIN)/.installed     # the diagnosis's full confusion matrix (5 tria
 
 foreign: $(BIN)/.installed       # the foreign-form trials (8 laws x 5 seeds + 10 of noise, about 2 h on 2 cores)
 	$(BIN)/python benchmarks/foreign.py
+
+mine-scale: $(BIN)/.installed    # the 160 Mt panel's diagnosis, resumable (out/mine_scale; about 10 h on 2 cores)
+	$(BIN)/python benchmarks/mine_scale.py --folder out/mine_scale
 
 validate: $(BIN)/.installed      # the long validation sweeps and their charts (out/validation)
 	$(BIN)/python benchmarks/validation.py --quick

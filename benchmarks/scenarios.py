@@ -100,3 +100,24 @@ repose_angle = 45.0
 {rules}
 """)
     return folder
+
+
+def concealed_panel(folder: Path, *, reach_m: float = 25.0, noise_seed: int = 160, **panel) -> tuple[Path, Path]:
+    """A panel cave (`panel_cave`, with `panel`'s sizes) whose recordings hide lateral dilution:
+    an exhausted sector along the east side, `reach_m` (m) into the footprint (the strip of
+    Castro & Paredes 2014, as `lateral_dilution` lays it), sampled as a mine samples
+    (`synth.Sampling`: a third of the shifts drawn, assay and eye-reading noise). The case
+    as the user has it, without the sector, is `folder/case`; the recordings are its
+    `recorded.csv`; the truth goes to `folder/truth`, which the diagnosis never reads.
+    Returns (case folder, recordings). The mine-scale diagnosis case of issue 37."""
+    from caveflow.core.diagnosis.synth import Concealment, synthesize
+    from caveflow.core.inputs.case import load_case
+    from caveflow.plugins.lateral_dilution import LateralDilution
+
+    case = panel_cave(folder / "case", **panel)
+    settings = {"side": "east", "reach_m": reach_m}
+    acts_on = LateralDilution.acts_on(load_case(case, ['tables.recorded=""']), settings)
+    recorded = case / "recorded.csv"
+    synthesize(case, Concealment("lateral_dilution", settings, acts_on), recorded, folder / "truth",
+               noise_seed=noise_seed)
+    return case, recorded

@@ -70,6 +70,7 @@ def _polygon(value):
 
 
 SECTORS = ("inside", "outside")
+REACH_FITTED_MIN_M = 12.0  # the reach's search goes at least this far (m), whatever the spacing
 
 
 def _sector(value):
@@ -125,8 +126,25 @@ class LateralDilution(RuleSet):
     reads = ("state", "insitu_material")
     writes = ("state", "insitu_material", "insitu_grade")
     # the diagnosis tries each side, the sector in the grid or beyond it (and a corner, see
-    # `diagnosis_alternatives`), then fits how far the sector reaches
-    diagnosis = DiagnosisHints(parameters={"reach_m": (1.0, 12.0)}, options={"side": SIDES, "sector": SECTORS})
+    # `diagnosis_alternatives`), then fits how far the sector reaches: from 1 m to the case's
+    # `fit_range` (two drawpoint spacings, at least 12 m)
+    diagnosis = DiagnosisHints(parameters={"reach_m": (1.0, 1000.0)}, options={"side": SIDES, "sector": SECTORS})
+
+    @classmethod
+    def fit_range(cls, case, parameter):
+        """reach_m: at most two drawpoint spacings (the median distance to the nearest
+        drawpoint), and at least 12 m: a sector reaching further into the footprint would lie
+        over drawpoints that draw its waste from their first shift, which a mine knows."""
+        lo, hi = super().fit_range(case, parameter)
+        if parameter.name != "reach_m":
+            return (lo, hi)
+        xy = case.drawpoints[["x", "y"]].to_numpy(float)
+        spacing = 0.0
+        if len(xy) > 1:
+            d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+            np.fill_diagonal(d, np.inf)
+            spacing = float(np.median(d.min(axis=1)))
+        return (lo, min(hi, max(REACH_FITTED_MIN_M, 2.0 * spacing)))
 
     @classmethod
     def diagnosis_alternatives(cls, tried):

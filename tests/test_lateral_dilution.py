@@ -135,3 +135,17 @@ def test_the_diagnosis_tries_a_corner_only_where_the_two_best_sides_meet():
     assert LateralDilution.diagnosis_alternatives(tried) == [{"side": "north-west", "sector": "outside"}]
     opposite = [tried[0], ({"side": "east", "sector": "inside"}, 11.5), tried[2]]
     assert LateralDilution.diagnosis_alternatives(opposite) == []
+
+
+def test_the_reach_is_searched_to_two_drawpoint_spacings_and_at_least_12_m(tmp_path):
+    """A 6 m spacing (the shipped sectors, the trials) keeps the 1-12 m search; a panel's 25 m
+    spacing lets the fit reach 50 m, where its old sectors lie."""
+    from caveflow.core.diagnosis.diagnose import fit_parameters
+    from caveflow.plugins.lateral_dilution import LateralDilution
+
+    near = load_case(write_case(tmp_path / "near", nx=12, ny=12, drawpoints=((3.0, 3.0), (9.0, 3.0), (3.0, 9.0))))
+    (reach,) = fit_parameters(LateralDilution, near)
+    assert (reach.lower, reach.upper) == (1.0, 12.0)
+    far = load_case(write_case(tmp_path / "far", nx=60, ny=60, drawpoints=((5.0, 5.0), (30.0, 5.0), (5.0, 30.0))))
+    (reach,) = fit_parameters(LateralDilution, far)
+    assert (reach.lower, reach.upper) == (1.0, 50.0)

@@ -5,7 +5,7 @@ reused), then runs `caveflow diagnose` on it with the full method (4 realisation
 for the held-out check) and its journal on (`--resume`): stopped, run it again with the same
 `--folder` and it goes on from the replays it finished. `--scheduler` sends the replays to a
 Dask cluster. Prints one JSON object: the case, the diagnosis's verdict, located drawpoints,
-replays, wall time of this invocation and whether it resumed.
+replays, wall time of this invocation and the replays an earlier one had journalled.
 
 Usage: python benchmarks/mine_scale.py --folder DIR [--workers 2] [--scheduler ADDR] [--quick]
 `--quick`: 1/16 of the panel (25 drawpoints, 10 Mt, one year) and the CI-sized search.
@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 
 from scenarios import concealed_panel
+
+from caveflow.core.analysis.executor import JOURNAL
 
 QUICK = {"n_drifts": 5, "per_drift": 5, "draw_mt": 10.0, "years": 1.0}
 
@@ -39,6 +41,8 @@ def main() -> None:
         case, recorded = concealed_panel(a.folder, **(QUICK if a.quick else {}))
         made = True
     out = a.folder / "diagnosis"
+    journal = out / JOURNAL
+    journalled = len(list(journal.iterdir())) if journal.is_dir() else 0  # replays an earlier run finished
     cmd = [sys.executable, "-m", "caveflow", "diagnose", str(case), "--recorded", str(recorded), "--out", str(out),
            "--resume", "--quiet"]
     if a.quick:
@@ -59,7 +63,7 @@ def main() -> None:
         "concealed": truth["concealed"], "verdict": d["verdict"], "located": d["locate"]["flagged"],
         "selected": next((e for e in d["explanations"] if e["selected"]), None),
         "replays": d["replays"], "diagnosis_wall_s_this_run": round(time.perf_counter() - t1, 1),
-        "case_made_s": round(t1 - t0, 1) if made else None, "resumed": "resumed: " in done.stdout,
+        "case_made_s": round(t1 - t0, 1) if made else None, "replays_journalled_before": journalled,
     }, indent=1, default=str))
 
 

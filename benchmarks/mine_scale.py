@@ -1,4 +1,4 @@
-"""A diagnosis at mine scale: the 160 Mt panel cave with lateral dilution concealed (issue 37).
+"""A diagnosis at mine scale: the 160 Mt panel cave with lateral dilution concealed.
 
 Makes `scenarios.concealed_panel` in `--folder` (once: a folder that already holds it is
 reused), then runs `caveflow diagnose` on it with the full method (4 realisations a fit, 12

@@ -109,7 +109,7 @@ def concealed_panel(folder: Path, *, reach_m: float = 25.0, noise_seed: int = 16
     (`synth.Sampling`: a third of the shifts drawn, assay and eye-reading noise). The case
     as the user has it, without the sector, is `folder/case`; the recordings are its
     `recorded.csv`; the truth goes to `folder/truth`, which the diagnosis never reads.
-    Returns (case folder, recordings). The mine-scale diagnosis case of issue 37."""
+    Returns (case folder, recordings): `mine_scale.py`'s case."""
     from caveflow.core.diagnosis.synth import Concealment, synthesize
     from caveflow.core.inputs.case import load_case
     from caveflow.plugins.lateral_dilution import LateralDilution

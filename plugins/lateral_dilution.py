@@ -24,8 +24,9 @@ included), and the user's cells are left as they are.
 
 The diagnosis tries each side, in the grid and beyond it, at its probes; a corner is tried,
 and fitted after the best side, only where the two sides that are best there meet at one
-(`diagnosis_alternatives`): a sector round a corner improves both of its sides' fits, and 8
-more alternatives at every diagnosis would cost 12 replays each.
+(`diagnosis_alternatives`): a sector round a corner improves both of its sides' fits, and
+trying every corner, in the grid and beyond it, at every diagnosis would double the
+alternatives it replays.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from caveflow.core.inputs.block_model import Padding
 from caveflow.core.model.grid import GRANULAR
 from caveflow.core.plugin.hookspecs import hookimpl
 from caveflow.core.plugin.rules import DiagnosisHints, Option, Parameter, RuleSet
-from caveflow.core.plugin.scope import Scope, points_in_polygon
+from caveflow.core.plugin.scope import Scope, drawpoint_spacing, points_in_polygon
 
 SIDES = ("west", "east", "south", "north")
 CORNERS = ("south-west", "south-east", "north-west", "north-east")
@@ -138,13 +139,7 @@ class LateralDilution(RuleSet):
         lo, hi = super().fit_range(case, parameter)
         if parameter.name != "reach_m":
             return (lo, hi)
-        xy = case.drawpoints[["x", "y"]].to_numpy(float)
-        spacing = 0.0
-        if len(xy) > 1:
-            d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
-            np.fill_diagonal(d, np.inf)
-            spacing = float(np.median(d.min(axis=1)))
-        return (lo, min(hi, max(REACH_FITTED_MIN_M, 2.0 * spacing)))
+        return (lo, min(hi, max(REACH_FITTED_MIN_M, 2.0 * drawpoint_spacing(case.drawpoints))))
 
     @classmethod
     def diagnosis_alternatives(cls, tried):

@@ -101,6 +101,7 @@ from ..analysis.identifiability import describe, parameters_text, unfixed
 from ..analysis.residuals import Deviance, bin_residuals
 from ..analysis.rmse_check import WORSE_SE, rmse_change
 from ..inputs.case import Case
+from ..plugin.scope import drawpoint_distances, drawpoint_spacing
 from ..plugin.scope import nearest_drawpoints as nearest
 from .locate import locate
 
@@ -257,10 +258,8 @@ def scope_moves(scope: list[str], drawpoints: pd.DataFrame) -> list[list[str]]:
     spacings of a member, the spacing being the median nearest-neighbour distance) added, and
     each member taken out (while one is left)."""
     ids = [str(i) for i in drawpoints["id"]]
-    xy = drawpoints[["x", "y"]].to_numpy(float)
-    d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
-    np.fill_diagonal(d, np.inf)
-    spacing = float(np.median(d.min(axis=1))) if len(ids) > 1 else 0.0
+    d = drawpoint_distances(drawpoints)
+    spacing = drawpoint_spacing(drawpoints)
     members = [ids.index(m) for m in scope if m in ids]
     if not members:
         return []
@@ -573,9 +572,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         # always the better one before. Those the rule proposed from the first tries come
         # right after the best: they are the hypothesis the first tries point to (a corner
         # where the two best sides meet), and their probes were spread for the others
-        ranked = [int(a) for a in np.argsort(scored, kind="stable")]
-        proposed = [a for a in ranked if a >= len(alts) - n_proposed]
-        ranked = ranked[:1] + [a for a in proposed if a != ranked[0]] + [a for a in ranked[1:] if a not in proposed]
+        best, first_proposed = int(np.argmin(scored)), len(alts) - n_proposed
+        ranked = sorted(range(len(alts)), key=lambda a: (a != best, a < first_proposed, scored[a]))
         for a in ranked[:max(1, fit_top)]:
             start = points[int(np.argmin(by_alt[a]))]
             chosen, chosen_chi = alts[a], float(scored[a])

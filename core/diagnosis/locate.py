@@ -29,6 +29,8 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from ..plugin.scope import drawpoint_distances
+
 ALPHA = 0.01
 Z_BIN = 2.0
 
@@ -52,10 +54,8 @@ def drawpoint_scores(bins: pd.DataFrame) -> pd.DataFrame:
 
 def neighbours(drawpoints: pd.DataFrame) -> np.ndarray:
     """Adjacency (n x n, 0/1) of drawpoints closer than 1.5 times the nearest spacing."""
-    xy = drawpoints[["x", "y"]].to_numpy(float)
-    d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
-    np.fill_diagonal(d, np.inf)
-    near = np.min(d) if len(xy) > 1 else 1.0
+    d = drawpoint_distances(drawpoints)
+    near = np.min(d) if len(d) > 1 else 1.0
     w = (d <= 1.5 * near).astype(float)
     return w
 

@@ -116,6 +116,22 @@ def scope_option(default: Any = "all") -> Option:
     return Option("scope", default, SCOPE_DOC, Scope.parse)
 
 
+def drawpoint_distances(drawpoints) -> np.ndarray:
+    """Distances in plan (m) between the drawpoints of a drawpoints table (n x n), infinite on
+    the diagonal."""
+    xy = drawpoints[["x", "y"]].to_numpy(float)
+    d = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+    np.fill_diagonal(d, np.inf)
+    return d
+
+
+def drawpoint_spacing(drawpoints) -> float:
+    """The drawpoints' spacing (m): the median distance from each to its nearest; 0 for one."""
+    if len(drawpoints) < 2:
+        return 0.0
+    return float(np.median(drawpoint_distances(drawpoints).min(axis=1)))
+
+
 def nearest_drawpoints(drawpoints, index: int, size: int) -> list[str]:
     """The drawpoint at row `index` of the drawpoints table and its `size` - 1 nearest in plan
     (ids, sorted): a neighbourhood to scope a rule on."""

@@ -49,7 +49,7 @@ def walk(kernel, draws: int, threshold: int, seed: int = 1) -> tuple[int, float]
     origin = np.arange(state.size, dtype=np.int32).reshape(CELLS)
     order = rng.integers(0, n_dp, draws).astype(np.int64)
     owed = np.bincount(order, minlength=n_dp).astype(float)
-    counts = np.zeros(state.size if threshold else 1, np.uint8)
+    counts = np.zeros(state.size if threshold else 1, getattr(kernel, "COUNT_DTYPE", np.uint8))
     if threshold:
         kernel.void_counts(state, counts)
     log = np.empty(draws + 4 * n_dp + 64, np.int32)

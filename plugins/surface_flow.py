@@ -24,7 +24,7 @@ import numpy as np
 
 from caveflow.core.model.grid import AIR, GRANULAR, VOID
 from caveflow.core.model.streams import next_uniform, stream_state
-from caveflow.core.model.void_counts import add_to_void_counts
+from caveflow.core.model.void_counts import COUNT_DTYPE, add_to_void_counts
 from caveflow.core.plugin.hookspecs import hookimpl
 from caveflow.core.plugin.rules import DiagnosisHints, Parameter, RuleSet
 
@@ -322,7 +322,7 @@ class SurfaceFlow(RuleSet):
         # whole surface is measured every shift; else only the columns the walk changed (the
         # result is the same either way, only the time differs)
         self.others_write_state = any("state" in r.writes for r in run.rules if r is not self)
-        self.no_counts = np.zeros(1, np.uint8)
+        self.no_counts = np.zeros(1, COUNT_DTYPE)
         self.changed = np.zeros(1024, np.int64)  # the cells slides moved, when voids can stall
         self.no_changes = np.zeros(1, np.int64)  # record nothing
         self.work = SurfaceWork(nx * ny)

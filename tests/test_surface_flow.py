@@ -14,12 +14,13 @@ import pytest
 from caveflow.core.engine.simulate import simulate
 from caveflow.core.inputs.case import load_case
 from caveflow.core.model.grid import AIR, GRANULAR, pile_tops
+from caveflow.core.model.void_counts import COUNT_DTYPE
 from caveflow.core.plugin.hookspecs import hookimpl
 from caveflow.core.plugin.registry import load_registry
 from caveflow.plugins.surface_flow import relax_surface, stable_step_cells
 from conftest import write_case
 
-NO_COUNTS = np.zeros(1, np.uint8)  # no arching counts to keep
+NO_COUNTS = np.zeros(1, COUNT_DTYPE)  # no arching counts to keep
 NO_CHANGES = np.zeros(1, np.int64)  # no moved cells to record
 
 REPOSE = 37.0

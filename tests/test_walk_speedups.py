@@ -14,6 +14,7 @@ from caveflow.core.errors import CaseError
 from caveflow.core.inputs import block_model
 from caveflow.core.inputs.case import load_case
 from caveflow.core.model.grid import VOID
+from caveflow.core.model.void_counts import COUNT_DTYPE, POPCOUNT9
 from caveflow.plugins.arching import void_may_climb
 from conftest import write_case
 
@@ -44,13 +45,32 @@ def test_counted_arching_keeps_exact_counts_and_leaves_no_climbable_void(tmp_pat
     assert (state == VOID).sum() > 20  # arching held voids in the mass
     assert _no_void_left_that_may_climb(state, threshold) == []
     kernel = load_kernel([])
-    fresh = np.zeros(state.size, np.uint8)
+    fresh = np.zeros(state.size, COUNT_DTYPE)
     kernel.void_counts(state, fresh)
     # the counts the walk kept, and surface flow between shifts (it keeps them itself: the grid
     # is not compared with a copy), equal a recount
     assert r.context.void_counts_to_keep() is not None and r.context.rule("surface_flow").moved > 0
     kept = r.context.void_counts_to_keep()
     assert np.array_equal(kept, fresh)
+
+
+def test_void_masks_say_which_cells_round_are_voids_and_count_them():
+    # the walk's masks against a plain numpy statement of seed eq. 5's neighbourhood: bit b of
+    # a cell's mask is the cell at offset (b // 3 - 1, b % 3 - 1) at its level, voids and air
+    # alike, nothing outside the grid; their popcount is the 3 x 3 count
+    rng = np.random.default_rng(7)
+    state = rng.choice(np.array([-1, 0, 1, 2], np.int8), size=(7, 5, 4), p=[0.1, 0.5, 0.3, 0.1])
+    masks = np.zeros(state.size, COUNT_DTYPE)
+    load_kernel([]).void_counts(state, masks)
+    masks = masks.reshape(state.shape)
+    padded = np.pad(state > 0, ((1, 1), (1, 1), (0, 0)))
+    count = np.zeros(state.shape, np.int64)
+    for b in range(9):
+        di, dj = b // 3 - 1, b % 3 - 1
+        void_there = padded[1 + di:1 + di + state.shape[0], 1 + dj:1 + dj + state.shape[1], :]
+        assert np.array_equal((masks >> b) & 1 == 1, void_there), b
+        count += void_there
+    assert np.array_equal(POPCOUNT9[masks], count)
 
 
 def test_bands_give_the_same_result_on_one_or_two_threads(tmp_path):

@@ -26,6 +26,7 @@ import numba
 import numpy as np
 
 from ..model.grid import GridState
+from ..model.void_counts import COUNT_DTYPE
 from .footprint import Footprint
 from .kernel_builder import compile_lock, queue_bits
 
@@ -58,7 +59,7 @@ class VoidCounts:
         self.kernel = kernel
         self.state = state
         self.on = threshold > 0
-        self.counts = np.zeros(state.size if self.on else 1, np.uint8)
+        self.counts = np.zeros(state.size if self.on else 1, COUNT_DTYPE)
         self.before: np.ndarray | None = None
         if self.on:
             kernel.void_counts(state, self.counts)

@@ -40,7 +40,7 @@ import numba
 import numpy as np
 
 from caveflow.core.model.streams import next_uniform, splitmix64, stream_state  # noqa: F401 - used by the walk
-from caveflow.core.model.void_counts import add_to_void_counts
+from caveflow.core.model.void_counts import COUNT_DTYPE, LOWEST_BIT9, POPCOUNT9, add_to_void_counts  # noqa: F401 - COUNT_DTYPE for callers
 
 GRANULAR = 0
 VOID = 1
@@ -83,8 +83,8 @@ def _reserve(stack, sp, extra):
 def _arch_count(void_count, nz, f, k):
     """Seed eq. 5's C_v of the cell at flat index f, level k: voids in its 3 x 3 x 2 block."""
     if k + 1 < nz:
-        return np.int64(void_count[f]) + np.int64(void_count[f + 1])
-    return np.int64(void_count[f])
+        return POPCOUNT9[void_count[f]] + POPCOUNT9[void_count[f + 1]]
+    return POPCOUNT9[void_count[f]]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -140,7 +140,8 @@ T_NFAR = 18     # per move: how many cells round the new void at the old level a
 T_FAR = 27      # per move (9 x 9): their offsets from the old cell's position
 T_PICK = 108    # scratch: the granular moves of the current step
 T_PERM = 117    # the moves by decreasing weight (the order the first try searches)
-T_SIZE = 126
+T_FARMASK = 126  # per move: the same cells as bits of the new void's mask at the old level
+T_SIZE = 135
 F_W9 = 0        # weights of the nine moves (seed eqs. 2-4)
 F_CUM = 9       # scratch: cumulative weights of the granular moves of the current step
 F_CDF = 18      # cumulative probabilities of all nine moves, in T_PERM order
@@ -167,6 +168,7 @@ def walk_tables(weights, ny, nz):
             if a < -1 or a > 1 or b < -1 or b > 1:
                 tab[T_FAR + 9 * mv + tab[T_NFAR + mv]] = tab[T_LAT9 + c]
                 tab[T_NFAR + mv] += 1
+                tab[T_FARMASK + mv] |= 1 << c
     # the moves by decreasing weight, ties in move order: a stable insertion sort (numpy's
     # mergesort gives the same order at a much dearer compile)
     order = np.empty(9, np.int64)
@@ -352,7 +354,7 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
         if sflat[f] != VOID:
             continue
         k = f % nz
-        if counted and not released and k < nz - 1 and np.int64(void_count[f]) + np.int64(void_count[f + 1]) < thr:
+        if counted and not released and k < nz - 1 and POPCOUNT9[void_count[f]] + POPCOUNT9[void_count[f + 1]] < thr:
             # most woken voids stall where they are (the void that woke them has climbed on):
             # the arching test below, made before the cell's other coordinates are worked out
             # (a void outside the region is parked first, as below)
@@ -377,7 +379,7 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
             if counted and not released:
                 # C_v = count at (i, j, k) + count at (i, j, k + 1), k + 1 < nz here (written
                 # out: a call with array arguments would touch their shared reference counts)
-                if np.int64(void_count[f]) + np.int64(void_count[f + 1]) < thr:
+                if POPCOUNT9[void_count[f]] + POPCOUNT9[void_count[f + 1]] < thr:
                     break
             if HAS_GATE_RULES:
                 if released:
@@ -483,59 +485,62 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
             if wakes:
                 if k >= 1 and k + 2 < nz and i > 1 and i < nx - 2 and j > 1 and j < ny - 2:
                     # no bounds to check: every cell round X and Y is in the grid. The voids
-                    # to wake (the wake of a move, above): round Y at level k + 1, round Y
-                    # but not X at level k, round X at level k - 1; the counts say where
-                    # there are none
-                    scan_up = True
-                    scan_mid = True
-                    scan_low = True
+                    # to wake (the wake of a move, above), in this order (the order voids are
+                    # queued in is the walk's): round Y at level k + 1, round Y but not X at
+                    # level k, round X at level k - 1
+                    # (the wake is written out, not called: a call with array arguments
+                    # would touch their shared reference counts, atomics, on every step)
                     if counted:
                         for w in range(9):
-                            void_count[f + tab[T_LAT9 + w]] -= 1
-                            void_count[g + tab[T_LAT9 + w]] += 1
-                        scan_up = void_count[g] > 1  # Y itself counts one
-                        scan_mid = void_count[g - 1] > 0
-                        scan_low = void_count[f - 1] > 0
-                    # the wake is written out, not called: a call with array arguments
-                    # would touch their shared reference counts (atomics) on every step,
-                    # several times the cost of the step itself
-                    n_mid = tab[T_NFAR + c]
-                    far = T_FAR + 9 * c
-                    # the three rings one after the other, in this order (the order voids are
-                    # queued in is the walk's): round Y at k + 1, round Y but not X at k,
-                    # round X at k - 1
-                    for part in range(3):
-                        if part == 0:
-                            if not scan_up:
-                                continue
-                            base, at, n_w = g, T_LAT9, 9
-                        elif part == 1:
-                            if not scan_mid:
-                                continue
-                            base, at, n_w = g - 1, far, n_mid
-                        else:
-                            if not scan_low:
-                                continue
-                            base, at, n_w = f - 1, T_LAT9, 9
-                        # which cells hold a void that may climb, found without a branch per
-                        # cell (a void or rock next door is a coin toss: branches on it miss
-                        # half the time), then queued in order
-                        n_c = 0
-                        for w in range(n_w):
-                            q = base + tab[at + w]
-                            keep = (sflat[q] == VOID) & (q != g)
-                            if counted:
-                                keep = keep & (np.int64(void_count[q]) + np.int64(void_count[q + 1]) >= thr)
-                            wake_cells[n_c] = q
-                            n_c += np.int64(keep)
-                        for m in range(n_c):
-                            q = wake_cells[m]
-                            byte = q >> 3
-                            bit = np.uint8(1 << (q & 7))
-                            if (queued[byte] & bit) == 0:
-                                queued[byte] |= bit
-                                stack[sp] = q * 2
-                                sp += 1
+                            bit = np.uint16(1 << (8 - w))  # X, Y seen from the cell at offset w
+                            void_count[f + tab[T_LAT9 + w]] &= ~bit
+                            void_count[g + tab[T_LAT9 + w]] |= bit
+                        # the masks say which cells of each ring are voids: only those are
+                        # examined, lowest bit first (the rings' cell order)
+                        for part in range(3):
+                            if part == 0:
+                                base, bits = g, np.int64(void_count[g]) & 0x1EF  # not Y itself
+                            elif part == 1:
+                                base, bits = g - 1, np.int64(void_count[g - 1]) & tab[T_FARMASK + c]
+                            else:
+                                base, bits = f - 1, np.int64(void_count[f - 1])
+                            while bits != 0:
+                                q = base + tab[T_LAT9 + LOWEST_BIT9[bits]]
+                                bits &= bits - 1
+                                if sflat[q] == VOID and POPCOUNT9[void_count[q]] + POPCOUNT9[void_count[q + 1]] >= thr:
+                                    byte = q >> 3
+                                    qbit = np.uint8(1 << (q & 7))
+                                    if (queued[byte] & qbit) == 0:
+                                        queued[byte] |= qbit
+                                        stack[sp] = q * 2
+                                        sp += 1
+                    else:
+                        # gate rules without counts: every void of the rings
+                        n_mid = tab[T_NFAR + c]
+                        far = T_FAR + 9 * c
+                        for part in range(3):
+                            if part == 0:
+                                base, at, n_w = g, T_LAT9, 9
+                            elif part == 1:
+                                base, at, n_w = g - 1, far, n_mid
+                            else:
+                                base, at, n_w = f - 1, T_LAT9, 9
+                            # which cells hold a void, found without a branch per cell (a void
+                            # or rock next door is a coin toss: branches on it miss half the
+                            # time), then queued in order
+                            n_c = 0
+                            for w in range(n_w):
+                                q = base + tab[at + w]
+                                wake_cells[n_c] = q
+                                n_c += np.int64((sflat[q] == VOID) & (q != g))
+                            for m in range(n_c):
+                                q = wake_cells[m]
+                                byte = q >> 3
+                                qbit = np.uint8(1 << (q & 7))
+                                if (queued[byte] & qbit) == 0:
+                                    queued[byte] |= qbit
+                                    stack[sp] = q * 2
+                                    sp += 1
                 else:
                     # near the grid's sides: `_count_add` and three `_wake_level`s, with
                     # bounds, compiled into the walk (`_inlined`), not called (the calls, one
@@ -561,10 +566,11 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
 
 @numba.njit(cache=True, nogil=True)
 def void_counts(state, void_count):
-    """Fill `void_count` (uint8, one per cell, flat) with the number of voids (state > 0: void
-    or air) among the 3 x 3 cells round each cell at its own level, cells outside the grid not
-    counted. Seed eq. 5's C_v of a cell is its count plus the count of the cell above: the
-    walk keeps these counts as voids move, so the arching rule costs two reads a step."""
+    """Fill `void_count` (`void_counts.COUNT_DTYPE`, one per cell, flat) with the mask of the
+    voids (state > 0: void or air) among the 3 x 3 cells round each cell at its own level,
+    cells outside the grid never set (layout: `model.void_counts`). Seed eq. 5's C_v of a cell
+    is the popcount of its mask plus that of the cell above: the walk keeps the masks as voids
+    move, so the arching rule costs two reads a step."""
     nx, ny, nz = state.shape
     sflat = state.reshape(-1)
     void_count[:] = 0

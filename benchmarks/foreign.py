@@ -8,10 +8,12 @@ assayed on about half the sampled shifts; with seeds 43-45 (`--base-off-from`) t
 flow exponent, arching threshold and repose angle differ from the case's as well. Pure noise
 (`none`) on seeds 41-50. Trials run `--jobs` at a time, each in its own process with its
 replays in that process. Prints each trial as it ends (stderr), then one JSON summary: per
-mechanism and per law the verdicts, the right share, and the held-out gap closed in grade and
-in dilution RMSE of the right verdicts.
+mechanism and per law the verdicts, the right share, the right share among the trials whose
+concealed law itself lowers the held-out deviance by the check's margin (`truth_opens_holdout_gap`), and the held-out
+gap closed in grade and in dilution RMSE of the right verdicts. `--summarise FILE.jsonl`
+prints the summary of trials recorded earlier (`--records`) without running any.
 
-Usage: python benchmarks/foreign.py [--quick] [--jobs 2] [--laws a,b] [--seeds 41,42]
+Usage: python benchmarks/foreign.py [--quick] [--jobs 2] [--laws a,b] [--seeds 41,42] [--summarise F.jsonl]
        [--records trials.jsonl]
 `--quick`: the CI-sized sector and search (3 x 3 drawpoints, 3 realisations, 6 evaluations).
 """
@@ -30,6 +32,7 @@ import numpy as np
 from foreign_laws import LAWS, run_foreign_trial
 
 from caveflow.core.analysis.executor import SerialExecutor
+from caveflow.core.diagnosis.diagnose import HOLDOUT_MIN
 from caveflow.core.diagnosis.proving import SMALL_SECTOR, trial_record
 
 QUICK = {"realisations": 3, "max_evaluations": 6, "case_kw": SMALL_SECTOR, "fit_top": 1, "eval_realisations": 8}
@@ -42,6 +45,17 @@ BASE_OFF_FROM = 43
 def one(law: str, seed: int, base_off: bool, folder: str, kw: dict) -> dict:
     t = run_foreign_trial(law, seed, Path(folder) / f"{law}_{seed}", SerialExecutor(), base_off=base_off, **kw)
     return {**trial_record(t), "law": law, "base_off": base_off}
+
+
+def truth_opens_holdout_gap(r: dict) -> bool:
+    """Does the concealed law itself, replayed on the trial's fresh realisations, lower the
+    held-out deviance below the baseline's by more than the diagnosis's margin (HOLDOUT_MIN)?
+    Where it does not, the held-out check, which a named mechanism must pass (issue 32, item
+    2), gives even the truth no margin: a miss there says little about the search. (The
+    check's RMSE test is left out here: it allows a rise within the Monte Carlo spread,
+    which the trial records do not carry for the truth.)"""
+    dev = r["holdout_deviance"]
+    return sum(v["baseline"] for v in dev.values()) - sum(v["true"] for v in dev.values()) > HOLDOUT_MIN
 
 
 def summarise(records: list[dict]) -> dict:
@@ -58,7 +72,10 @@ def summarise(records: list[dict]) -> dict:
             verdicts: dict = {}
             for r in rs:
                 verdicts[r["verdict"]] = verdicts.get(r["verdict"], 0) + 1
+            winnable = [r for r in rs if r["concealed"] != "none" and truth_opens_holdout_gap(r)]
             table[name] = {"right": f"{len(right)} of {len(rs)}", "verdicts": verdicts,
+                           "right_where_the_truth_opens_the_holdout_gap":
+                               f"{sum(r['correct'] for r in winnable)} of {len(winnable)}",
                            "half_gap_closed_grade_and_dilution": f"{len(half)} of {len(right)}",
                            "gaps_closed_grade_dilution": [[None if v is None else round(v, 2) for v in g] for g in gaps],
                            "median_wall_s": float(np.median([r["wall_s"] for r in rs]))}
@@ -66,6 +83,8 @@ def summarise(records: list[dict]) -> dict:
     mech = [r for r in records if r["concealed"] != "none"]
     if mech:
         out["right_over_the_mechanisms"] = f"{sum(r['correct'] for r in mech)} of {len(mech)}"
+        winnable = [r for r in mech if truth_opens_holdout_gap(r)]
+        out["right_where_the_truth_opens_the_holdout_gap"] = f"{sum(r['correct'] for r in winnable)} of {len(winnable)}"
     noise = [r for r in records if r["concealed"] == "none"]
     if noise:
         out["none_on_pure_noise"] = f"{sum(r['correct'] for r in noise)} of {len(noise)}"
@@ -81,7 +100,12 @@ def main() -> None:
     ap.add_argument("--base-off-from", type=int, default=BASE_OFF_FROM,
                     help="seeds from this one on have the truth's base parameters off the case's (default 43)")
     ap.add_argument("--records", type=Path, default=None, help="append each trial's record here (JSON lines)")
+    ap.add_argument("--summarise", type=Path, default=None, help="only summarise the trials recorded in this file")
     a = ap.parse_args()
+    if a.summarise:
+        print(json.dumps(summarise([json.loads(line) for line in a.summarise.read_text().splitlines() if line]),
+                         indent=2, default=str))
+        return
     kw = dict(QUICK if a.quick else FULL)
     laws = [w for w in a.laws.split(",") if w]
     given = [int(s) for s in a.seeds.split(",")] if a.seeds else None

@@ -116,3 +116,24 @@ def test_a_foreign_case_replays_the_history_and_records_as_a_mine(tmp_path, sect
     if law.startswith("lateral"):
         assert len(pd.read_csv(truth_case / "block_model.csv")) >= len(pd.read_csv(case / "block_model.csv"))
     assert bool(t.base_off) == (law == "fines_front")
+
+
+def test_the_summary_counts_right_verdicts_where_the_truth_opens_a_holdout_gap():
+    from foreign import summarise
+
+    def record(law, verdict, concealed, base, true):
+        return {"law": law, "concealed": concealed, "verdict": verdict, "correct": verdict == concealed,
+                "gap_closed_grade": 0.6, "gap_closed_dilution": 0.7, "wall_s": 1.0,
+                "holdout_deviance": {"grade": {"baseline": base, "fitted": base, "true": true},
+                                     "dilution": {"baseline": base, "fitted": base, "true": true}}}
+
+    # the truth lowers the held-out deviance by 2 x 10 (a gap) in the first two, by 2 x 2 in
+    # the third (within the check's margin of 6: no mechanism could pass it there)
+    out = summarise([record("brow_steps", "brow_wear", "brow_wear", 30.0, 20.0),
+                     record("brow_steps", "none", "brow_wear", 30.0, 20.0),
+                     record("brow_drift", "none", "brow_wear", 30.0, 28.0),
+                     record("none", "none", "none", 30.0, 30.0)])
+    assert out["right_over_the_mechanisms"] == "1 of 3"
+    assert out["right_where_the_truth_opens_the_holdout_gap"] == "1 of 2"
+    assert out["by_law"]["brow_drift"]["right_where_the_truth_opens_the_holdout_gap"] == "0 of 0"
+    assert out["none_on_pure_noise"] == "1 of 1"

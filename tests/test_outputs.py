@@ -195,3 +195,19 @@ def test_outputs_that_cannot_be_written_are_a_clear_error_and_the_earlier_ones_s
     assert main(["run", str(case), "--out", str(out), "--quiet", "--seed", "9"]) == 2
     assert "cannot write the outputs here: No space left on device" in capsys.readouterr().err
     assert (out / "draw.parquet").read_bytes() == before
+
+
+def test_footprint_maps_name_every_drawpoint_or_on_a_large_footprint_those_that_stand_out():
+    from caveflow.core.reporting.report import MAX_LABELS, labelled
+
+    small = np.arange(10.0)
+    assert labelled(small, sequential=True).all()
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=MAX_LABELS + 300)
+    v[7] = np.nan
+    diverging = labelled(v, sequential=False, extremes=12)
+    assert diverging.sum() == 12 and not diverging[7]
+    assert np.abs(v[diverging]).min() >= np.nanmax(np.abs(v[~diverging]))
+    seq = labelled(v, sequential=True, extremes=12)
+    shown = v[seq]
+    assert seq.sum() == 12 and (shown <= np.nanpercentile(v, 2)).sum() == 6 and (shown >= np.nanpercentile(v, 98)).sum() == 6

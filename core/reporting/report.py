@@ -106,12 +106,35 @@ def ped_scatter(ped: pd.DataFrame) -> str:
     return png(fig)
 
 
+MAX_LABELS = 100  # drawpoints named on a footprint map; beyond, only those that stand out
+
+
+def labelled(values: np.ndarray, sequential: bool, most: int = MAX_LABELS, extremes: int = 12) -> np.ndarray:
+    """Which drawpoints a footprint map names: all of them up to `most`; on a larger
+    footprint, where names at a readable size would cover one another (and each costs the
+    chart's rendering about 7 ms), the `extremes` that stand out: furthest from zero on a
+    diverging scale, the highest and lowest halves of them on a sequential one."""
+    n = len(values)
+    if n <= most:
+        return np.ones(n, bool)
+    finite = np.flatnonzero(np.isfinite(values))
+    keep = np.zeros(n, bool)
+    if sequential:
+        order = finite[np.argsort(values[finite], kind="stable")]
+        keep[order[:extremes // 2]] = True
+        keep[order[len(order) - extremes // 2:]] = True
+    else:
+        keep[finite[np.argsort(-np.abs(values[finite]), kind="stable")[:extremes]]] = True
+    return keep
+
+
 def footprint_map(per_dp: pd.DataFrame, drawpoints: pd.DataFrame, column: str, label: str,
                   limit: float | None = None, sequential: bool = False) -> str:
     """Drawpoints in plan coloured by `column` on a diverging scale from -`limit` to `limit`
     (default: the largest magnitude shown; give one limit to maps that are to be compared),
     or with `sequential` from the least value to the largest (PED, height of draw); drawpoints
-    with no value are grey."""
+    with no value are grey. Named: every drawpoint, or on a footprint of more than
+    `MAX_LABELS` those that stand out (`labelled`), as the map's corner says."""
     fig = figure(4.6, 3.6)
     ax = fig.add_subplot(1, 1, 1)
     d = drawpoints.set_index("id").join(per_dp.set_index("drawpoint")[[column]])
@@ -127,9 +150,12 @@ def footprint_map(per_dp: pd.DataFrame, drawpoints: pd.DataFrame, column: str, l
         lim = limit if limit is not None else (float(np.nanmax(np.abs(v))) if np.isfinite(v).any() else 1.0)
         lim = lim if lim > 0 else 1.0
         sc = ax.scatter(d["x"], d["y"], c=v, cmap="RdBu_r", vmin=-lim, vmax=lim, s=60, edgecolor="#444", lw=0.3)
-    for name, r in d.iterrows():
-        ax.annotate(str(name), (r["x"], r["y"]), fontsize=5, ha="center", va="bottom", xytext=(0, 4),
-                    textcoords="offset points")
+    named = labelled(v, sequential)
+    for name, x, y in zip(d.index[named], d["x"].to_numpy(float)[named], d["y"].to_numpy(float)[named], strict=True):
+        ax.annotate(str(name), (x, y), fontsize=5, ha="center", va="bottom", xytext=(0, 4), textcoords="offset points")
+    if not named.all():
+        which = "highest and lowest" if sequential else "furthest from zero"
+        ax.set_title(f"named: the {int(named.sum())} {which} of {len(v)}", fontsize=6, loc="left", color="#444")
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")

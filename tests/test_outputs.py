@@ -211,3 +211,16 @@ def test_footprint_maps_name_every_drawpoint_or_on_a_large_footprint_those_that_
     seq = labelled(v, sequential=True, extremes=12)
     shown = v[seq]
     assert seq.sum() == 12 and (shown <= np.nanpercentile(v, 2)).sum() == 6 and (shown >= np.nanpercentile(v, 98)).sum() == 6
+
+
+def test_the_hod_charts_row_quantiles_are_pandas_ones():
+    from caveflow.core.reporting.run_report import _row_quantiles
+
+    rng = np.random.default_rng(5)
+    wide = pd.DataFrame(np.cumsum(rng.random((200, 70)), axis=0))
+    wide.iloc[:20, :30] = np.nan  # drawpoints not yet drawing
+    wide.iloc[:2, :] = np.nan     # no drawpoint yet
+    expected = wide.quantile([0.1, 0.5, 0.9], axis=1).T
+    got = _row_quantiles(wide.to_numpy(float), (0.1, 0.5, 0.9))
+    for row, q in enumerate((0.1, 0.5, 0.9)):
+        assert np.allclose(got[row], expected[q].to_numpy(), equal_nan=True)

@@ -9,6 +9,7 @@ it and their mean grade (every drawpoint-shift as one parcel).
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,21 @@ from ..plugin.context import RunResult
 from .report import SIMULATED, figure, footprint_map, page, png, png_file, table_html
 
 MAX_LINES = 60  # drawpoints drawn one line each in the HOD chart; more as a band and a few lines
+
+
+def _row_quantiles(a: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
+    """pandas' `quantile(qs, axis=1)` (NaN skipped, linear interpolation) of a 2-D array, one
+    row of the result per quantile, about ten times faster on a mine's shifts x drawpoints:
+    only the rows with a NaN (shifts before some drawpoint first drew) take numpy's slow
+    NaN-skipping path."""
+    gaps = np.isnan(a).any(axis=1)
+    out = np.empty((len(qs), len(a)))
+    out[:, ~gaps] = np.quantile(a[~gaps], qs, axis=1)
+    if gaps.any():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a row of NaN only: NaN, as pandas gives
+            out[:, gaps] = np.nanquantile(a[gaps], qs, axis=1)
+    return out
 
 
 def hod_chart(draw: pd.DataFrame, summary: pd.DataFrame) -> str:
@@ -31,9 +47,9 @@ def hod_chart(draw: pd.DataFrame, summary: pd.DataFrame) -> str:
             if dp in wide:
                 ax.plot(wide.index, wide[dp], lw=0.7, alpha=0.8)
     else:
-        q = wide.quantile([0.1, 0.5, 0.9], axis=1).T
-        ax.fill_between(q.index, q[0.1], q[0.9], color=SIMULATED, alpha=0.2, lw=0, label="10-90 % of drawpoints")
-        ax.plot(q.index, q[0.5], color=SIMULATED, lw=1.0, label="median")
+        q10, q50, q90 = _row_quantiles(wide.to_numpy(float), (0.1, 0.5, 0.9))
+        ax.fill_between(wide.index, q10, q90, color=SIMULATED, alpha=0.2, lw=0, label="10-90 % of drawpoints")
+        ax.plot(wide.index, q50, color=SIMULATED, lw=1.0, label="median")
         ax.legend(frameon=False, fontsize=7)
     shut = summary.dropna(subset=["shut_shift"])
     if len(shut):

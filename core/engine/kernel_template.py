@@ -496,7 +496,9 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
                             void_count[f + tab[T_LAT9 + w]] &= ~bit
                             void_count[g + tab[T_LAT9 + w]] |= bit
                         # the masks say which cells of each ring are voids: only those are
-                        # examined, lowest bit first (the rings' cell order)
+                        # examined, lowest bit first (the rings' cell order). Queuing is
+                        # written out here and below: as an inline helper the arched walk ran
+                        # 10-20 % slower (benchmarks/kernel_ab.py, both orders)
                         for part in range(3):
                             if part == 0:
                                 base, bits = g, np.int64(void_count[g]) & 0x1EF  # not Y itself

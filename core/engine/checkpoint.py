@@ -43,7 +43,8 @@ import zstandard
 
 from ..errors import CaseError
 
-FORMAT = 1
+# 2: the walk's arching counts are masks of the voids round each cell (model.void_counts), not counts
+FORMAT = 2
 MAGIC = "caveflow-checkpoint"
 FILE = "run.ckpt"
 FOLDER = ".caveflow-checkpoint"  # in the run's --out

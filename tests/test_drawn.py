@@ -127,6 +127,20 @@ def test_the_summary_never_says_explains_it_best_when_a_held_out_rmse_rose():
     assert "verdict unexplained" in text and "brow wear" in text and "explains it best" not in text
 
 
+def test_a_mismatch_that_ends_is_not_called_noise_when_a_candidate_explained_it():
+    from caveflow.core.diagnosis.diagnose import Candidate, _narrative
+
+    loc = {"mismatches": [{"metric": "dilution_residual", "drawpoints": ["A"], "value": 12.0,
+                           "shift_from": 10, "shift_to": 90}]}
+    fit = {"holdout": {"before": 0.3, "after": 0.3}, "dilution_rmse": {"holdout": {"before": 20.0, "after": 20.0}}}
+    lateral = Candidate("lateral_dilution", {"side": "east"}, {"rules.lateral_dilution.reach_m": 3.0}, (), 100.0, 2,
+                        649.3)
+    text = _narrative("none", loc, None, fit, None, [], None, lateral, 120)
+    assert "verdict none" in text and "lateral dilution explains the calibration shifts (evidence 649.3)" in text
+    assert "from shift 120" in text and "better than noise" not in text
+    assert "better than noise" in _narrative("none", loc, None, fit, None, [])
+
+
 def test_an_unexplained_mismatch_must_persist_from_the_calibration_to_the_held_out_shifts():
     from caveflow.core.diagnosis.diagnose import _persisting
 

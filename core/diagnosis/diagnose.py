@@ -51,7 +51,9 @@ random numbers, so configurations differ by their physics, not their luck):
    `unexplained` where a mismatch was located and it persists, with its sign, in the
    calibration and in the held-out shifts' bins of its drawpoints (`_persisting`: where,
    when, what was tried and why each was rejected, in the report's `unexplained`), a
-   mismatch no rule tried explains; else `none` (the residual is noise).
+   mismatch no rule tried explains; else `none` (the residual is noise, or, where a candidate
+   explained the calibration shifts of a mismatch that did not persist, an effect that ended:
+   the summary says which).
 6. **Show the fit**: the replays of step 5 of the baseline and the selected model; grade
    and dilution RMSE on the calibration and the held-out shifts, and the residual map
    before and after.
@@ -395,8 +397,13 @@ def _errors(ens: Ensemble, recorded: pd.DataFrame, shifts: np.ndarray, scales: d
 
 
 def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: dict[str, Any],
-               miscal: dict[str, Any] | None, confounded: list[str], unexplained: dict[str, Any] | None = None) -> str:
-    """The plain-language paragraph of the report."""
+               miscal: dict[str, Any] | None, confounded: list[str], unexplained: dict[str, Any] | None = None,
+               spent: Candidate | None = None, first_held: int | None = None) -> str:
+    """The plain-language paragraph of the report. `spent`: with verdict `none`, the candidate
+    of highest evidence when a mismatch was located but did not persist into the held-out
+    shifts (from `first_held` on) and that candidate explained the calibration shifts
+    (evidence above EVIDENCE_MIN): then the report does not say that nothing explains more
+    than noise, but what was seen, and that the later shifts cannot confirm it."""
     parts = []
     dil = [m for m in loc["mismatches"] if m["metric"] == "dilution_residual"]
     grd = [m for m in loc["mismatches"] if m["metric"] == "grade_residual"]
@@ -419,7 +426,13 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
                      "'unexplained'): verdict unexplained. The mismatch is real, beyond the model's spread and the "
                      "measurement noise, and its physics is none of the rules tried.")
     elif verdict == "none":
-        if not miscal:
+        if spent is not None:
+            parts.append(f"It does not show again in the held-out shifts (from shift {first_held}): "
+                         f"{spent.mechanism.replace('_', ' ')} explains the calibration shifts (evidence "
+                         f"{spent.evidence:.1f}) but the held-out shifts give it nothing to confirm, so no mechanism "
+                         "is named: verdict none. Either the mismatch was noise, or an effect that has ended (waste "
+                         "that is drawn out, a brow that stopped wearing), which later recordings cannot confirm.")
+        elif not miscal:
             parts.append("No candidate mechanism explains the residual better than noise does: verdict none.")
     else:
         where = "everywhere" if sel.drawpoints == "all" else f"at {_span(sel.drawpoints)}"
@@ -766,6 +779,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     # a locating threshold trips now and then on noise alone, and such a trip does not
     # replicate on shifts it was not found on
     unexplained = None
+    spent = None  # the best candidate of a mismatch that did not persist (the summary names it)
     if sel is None and miscal is None and loc["mismatches"]:
         persisting = _persisting(loc["mismatches"], base_cal.bins, base_held.bins)
         tried = [{"mechanism": c.mechanism, "evidence": round(c.evidence, 2), "why_rejected": c.rejected}
@@ -779,6 +793,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         else:
             warnings.append("the mismatch located does not persist from the calibration shifts to the held-out "
                             "ones (diagnosis.json, mismatches): taken as noise")
+            spent = max((c for c in cands if c.evidence > EVIDENCE_MIN), key=lambda c: c.evidence, default=None)
     held_after = chi2_held(sel_ens) if sel_ens is not None else chi_held_base
     if sel is not None:
         # a fitted value the replays do not tell from its neighbours is not a measurement:
@@ -829,7 +844,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     }
     report["unexplained"] = unexplained
     report["shortfall_baseline"] = base_short
-    report["summary"] = _narrative(verdict, loc, sel, fit, miscal, confounded, unexplained)
+    report["summary"] = _narrative(verdict, loc, sel, fit, miscal, confounded, unexplained, spent,
+                                   int(held_shifts[0]))
     residuals = pd.concat([base_full_bins.bins.assign(model="baseline"), sel_bins.bins.assign(model="selected")]
                           if sel_ens is not None else [base_full_bins.bins.assign(model="baseline")], ignore_index=True)
     return Diagnosis(verdict, report, _fragment(base_overrides, sel), residuals, base_full, sel_ens, recorded, dps)

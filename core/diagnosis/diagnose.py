@@ -430,8 +430,9 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
             parts.append(f"It does not show again in the held-out shifts (from shift {first_held}): "
                          f"{spent.mechanism.replace('_', ' ')} explains the calibration shifts (evidence "
                          f"{spent.evidence:.1f}) but the held-out shifts give it nothing to confirm, so no mechanism "
-                         "is named: verdict none. Either the mismatch was noise, or an effect that has ended (waste "
-                         "that is drawn out, a brow that stopped wearing), which later recordings cannot confirm.")
+                         "is named: verdict none. Either the mismatch was noise, or the held-out shifts hold too "
+                         "little of it to confirm: an effect that ended, or drawpoints that drew little after "
+                         f"shift {first_held}.")
         elif not miscal:
             parts.append("No candidate mechanism explains the residual better than noise does: verdict none.")
     else:

@@ -9,8 +9,9 @@ flow exponent, arching threshold and repose angle differ from the case's as well
 (`none`) on seeds 41-50. Trials run `--jobs` at a time, each in its own process with its
 replays in that process. Prints each trial as it ends (stderr), then one JSON summary: per
 mechanism and per law the verdicts, the right share, the right share among the trials whose
-concealed law itself lowers the held-out deviance by the check's margin (`truth_opens_holdout_gap`), and the held-out
-gap closed in grade and in dilution RMSE of the right verdicts. `--summarise FILE.jsonl`
+concealed law itself lowers the held-out deviance by the check's margin
+(`truth_opens_holdout_gap`), and the held-out gap closed in grade and in dilution RMSE of the
+right verdicts. `--summarise FILE.jsonl`
 prints the summary of trials recorded earlier (`--records`) without running any.
 
 Usage: python benchmarks/foreign.py [--quick] [--jobs 2] [--laws a,b] [--seeds 41,42] [--summarise F.jsonl]
@@ -50,8 +51,8 @@ def one(law: str, seed: int, base_off: bool, folder: str, kw: dict) -> dict:
 def truth_opens_holdout_gap(r: dict) -> bool:
     """Does the concealed law itself, replayed on the trial's fresh realisations, lower the
     held-out deviance below the baseline's by more than the diagnosis's margin (HOLDOUT_MIN)?
-    Where it does not, the held-out check, which a named mechanism must pass (issue 32, item
-    2), gives even the truth no margin: a miss there says little about the search. (The
+    Where it does not, the held-out check, which a named mechanism must pass, gives even the
+    truth no margin: a miss there says little about the search. (The
     check's RMSE test is left out here: it allows a rise within the Monte Carlo spread,
     which the trial records do not carry for the truth.)"""
     dev = r["holdout_deviance"]

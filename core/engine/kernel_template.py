@@ -40,7 +40,7 @@ import numba
 import numpy as np
 
 from caveflow.core.model.streams import next_uniform, splitmix64, stream_state  # noqa: F401 - used by the walk
-from caveflow.core.model.void_counts import COUNT_DTYPE, LOWEST_BIT9, POPCOUNT9, add_to_void_counts  # noqa: F401 - COUNT_DTYPE for callers
+from caveflow.core.model.void_counts import COUNT_DTYPE, LOWEST_BIT9, POPCOUNT9, add_to_void_counts  # noqa: F401 - COUNT_DTYPE: benchmarks read it off a kernel
 
 GRANULAR = 0
 VOID = 1

@@ -45,7 +45,7 @@ confusion: $(BIN)/.installed     # the diagnosis's full confusion matrix (5 tria
 foreign: $(BIN)/.installed       # the foreign-form trials (8 laws x 5 seeds + 10 of noise, about 2 h on 2 cores)
 	$(BIN)/python benchmarks/foreign.py
 
-mine-scale: $(BIN)/.installed    # the 160 Mt panel's diagnosis, resumable (out/mine_scale; about 10 h on 2 cores)
+mine-scale: $(BIN)/.installed    # the 160 Mt panel's diagnosis, resumable (out/mine_scale; 10-50 h on 2 cores)
 	$(BIN)/python benchmarks/mine_scale.py --folder out/mine_scale
 
 validate: $(BIN)/.installed      # the long validation sweeps and their charts (out/validation)

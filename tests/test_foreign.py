@@ -128,7 +128,7 @@ def test_the_summary_counts_right_verdicts_where_the_truth_opens_a_holdout_gap()
                                      "dilution": {"baseline": base, "fitted": base, "true": true}}}
 
     # the truth lowers the held-out deviance by 2 x 10 (a gap) in the first two, by 2 x 2 in
-    # the third (within the check's margin of 6: no mechanism could pass it there)
+    # the third (within the check's margin of 6: it gives even the truth no margin there)
     out = summarise([record("brow_steps", "brow_wear", "brow_wear", 30.0, 20.0),
                      record("brow_steps", "none", "brow_wear", 30.0, 20.0),
                      record("brow_drift", "none", "brow_wear", 30.0, 28.0),

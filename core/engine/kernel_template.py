@@ -377,8 +377,8 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
                     touched[f // nz] = 1
                 break
             if counted and not released:
-                # C_v = count at (i, j, k) + count at (i, j, k + 1), k + 1 < nz here (written
-                # out: a call with array arguments would touch their shared reference counts)
+                # C_v = voids of the masks at (i, j, k) and (i, j, k + 1), k + 1 < nz here
+                # (written out: a call with array arguments would touch their shared reference counts)
                 if POPCOUNT9[void_count[f]] + POPCOUNT9[void_count[f + 1]] < thr:
                     break
             if HAS_GATE_RULES:
@@ -497,8 +497,8 @@ def _walk(state, origin, insitu_mass, tab, ftab, openings, order, owed, draw_cou
                             void_count[g + tab[T_LAT9 + w]] |= bit
                         # the masks say which cells of each ring are voids: only those are
                         # examined, lowest bit first (the rings' cell order). Queuing is
-                        # written out here and below: as an inline helper the arched walk ran
-                        # 10-20 % slower (benchmarks/kernel_ab.py, both orders)
+                        # written out here and below, not an inline helper: numba compiles the
+                        # helper into a slower loop (docs/speed.md)
                         for part in range(3):
                             if part == 0:
                                 base, bits = g, np.int64(void_count[g]) & 0x1EF  # not Y itself

@@ -111,8 +111,8 @@ MAX_LABELS = 100  # drawpoints named on a footprint map; beyond, only those that
 
 def labelled(values: np.ndarray, sequential: bool, most: int = MAX_LABELS, extremes: int = 12) -> np.ndarray:
     """Which drawpoints a footprint map names: all of them up to `most`; on a larger
-    footprint, where names at a readable size would cover one another (and each costs the
-    chart's rendering about 7 ms), the `extremes` that stand out: furthest from zero on a
+    footprint, where names at a readable size would cover one another (and laying each out
+    is most of the map's rendering), the `extremes` that stand out: furthest from zero on a
     diverging scale, the highest and lowest halves of them on a sequential one."""
     n = len(values)
     if n <= most:

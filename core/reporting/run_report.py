@@ -23,9 +23,9 @@ MAX_LINES = 60  # drawpoints drawn one line each in the HOD chart; more as a ban
 
 def _row_quantiles(a: np.ndarray, qs: tuple[float, ...]) -> np.ndarray:
     """pandas' `quantile(qs, axis=1)` (NaN skipped, linear interpolation) of a 2-D array, one
-    row of the result per quantile, about ten times faster on a mine's shifts x drawpoints:
-    only the rows with a NaN (shifts before some drawpoint first drew) take numpy's slow
-    NaN-skipping path."""
+    row of the result per quantile. pandas' row-wise path and numpy's NaN-skipping one are
+    slow on a mine's shifts x drawpoints, so only the rows with a NaN (shifts before some
+    drawpoint first drew) take the latter."""
     gaps = np.isnan(a).any(axis=1)
     out = np.empty((len(qs), len(a)))
     out[:, ~gaps] = np.quantile(a[~gaps], qs, axis=1)

@@ -15,7 +15,7 @@ right verdicts. `--summarise FILE.jsonl`
 prints the summary of trials recorded earlier (`--records`) without running any.
 
 Usage: python benchmarks/foreign.py [--quick] [--jobs 2] [--laws a,b] [--seeds 41,42] [--summarise F.jsonl]
-       [--records trials.jsonl]
+       [--records trials.jsonl] [--hold-out time|drawpoint]
 `--quick`: the CI-sized sector and search (3 x 3 drawpoints, 3 realisations, 6 evaluations).
 """
 
@@ -102,12 +102,14 @@ def main() -> None:
                     help="seeds from this one on have the truth's base parameters off the case's (default 43)")
     ap.add_argument("--records", type=Path, default=None, help="append each trial's record here (JSON lines)")
     ap.add_argument("--summarise", type=Path, default=None, help="only summarise the trials recorded in this file")
+    ap.add_argument("--hold-out", choices=("time", "drawpoint"), default="time",
+                    help="how the diagnosis holds recorded rows out (calibrate.split_recorded; default time)")
     a = ap.parse_args()
     if a.summarise:
         print(json.dumps(summarise([json.loads(line) for line in a.summarise.read_text().splitlines() if line]),
                          indent=2, default=str))
         return
-    kw = dict(QUICK if a.quick else FULL)
+    kw = {**(QUICK if a.quick else FULL), "hold_out": a.hold_out}
     laws = [w for w in a.laws.split(",") if w]
     given = [int(s) for s in a.seeds.split(",")] if a.seeds else None
     jobs = [(law, s, law != "none" and s >= a.base_off_from) for law in laws
@@ -117,7 +119,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(a.jobs) as pool:
         futures = {pool.submit(one, law, s, off, tmp, kw): (law, s) for law, s, off in jobs}
         for f in as_completed(futures):
-            r = f.result()
+            r = {**f.result(), "hold_out": a.hold_out}
             records.append(r)
             if a.records:
                 with a.records.open("a") as fh:

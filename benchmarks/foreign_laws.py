@@ -38,7 +38,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from caveflow.core.analysis.calibrate import split_shifts
 from caveflow.core.analysis.compare import measured_scales
 from caveflow.core.analysis.ensemble import Ensemble, run_ensembles
 from caveflow.core.analysis.executor import Executor
@@ -249,10 +248,11 @@ def true_ensemble(truth: ForeignTruth, truth_case: Path, seed: int, k: int, exec
 def run_foreign_trial(law: str, seed: int, folder: Path, executor: Executor, *, base_off: bool = False,
                       realisations: int = 4, max_evaluations: int = 12, case_kw: dict[str, Any] | None = None,
                       fit_top: int = FIT_TOP, eval_realisations: int = EVAL_REALISATIONS,
-                      reselect: int = RESELECT) -> Trial:
+                      reselect: int = RESELECT, hold_out: str = "time") -> Trial:
     """One foreign-form trial: a sector (`layouts.caving_case`, seed 1000 + `seed`), `law`
-    concealed at random (`draw_truth`), the diagnosis blind, then scored as
-    `proving.run_trial` scores (the true model here is the law's own replay)."""
+    concealed at random (`draw_truth`), the diagnosis blind (rows held out by `hold_out`:
+    `calibrate.split_recorded`), then scored as `proving.run_trial` scores (the true model
+    here is the law's own replay) on the rows the diagnosis held out."""
     t0 = time.perf_counter()
     sector = caving_case(folder / "sector", seed=1000 + seed, **(case_kw or {}))
     truth = draw_truth(sector, law, np.random.default_rng(seed), base_off)
@@ -260,14 +260,13 @@ def run_foreign_trial(law: str, seed: int, folder: Path, executor: Executor, *, 
     case = load_case(case_dir, ['tables.recorded="recorded.csv"'])
     rec = case.recorded
     d = diagnose(case, rec, realisations=realisations, executor=executor, max_evaluations=max_evaluations,
-                 fit_fraction=FIT_FRACTION, fit_top=fit_top, reselect=reselect)
+                 fit_fraction=FIT_FRACTION, fit_top=fit_top, reselect=reselect, hold_out=hold_out)
     r = d.report
     full = d.recorded  # with the schedule's tonnes, as the diagnosis scored them
-    fit_shifts, held = split_shifts(full, FIT_FRACTION)
-    scales = measured_scales(full[full["shift"].isin(fit_shifts)])
+    rec_cal = d.split.calibration(full)
+    scales = measured_scales(rec_cal)
     seed_case = int(case.config["seed"])
     true_fit = true_ensemble(truth, truth_dir, seed_case, realisations, executor)
-    rec_cal = full[full["shift"].isin(fit_shifts)]
     fit_base = Ensemble(d.baseline.case_path, d.baseline.overrides, d.baseline.results[:realisations])
     base_cal, ref_cal = bin_residuals(fit_base, rec_cal)
     # the true model's parameters: the law's numbers, and the base parameters it changed
@@ -278,7 +277,7 @@ def run_foreign_trial(law: str, seed: int, folder: Path, executor: Executor, *, 
     base_e, fit_e = run_ensembles(str(case.path), seed_case + EVAL_SEED_OFFSET, eval_realisations,
                                   [(), tuple(fitted_overrides)], executor)
     true_e = true_ensemble(truth, truth_dir, seed_case + EVAL_SEED_OFFSET, eval_realisations, executor)
-    held_err = held_out_errors({"baseline": base_e, "fitted": fit_e, "true": true_e}, full, held, scales)
+    held_err = held_out_errors({"baseline": base_e, "fitted": fit_e, "true": true_e}, full, d.split, scales)
     dev_of = held_err["deviance"]
     deviance = {m: {k: round(v[m], 2) for k, v in dev_of.items()} for m in dev_of["baseline"]}
     rmse = held_err["rmse"]

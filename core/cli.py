@@ -498,7 +498,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     try:
         cal = calibrate(case, recorded, params, realisations=args.realisations, seed=args.seed, executor=executor,
                         fit_fraction=args.fit_fraction, max_evaluations=args.max_evaluations,
-                        base_overrides=tuple(args.set), log=None if args.quiet else print)
+                        base_overrides=tuple(args.set), hold_out=args.hold_out, log=None if args.quiet else print)
     except ValueError as exc:
         raise CaseError(Path(rec_name), str(exc)) from exc
     finally:
@@ -509,7 +509,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     fragment_name = "calibrated.toml" if improved else "not_improved.toml"
     record = {"case": str(case.path), "recorded": rec_name, "realisations": args.realisations,
               "improved": improved, "fragment": fragment_name,
-              "fit_shifts_to": cal.split_shift, "evaluations": cal.evaluations,
+              "fit_shifts_to": cal.split_shift, "hold_out": {"by": args.hold_out, "text": cal.split.text()},
+              "evaluations": cal.evaluations,
               "parameters": [{"key": p.key, "before": p.value, "after": v, "lower": p.lower, "upper": p.upper}
                              for p, v in zip(cal.parameters, cal.fitted, strict=True)],
               "calibration": cal.calibration, "holdout": cal.holdout, "history": cal.history,
@@ -558,7 +559,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     try:
         d = diagnose(case, recorded, realisations=args.realisations, seed=args.seed, executor=executor,
                      fit_fraction=args.fit_fraction, max_evaluations=args.max_evaluations,
-                     log=None if args.quiet else print)
+                     hold_out=args.hold_out, log=None if args.quiet else print)
     except ValueError as exc:
         raise CaseError(Path(rec_name), str(exc)) from exc
     finally:
@@ -748,6 +749,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", default=None, metavar="URL", help="stream to a running viewer")
     p.set_defaults(func=cmd_view)
 
+    def hold_out_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--hold-out", choices=("time", "drawpoint"), default="time",
+                       help="time: hold out the last recorded shifts (a forecast; default); drawpoint: hold out "
+                            "each drawpoint's own last shifts, the top of its column (where drawpoints close "
+                            "before the record ends, the last shifts hold few of them)")
+
     def many_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--realisations", type=int, default=8, metavar="K",
                        help="independent random streams to run (ensemble mean and band; default 8)")
@@ -806,6 +813,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "fittable parameters of the rules in use), e.g. flow.n,rules.arching.threshold")
     p.add_argument("--fit-fraction", type=float, default=0.7,
                    help="fraction of the recorded shifts, earliest first, to fit on; the rest are held out")
+    hold_out_arg(p)
     p.add_argument("--max-evaluations", type=int, default=40, help="candidates to replay, at most about this many (a search round is finished; default 40)")
     p.add_argument("--quiet", action="store_true", help="do not list the candidates")
     many_args(p)
@@ -820,6 +828,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (diagnosis.json, diagnosis_case.toml, report.html)")
     p.add_argument("--fit-fraction", type=float, default=0.7,
                    help="fraction of the recorded shifts, earliest first, to fit on; the rest are held out")
+    hold_out_arg(p)
     p.add_argument("--max-evaluations", type=int, default=12,
                    help="candidates to replay per parameter fit, about this many (default 12)")
     p.add_argument("--quiet", action="store_true", help="do not list each step")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from test_compare import recordings_from
 
-from caveflow.core.analysis.calibrate import fittable_parameters, split_shifts
+from caveflow.core.analysis.calibrate import fittable_parameters, split_recorded, split_shifts
 from caveflow.core.cli import main
 from caveflow.core.engine.simulate import simulate
 from caveflow.core.inputs.case import load_case
@@ -66,6 +66,45 @@ def test_held_out_shifts_come_after_the_calibration_shifts(known):
     _, rec = known
     fit, held = split_shifts(pd.read_csv(rec), 0.7)
     assert fit.max() < held.min() and len(held) > 0 and len(fit) > len(held)
+
+
+def test_a_split_in_time_holds_out_the_same_rows_as_the_shifts_after_the_cut(known):
+    import pandas as pd
+
+    rec = pd.read_csv(known[1])
+    fit, held = split_shifts(rec, 0.7)
+    split = split_recorded(rec, 0.7)
+    assert split.by == "time" and split.fit_until == fit[-1] and split.first_held == held[0]
+    assert np.array_equal(split.held(rec), rec["shift"].isin(held).to_numpy())
+    assert "after" in split.text()
+
+
+def test_a_split_by_drawpoint_holds_out_each_drawpoints_own_last_shifts():
+    """Every drawpoint recorded on 3 or more shifts keeps its earlier shifts for calibration
+    and has its later ones (about 1 - fit_fraction of them) held out, whenever it drew; one
+    recorded on fewer only calibrates; the calibration replays must reach the latest cut."""
+    import pandas as pd
+
+    rows = [("A", s) for s in range(1, 11)] + [("B", s) for s in range(50, 90, 4)] + [("C", 5), ("C", 6)]
+    rec = pd.DataFrame(rows, columns=["drawpoint", "shift"]).assign(grade=1.0)
+    rec = pd.concat([rec, rec.assign(grade=np.nan)[rec["drawpoint"] == "A"]], ignore_index=True)  # two rows a shift
+    split = split_recorded(rec, 0.7, "drawpoint")
+    assert split.by == "drawpoint"
+    held = split.held(rec)
+    for dp, n_held in (("A", 3), ("B", 3), ("C", 0)):
+        mine = rec["drawpoint"] == dp
+        shifts_held = rec.loc[mine & held, "shift"].unique()
+        assert len(shifts_held) == n_held, dp
+        if n_held:
+            assert rec.loc[mine & ~held, "shift"].max() < shifts_held.min()
+    assert split.fit_until == 74 and split.first_held is None
+    # rows of a drawpoint the split never saw are not held out
+    assert not split.held(pd.DataFrame({"drawpoint": ["Z"], "shift": [99]})).any()
+    assert "each drawpoint" in split.text()
+    with pytest.raises(ValueError, match="hold-out"):
+        split_recorded(rec, 0.7, "random")
+    with pytest.raises(ValueError, match="3 or more"):
+        split_recorded(rec[rec["drawpoint"] == "C"], 0.7, "drawpoint")
 
 
 def test_two_parameters_go_through_cma_es_within_bounds_and_never_worsen_the_calibration_fit(known):

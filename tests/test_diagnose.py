@@ -227,6 +227,25 @@ def test_diagnose_names_a_concealed_lateral_dilution_and_writes_the_contract(tmp
     assert "resumed: " in printed and "replays taken from the journal" in printed
 
 
+def test_diagnose_can_hold_out_each_drawpoints_last_shifts(tmp_path):
+    """`--hold-out drawpoint`: every drawpoint recorded on 3 or more shifts is judged on its
+    own last shifts, and diagnosis.json and the report say how the rows were held out."""
+    folder = caving_case(tmp_path / "case", seed=9, **SMALL_SECTOR)
+    synthesize(folder, Concealment("lateral_dilution", {"side": "east", "reach_m": 5.0}, ["P20", "P21", "P22"]),
+               folder / "recorded.csv", tmp_path / "truth", noise_seed=4)
+    out = tmp_path / "dg"
+    code = caveflow(["diagnose", str(folder), "--recorded", str(folder / "recorded.csv"), "--out", str(out),
+                     "--hold-out", "drawpoint", "--realisations", "2",
+                     "--max-evaluations", "3", "--workers", "1", "--quiet"])
+    assert code == 0
+    d = json.loads((out / "diagnosis.json").read_text())
+    rec = pd.read_csv(folder / "recorded.csv")
+    judged = int((rec.groupby("drawpoint")["shift"].nunique() >= 3).sum())
+    assert d["hold_out"]["by"] == "drawpoint" and d["hold_out"]["held_drawpoints"] == judged > 0
+    assert 0.2 * len(rec) < d["hold_out"]["held_rows"] < 0.45 * len(rec)
+    assert "each drawpoint" in (out / "report.html").read_text()
+
+
 @pytest.mark.science
 @pytest.mark.long(45)
 def test_a_mismatch_that_a_refit_removes_is_miscalibration(tmp_path):
@@ -308,8 +327,8 @@ def test_the_fast_deviance_equals_the_binned_chi_square(small_case):
     """`Deviance` (the diagnosis's scorer, joins done once) gives bin_residuals' chi-square
     on the calibration, held-out and whole rows, for the baseline and a changed model,
     including rows some realisations did not draw."""
+    from caveflow.core.analysis.calibrate import split_recorded
     from caveflow.core.analysis.residuals import Deviance
-    from caveflow.core.diagnosis.diagnose import split_shifts
 
     conc = Concealment("fines_migration", {"percolation": 0.6}, [])
     rec = synthesize(small_case, conc, small_case / "rec_dev.csv", small_case / "truth_dev", noise_seed=3)
@@ -318,9 +337,9 @@ def test_the_fast_deviance_equals_the_binned_chi_square(small_case):
     # of three miss different rows, so some rows are left with one realisation (not scored)
     other.results[1].draw = other.results[1].draw.iloc[::3]
     other.results[2].draw = other.results[2].draw.iloc[1::3]
-    fit, held = split_shifts(rec, 0.7)
+    split = split_recorded(rec, 0.7)
     whole, ref_all = bin_residuals(base, rec)
-    for rows, scale_of in ((rec[rec["shift"].isin(fit)], None), (rec[rec["shift"].isin(held)], whole)):
+    for rows, scale_of in ((split.calibration(rec), None), (split.held_out(rec), whole)):
         scale, ref = bin_residuals(base, rows, scale=scale_of)
         score = Deviance(rows, ref, scale)
         for e in (base, other):
@@ -340,14 +359,14 @@ def test_held_out_gap_is_one_for_the_truth_nought_for_the_baseline_with_its_spre
     every metric the truth moves, one that is the baseline closes none, both with a bootstrap
     spread of 0 (the three models resampled alike, their seeds paired); a model between them
     closes part of it, with a spread above 0. The measuring seeds are none of the diagnosis's."""
+    from caveflow.core.analysis.calibrate import split_recorded
     from caveflow.core.analysis.executor import realisation_seed
-    from caveflow.core.diagnosis.diagnose import split_shifts
     from caveflow.core.diagnosis.proving import EVAL_REALISATIONS, EVAL_SEED_OFFSET, held_out_errors
 
     truth = ("rules.fines_migration.enabled=true", "rules.fines_migration.percolation=0.8")
     conc = Concealment("fines_migration", {"percolation": 0.8}, [])
     rec = synthesize(small_case, conc, small_case / "rec_gap.csv", small_case / "truth_gap", noise_seed=4)
-    fit, held = split_shifts(rec, 0.7)
+    held = split_recorded(rec, 0.7)
     scales = {"grade": float(rec["grade"].std()), "dilution_pct": float(rec["dilution_pct"].std())}
     base, true, half = (run_ensemble(str(small_case), 5, 4, overrides=o)
                         for o in ((), truth, truth[:1] + ("rules.fines_migration.percolation=0.4",)))

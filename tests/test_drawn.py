@@ -65,9 +65,8 @@ def test_a_replay_that_hangs_up_used_to_win_and_now_never_beats_the_baseline(lat
     dev = Deviance(full, ref, b)
     assert dev(hung) > 2 * dev(base), (dev(hung), dev(base))
     assert dev.by_metric(hung)["tonnes"] > dev.by_metric(base)["grade"] + dev.by_metric(base)["dilution"]
-    shifts = np.unique(full["shift"])
     scales = measured_scales(full)
-    assert errors_of(hung, full, shifts, scales)["misfit"] > errors_of(base, full, shifts, scales)["misfit"]
+    assert errors_of(hung, full, scales)["misfit"] > errors_of(base, full, scales)["misfit"]
 
     short_b, short_h = shortfall(base), shortfall(hung)
     assert short_h["short_pct"] > 30 and short_b["short_t"] < short_h["short_t"]

@@ -7,9 +7,10 @@ did not see.
   arching threshold, the repose angle of surface flow, and plugins' own), over the range
   the rule says the case can tell apart (`RuleSet.fit_range`: by default its declared
   bounds). `--params` picks some of them.
-* Split in time: the recorded shifts up to the `fit_fraction` quantile are the calibration
-  period; the later ones are held out. Candidates are replayed only up to the end of the
-  calibration period.
+* Split (`split_recorded`), by default in time: the recorded shifts up to the `fit_fraction`
+  quantile are the calibration period, the later ones are held out; or (`hold_out="drawpoint"`)
+  each drawpoint's own later shifts are held out. Candidates are replayed only up to the last
+  shift of a calibration row.
 * The objective (`compare.misfit`): grade RMSE and dilution RMSE over the calibration
   shifts, each divided by the measured values' standard deviation, and tonnes RMSE over the
   mean tonnes (the recorded tonnes, else the schedule's: `drawn`, so a replay that stops
@@ -110,6 +111,77 @@ def split_shifts(recorded: pd.DataFrame, fit_fraction: float) -> tuple[np.ndarra
     return shifts[shifts <= cut], shifts[shifts > cut]
 
 
+HOLD_OUT = ("time", "drawpoint")  # how `split_recorded` holds recorded rows out
+
+
+@dataclass(frozen=True)
+class Split:
+    """Which recorded rows calibrate and which are held out: a row of drawpoint d at shift s
+    is held out when s > cut(d) (`split_recorded`). `by`: "time" (one cut for every drawpoint)
+    or "drawpoint" (each drawpoint's own); `cuts`: the cut of each recorded drawpoint, the
+    last shift of its calibration rows; `fit_fraction`: the share of recorded shifts that
+    calibrate (of all of them in time, of each drawpoint's by drawpoint)."""
+
+    by: str
+    cuts: dict[str, int]
+    fit_fraction: float
+    first_held: int | None = None  # with a split in time, the first held-out shift
+
+    def held(self, rows: pd.DataFrame) -> np.ndarray:
+        """Boolean, per row of `rows` (columns shift, drawpoint): held out?"""
+        cut = rows["drawpoint"].astype(str).map(self.cuts)
+        # a drawpoint the split never saw (no recorded row) has nothing to hold out
+        return (rows["shift"].to_numpy() > cut.fillna(np.inf).to_numpy(float))
+
+    def calibration(self, rows: pd.DataFrame) -> pd.DataFrame:
+        return rows[~self.held(rows)]
+
+    def held_out(self, rows: pd.DataFrame) -> pd.DataFrame:
+        return rows[self.held(rows)]
+
+    @property
+    def fit_until(self) -> int:
+        """The last shift of any calibration row: calibration replays need go no further."""
+        return max(self.cuts.values())
+
+    def text(self) -> str:
+        """The held-out shifts, in words."""
+        share = f"{100 * (1 - self.fit_fraction):.0f} %"
+        if self.by == "time":
+            return f"the shifts after {self.fit_until} (the last {share} of the recorded shifts)"
+        return f"each drawpoint's last {share} of its recorded shifts"
+
+
+def split_recorded(recorded: pd.DataFrame, fit_fraction: float, by: str = "time") -> Split:
+    """Split the recorded rows into calibration and held-out rows (`Split`).
+
+    `by="time"`: the recorded shifts up to the `fit_fraction` quantile calibrate, the later
+    ones are held out (`split_shifts`): a forecast, as a mine judges a model on the months
+    after it was fitted. On a sector whose drawpoints close before the record ends, the late
+    shifts hold few drawpoints and few rows.
+    `by="drawpoint"`: each drawpoint's recorded shifts up to its own `fit_fraction` quantile
+    calibrate and its later ones are held out, so every drawpoint recorded on 3 or more
+    shifts is judged on the upper part of its column, the part a planner forecasts (a
+    drawpoint recorded on fewer shifts only calibrates). Calibration replays then run
+    almost to the record's end."""
+    if by not in HOLD_OUT:
+        raise ValueError(f"hold-out {by!r}: expected one of {', '.join(HOLD_OUT)}")
+    if not 0 < fit_fraction < 1:
+        raise ValueError(f"fit fraction {fit_fraction}: expected a number between 0 and 1")
+    ids = recorded["drawpoint"].astype(str)
+    if by == "time":
+        fit, held = split_shifts(recorded, fit_fraction)
+        return Split("time", {d: int(fit[-1]) for d in ids.unique()}, fit_fraction, int(held[0]))
+    cuts = {}
+    for d, s in recorded["shift"].groupby(ids):
+        s = np.sort(s.unique())
+        cuts[d] = int(s[-1] if len(s) < 3 else s[min(len(s) - 2, max(0, int(round(fit_fraction * len(s))) - 1))])
+    split = Split("drawpoint", cuts, fit_fraction)
+    if not split.held(recorded).any():
+        raise ValueError("no drawpoint is recorded on 3 or more shifts: too few to hold some out")
+    return split
+
+
 @dataclass
 class Calibration:
     parameters: list[FitParameter]
@@ -119,6 +191,7 @@ class Calibration:
     evaluations: int
     history: list[dict[str, Any]] = field(default_factory=list)
     split_shift: int = 0
+    split: Split | None = None
 
     def fragment(self) -> str:
         """The case.toml lines that set the fitted values."""
@@ -132,8 +205,9 @@ class Calibration:
         return "\n".join(lines) + "\n"
 
 
-def errors_of(ensemble: Ensemble, recorded: pd.DataFrame, shifts: np.ndarray, scales: dict[str, float]) -> dict[str, float]:
-    aligned, _ = align(ensemble.summary(), recorded[recorded["shift"].isin(shifts)])
+def errors_of(ensemble: Ensemble, rows: pd.DataFrame, scales: dict[str, float]) -> dict[str, float]:
+    """The misfit and the RMSEs of `ensemble` on the recorded `rows` (`compare.misfit`)."""
+    aligned, _ = align(ensemble.summary(), rows)
     out = {"misfit": misfit(aligned, scales)}
     for name, sim, meas in (("grade_rmse", "grade_simulated", "grade_measured"),
                             ("dilution_rmse", "dilution_simulated", "dilution_measured"),
@@ -389,19 +463,21 @@ def surface_minimum(x: np.ndarray, f: np.ndarray, *, min_r2: float = 0.5) -> tup
 def calibrate(case: Case, recorded: pd.DataFrame, params: list[FitParameter], *, realisations: int = 4,
               seed: int | None = None, executor: Executor | None = None, fit_fraction: float = 0.7,
               max_evaluations: int = 60, popsize: int | None = None, base_overrides: tuple[str, ...] = (),
-              log=None) -> Calibration:
-    """Fit `params` to `recorded` (see the module docstring)."""
+              hold_out: str = "time", log=None) -> Calibration:
+    """Fit `params` to `recorded` (see the module docstring); `hold_out`: how rows are held
+    out (`split_recorded`)."""
     executor = executor or SerialExecutor()
     seed = int(case.config["seed"] if seed is None else seed)
     recorded = with_scheduled_tonnes(recorded, case.schedule)  # the schedule is history (`drawn`)
-    fit_shifts, held_shifts = split_shifts(recorded, fit_fraction)
+    split = split_recorded(recorded, fit_fraction, hold_out)
+    rec_cal, rec_held = split.calibration(recorded), split.held_out(recorded)
     sched_shifts = np.sort(case.schedule["shift"].unique())
-    n_fit_shifts = int(np.searchsorted(sched_shifts, fit_shifts[-1], side="right"))
-    scales = measured_scales(recorded[recorded["shift"].isin(fit_shifts)])
+    n_fit_shifts = int(np.searchsorted(sched_shifts, split.fit_until, side="right"))
+    scales = measured_scales(rec_cal)
     path = str(case.path)
 
     def objective(ens: Ensemble) -> float:
-        return errors_of(ens, recorded, fit_shifts, scales)["misfit"]
+        return errors_of(ens, rec_cal, scales)["misfit"]
 
     fitted, _, history = search(path, seed, realisations, executor, params, objective, n_shifts=n_fit_shifts,
                                 base_overrides=base_overrides, max_evaluations=max_evaluations, popsize=popsize,
@@ -413,8 +489,6 @@ def calibrate(case: Case, recorded: pd.DataFrame, params: list[FitParameter], *,
     base_full, fit_full = run_ensembles(path, seed, realisations, [base_conf, best_conf], executor)
     return Calibration(
         params, fitted,
-        calibration={"before": errors_of(base_full, recorded, fit_shifts, scales),
-                     "after": errors_of(fit_full, recorded, fit_shifts, scales)},
-        holdout={"before": errors_of(base_full, recorded, held_shifts, scales),
-                 "after": errors_of(fit_full, recorded, held_shifts, scales)},
-        evaluations=len(history), history=history, split_shift=int(fit_shifts[-1]))
+        calibration={"before": errors_of(base_full, rec_cal, scales), "after": errors_of(fit_full, rec_cal, scales)},
+        holdout={"before": errors_of(base_full, rec_held, scales), "after": errors_of(fit_full, rec_held, scales)},
+        evaluations=len(history), history=history, split_shift=split.fit_until, split=split)

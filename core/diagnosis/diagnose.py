@@ -4,8 +4,10 @@ how much better the model gets with it, judged on shifts it did not fit.
 The steps (`diagnose`), each on ensembles of K realisations with the same seeds (common
 random numbers, so configurations differ by their physics, not their luck):
 
-1. **Split** the recorded shifts in time: the first `fit_fraction` calibrate, the rest are
-   held out (`calibrate.split_shifts`).
+1. **Split** the recorded rows (`calibrate.split_recorded`): by default in time, the first
+   `fit_fraction` of the recorded shifts calibrate and the rest are held out; with
+   `hold_out="drawpoint"`, each drawpoint's first `fit_fraction` of its recorded shifts
+   calibrate and its later ones are held out.
 2. **Baseline first**: the case as given, then its base parameters (flow.n and the
    fittable parameters of the rules it uses, over the ranges each rule says the case can
    tell apart, `RuleSet.fit_range`) refitted on the calibration shifts. The refit competes as an
@@ -87,13 +89,14 @@ import pandas as pd
 
 from ..analysis.calibrate import (
     FitParameter,
+    Split,
     errors_of,
     fittable_parameters,
     halton,
     overrides_for,
     reselect_elite,
     search,
-    split_shifts,
+    split_recorded,
 )
 from ..analysis.compare import measured_scales
 from ..analysis.drawn import falls_short, shortfall, with_scheduled_tonnes
@@ -188,6 +191,7 @@ class Diagnosis:
     selected: Ensemble | None
     recorded: pd.DataFrame
     drawpoints: pd.DataFrame
+    split: Split | None = None        # which recorded rows calibrated and which were held out
 
 
 def candidate_rules(case: Case, registry) -> list[type]:
@@ -391,8 +395,8 @@ def _explained(before: pd.DataFrame, after: pd.DataFrame, ids: list[str]) -> lis
     return "all" if len(better) >= 0.75 * len(ids) else better
 
 
-def _errors(ens: Ensemble, recorded: pd.DataFrame, shifts: np.ndarray, scales: dict[str, float]) -> dict[str, Any]:
-    e = errors_of(ens, recorded, shifts, scales)
+def _errors(ens: Ensemble, rows: pd.DataFrame, scales: dict[str, float]) -> dict[str, Any]:
+    e = errors_of(ens, rows, scales)
     return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in e.items()}
 
 
@@ -401,7 +405,7 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
                spent: Candidate | None = None, first_held: int | None = None) -> str:
     """The plain-language paragraph of the report. `spent`: with verdict `none`, the candidate
     of highest evidence when a mismatch was located but did not persist into the held-out
-    shifts (from `first_held` on) and that candidate explained the calibration shifts
+    shifts (from `first_held` on, or, None, each drawpoint's last) and that candidate explained the calibration shifts
     (evidence above EVIDENCE_MIN): then the report does not say that nothing explains more
     than noise, but what was seen, and that the later shifts cannot confirm it."""
     parts = []
@@ -427,12 +431,13 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
                      "measurement noise, and its physics is none of the rules tried.")
     elif verdict == "none":
         if spent is not None:
-            parts.append(f"It does not show again in the held-out shifts (from shift {first_held}): "
+            when, after = ((f"from shift {first_held}", f"after shift {first_held}") if first_held is not None
+                           else ("each drawpoint's last shifts", "after their calibration shifts"))
+            parts.append(f"It does not show again in the held-out shifts ({when}): "
                          f"{spent.mechanism.replace('_', ' ')} explains the calibration shifts (evidence "
                          f"{spent.evidence:.1f}) but the held-out shifts give it nothing to confirm, so no mechanism "
                          "is named: verdict none. Either the mismatch was noise, or the held-out shifts hold too "
-                         "little of it to confirm: an effect that ended, or drawpoints that drew little after "
-                         f"shift {first_held}.")
+                         f"little of it to confirm: an effect that ended, or drawpoints that drew little {after}.")
         elif not miscal:
             parts.append("No candidate mechanism explains the residual better than noise does: verdict none.")
     else:
@@ -480,10 +485,11 @@ def _check_replayable(case: Case, registry) -> None:
 
 def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed: int | None = None,
              executor: Executor | None = None, fit_fraction: float = 0.7, max_evaluations: int = 12,
-             fit_top: int = FIT_TOP, reselect: int = RESELECT, registry=None, log=None) -> Diagnosis:
+             fit_top: int = FIT_TOP, reselect: int = RESELECT, hold_out: str = "time", registry=None,
+             log=None) -> Diagnosis:
     """Run the diagnosis of `case` against `recorded` (module docstring). `fit_top`: how many
     of a candidate's alternatives are fitted (the best at the probes; default `FIT_TOP`);
-    `reselect`: see `RESELECT`."""
+    `reselect`: see `RESELECT`; `hold_out`: "time" or "drawpoint" (`calibrate.split_recorded`)."""
     from ..plugin.registry import load_registry
 
     t0 = time.perf_counter()
@@ -498,11 +504,10 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     # every recorded row counts: tonnes where the mine reported none are the schedule's, so a
     # replay that does not draw a recorded shift pays for it (`drawn`)
     recorded = with_scheduled_tonnes(recorded, sched)
-    fit_shifts, held_shifts = split_shifts(recorded, fit_fraction)
+    split = split_recorded(recorded, fit_fraction, hold_out)
     sched_shifts = np.sort(sched["shift"].unique())
-    n_fit = int(np.searchsorted(sched_shifts, fit_shifts[-1], side="right"))
-    rec_cal = recorded[recorded["shift"].isin(fit_shifts)]
-    rec_held = recorded[recorded["shift"].isin(held_shifts)]
+    n_fit = int(np.searchsorted(sched_shifts, split.fit_until, side="right"))
+    rec_cal, rec_held = split.calibration(recorded), split.held_out(recorded)
     scales = measured_scales(rec_cal)
     runs = 0
 
@@ -518,7 +523,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     # noise): the deviance of a Gaussian likelihood of fixed variance
     chi2_cal = Deviance(rec_cal, ref_cal, base_cal)
     base_params = fittable_parameters(case, registry)
-    say(f"baseline: refitting {', '.join(p.key for p in base_params)} on shifts up to {fit_shifts[-1]}")
+    say(f"baseline: refitting {', '.join(p.key for p in base_params)} on the calibration shifts ({split.text()} held out)")
     # the refit starts from the best of the case's values and the same spread of probes the
     # candidates get (started from the case's values alone, on recordings made with an arching
     # threshold of 7 for a case that says 4, it explained less than fines migration did)
@@ -685,12 +690,12 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     base_full, *full = run_ensembles(path, seed, KH, [()] + [c.overrides for c in leaders], executor)
     runs += KH * (1 + len(leaders))
     full_of = {c.mechanism: e for c, e in zip(leaders, full, strict=True)}
-    # split_shifts always holds some recorded shifts out, so there are held-out rows to bin
+    # split_recorded always holds some recorded rows out, so there are held-out rows to bin
     base_full_bins, ref_full = bin_residuals(base_full, recorded)
     base_held, ref_held = bin_residuals(base_full, rec_held, scale=base_full_bins)
     chi2_held = Deviance(rec_held, ref_held, base_held)
     chi_held_base = base_held.chi2()
-    held_misfit_base = errors_of(base_full, recorded, held_shifts, scales)["misfit"]
+    held_misfit_base = errors_of(base_full, rec_held, scales)["misfit"]
     base_short = shortfall(base_full)
     held_by_metric_base = chi2_held.by_metric(base_full)
 
@@ -698,7 +703,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         ens = full_of[c.mechanism]
         held_by_metric = chi2_held.by_metric(ens)
         c.holdout_chi2 = sum(held_by_metric.values())
-        c.holdout_misfit = errors_of(ens, recorded, held_shifts, scales)["misfit"]
+        c.holdout_misfit = errors_of(ens, rec_held, scales)["misfit"]
         c.shortfall = shortfall(ens)
         c.rmse_holdout = rmse_change(base_full, ens, rec_held)
         c.rejected = _rejection(c.shortfall, base_short, held_by_metric, held_by_metric_base, c.rmse_holdout)
@@ -812,8 +817,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     if sel:
         loc_before = locate(base_full_bins.bins, dps, sched, seed)
         sel.drawpoints = _explained(loc_before["scores"], loc_after["scores"], ids)
-    errs = {name: {"before": _errors(base_full, recorded, s, scales), "after": _errors(after, recorded, s, scales)}
-            for name, s in (("calibration", fit_shifts), ("holdout", held_shifts))}
+    errs = {name: {"before": _errors(base_full, rows, scales), "after": _errors(after, rows, scales)}
+            for name, rows in (("calibration", rec_cal), ("holdout", rec_held))}
     fit = {"metric": "grade_rmse",
            "calibration": {k: errs["calibration"][k].get("grade_rmse") for k in ("before", "after")},
            "holdout": {k: errs["holdout"][k].get("grade_rmse") for k in ("before", "after")},
@@ -838,7 +843,9 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         "locate": {k: loc[k] for k in ("thresholds", "footprint", "spatial", "covariates", "flagged")},
         "after": {"mismatches": loc_after["mismatches"], "flagged": loc_after["flagged"]},
         "noise_estimate": base_bins.noise_var,
-        "split_shift": int(fit_shifts[-1]), "calibration_bins": n_cal, "realisations": K,
+        "split_shift": split.fit_until, "calibration_bins": n_cal, "realisations": K,
+        "hold_out": {"by": split.by, "fit_fraction": fit_fraction, "held_rows": int(len(rec_held)),
+                     "held_drawpoints": int(rec_held["drawpoint"].nunique()), "text": split.text()},
         "holdout_realisations": KH,
         "evidence_min": EVIDENCE_MIN, "holdout_deviance_min_gain": HOLDOUT_MIN, "holdout_misfit_baseline": round(held_misfit_base, 4), "replays": runs,
         "wall_s": round(time.perf_counter() - t0, 1),
@@ -846,10 +853,10 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     report["unexplained"] = unexplained
     report["shortfall_baseline"] = base_short
     report["summary"] = _narrative(verdict, loc, sel, fit, miscal, confounded, unexplained, spent,
-                                   int(held_shifts[0]))
+                                   split.first_held)
     residuals = pd.concat([base_full_bins.bins.assign(model="baseline"), sel_bins.bins.assign(model="selected")]
                           if sel_ens is not None else [base_full_bins.bins.assign(model="baseline")], ignore_index=True)
-    return Diagnosis(verdict, report, _fragment(base_overrides, sel), residuals, base_full, sel_ens, recorded, dps)
+    return Diagnosis(verdict, report, _fragment(base_overrides, sel), residuals, base_full, sel_ens, recorded, dps, split)
 
 
 def _fragment(base_overrides: tuple[str, ...], sel: Candidate | None) -> str:

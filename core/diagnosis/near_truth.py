@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from ..analysis.calibrate import split_shifts
+from ..analysis.calibrate import split_recorded
 from ..analysis.compare import measured_scales
 from ..analysis.ensemble import run_ensembles
 from ..analysis.executor import Executor
@@ -88,8 +88,8 @@ def near_truth(mechanism: str, seed: int, folder: Path, executor: Executor, fact
     where no metric has a gap)."""
     case, conc = blind_case(mechanism, seed, folder, case_kw)
     rec = case.recorded
-    fit_shifts, held = split_shifts(rec, FIT_FRACTION)
-    rec_cal = rec[rec["shift"].isin(fit_shifts)]
+    split = split_recorded(rec, FIT_FRACTION)
+    rec_cal = split.calibration(rec)
     scales = measured_scales(rec_cal)
     variants = scaled_variants(conc, factors)
     confs = [(), tuple(conc.overrides())] + [tuple(v.overrides()) for v in variants.values()]
@@ -102,7 +102,7 @@ def near_truth(mechanism: str, seed: int, folder: Path, executor: Executor, fact
     rows = {}
     for i, name in enumerate(variants, start=2):
         diff, se = paired_difference(cal, cal_values[i], cal_values[1])
-        h = held_out_errors({"baseline": judged[0], "fitted": judged[i], "true": judged[1]}, rec, held, scales)
+        h = held_out_errors({"baseline": judged[0], "fitted": judged[i], "true": judged[1]}, rec, split, scales)
         dev = h["deviance"]
         gap = {m: _gap(dev["baseline"][m], dev["fitted"][m], dev["true"][m], HOLDOUT_MIN) for m in BAR_METRICS}
         measured = [g for g in gap.values() if g is not None]

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..analysis.calibrate import split_shifts
+from ..analysis.calibrate import Split, split_recorded
 from ..analysis.compare import measured_scales
 from ..analysis.ensemble import Ensemble, run_ensembles
 from ..analysis.executor import Executor
@@ -120,16 +120,17 @@ class Trial:
         return bool(set(found) & set(self.true_drawpoints))
 
 
-def held_out_errors(models: dict[str, Ensemble], recorded: pd.DataFrame, held: np.ndarray,
+def held_out_errors(models: dict[str, Ensemble], recorded: pd.DataFrame, split: Split,
                     scales: dict[str, float], *, resamples: int = BOOTSTRAP, seed: int = 0) -> dict[str, Any]:
-    """The held-out errors of `models` (baseline, fitted, true; ensembles with the same seeds):
+    """The held-out errors of `models` (baseline, fitted, true; ensembles with the same seeds)
+    on the rows of `recorded` that `split` holds out:
     per model the shift-level RMSE (`rmse`) and the binned deviance per metric (`deviance`,
     on the baseline's bins and scale, as the diagnosis's held-out check), and, per metric,
     the spread of the gap closed (`gap_se`: half the 16-84 % range over `resamples`
     bootstrap resamples of the realisations, drawn alike for the three models, so that their
     common random numbers stay paired; Efron & Tibshirani 1993). None where the gap is not
     measured (`_gap`)."""
-    rec_held = recorded[recorded["shift"].isin(held)]
+    rec_held = split.held_out(recorded)
     base = models["baseline"]
     base_held, ref_held = bin_residuals(base, rec_held, scale=bin_residuals(base, recorded)[0])
     held_dev = Deviance(rec_held, ref_held, base_held)
@@ -147,7 +148,7 @@ def held_out_errors(models: dict[str, Ensemble], recorded: pd.DataFrame, held: n
     full = {m: _gap(deviance["baseline"][m], deviance["fitted"][m], deviance["true"][m], HOLDOUT_MIN) for m in gaps}
     spread = {m: (float(np.diff(np.percentile(v, [16, 84]))[0] / 2) if full[m] is not None and len(v) > 10 else None)
               for m, v in gaps.items()}
-    return {"rmse": {n: errors(e, recorded, held, scales) for n, e in models.items()},
+    return {"rmse": {n: errors(e, rec_held, scales) for n, e in models.items()},
             "deviance": deviance, "gap_se": spread}
 
 
@@ -171,10 +172,11 @@ def blind_case(mechanism: str, seed: int, folder: Path, case_kw: dict[str, Any] 
 
 def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, realisations: int = 4,
               max_evaluations: int = 12, case_kw: dict[str, Any] | None = None, fit_top: int = FIT_TOP,
-              eval_realisations: int = EVAL_REALISATIONS, reselect: int = RESELECT) -> Trial:
+              eval_realisations: int = EVAL_REALISATIONS, reselect: int = RESELECT, hold_out: str = "time") -> Trial:
     """One blind trial (module docstring), in `folder`. The held-out errors of the baseline,
     the fitted and the true model are measured on `eval_realisations` (2 or more)
-    realisations of each, with seeds the diagnosis never used."""
+    realisations of each, with seeds the diagnosis never used, on the rows the diagnosis held
+    out (`hold_out`: `calibrate.split_recorded`)."""
     if eval_realisations < 2:
         raise ValueError(f"eval_realisations: {eval_realisations}; expected 2 or more (the gap's spread "
                          "is a bootstrap over them)")
@@ -182,15 +184,15 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     case, conc = blind_case(mechanism, seed, folder, case_kw)
     rec = case.recorded
     d = diagnose(case, rec, realisations=realisations, executor=executor, max_evaluations=max_evaluations,
-                 fit_fraction=FIT_FRACTION, fit_top=fit_top, reselect=reselect)
+                 fit_fraction=FIT_FRACTION, fit_top=fit_top, reselect=reselect, hold_out=hold_out)
     r = d.report
-    fit_shifts, held = split_shifts(rec, FIT_FRACTION)
-    scales = measured_scales(rec[rec["shift"].isin(fit_shifts)])
+    split = split_recorded(rec, FIT_FRACTION, hold_out)
+    rec_cal = split.calibration(rec)
+    scales = measured_scales(rec_cal)
     seed_case = int(case.config["seed"])
     # the true model is the case as given with the concealment on (as synth made it), not
     # the diagnosis's baseline: a refit found there is the diagnosis's, not the truth
     (true_ens,) = run_ensembles(str(case.path), seed_case, realisations, [tuple(conc.overrides())], executor)
-    rec_cal = rec[rec["shift"].isin(fit_shifts)]
     # on the fit's own realisations (the first K of the diagnosis's baseline replays), as the
     # candidates' evidence is
     fit_base = Ensemble(d.baseline.case_path, d.baseline.overrides, d.baseline.results[:realisations])
@@ -202,7 +204,7 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     fitted_overrides = d.selected.overrides if d.selected is not None else ()
     models = run_ensembles(str(case.path), seed_case + EVAL_SEED_OFFSET, eval_realisations,
                            [(), tuple(fitted_overrides), tuple(conc.overrides())], executor)
-    held_err = held_out_errors(dict(zip(("baseline", "fitted", "true"), models, strict=True)), rec, held, scales)
+    held_err = held_out_errors(dict(zip(("baseline", "fitted", "true"), models, strict=True)), rec, split, scales)
     dev_of, dev_se = held_err["deviance"], held_err["gap_se"]
     true_dev = sum(dev_of["true"].values())
     deviance = {m: {k: round(v[m], 2) for k, v in dev_of.items()} for m in dev_of["baseline"]}

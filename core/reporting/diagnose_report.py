@@ -38,7 +38,7 @@ def _along_column(d: Diagnosis, column: str, label: str, drawpoints: list[str]) 
     pct = base.set_index(["shift", "drawpoint"])["pct_column"]
     rec = d.recorded.dropna(subset=[column]) if column in d.recorded else d.recorded.iloc[0:0]
     rec = rec.join(pct, on=["shift", "drawpoint"]).dropna(subset=["pct_column"])
-    split = d.report["split_shift"]
+    held = d.split.held(rec) if d.split is not None else (rec["shift"] > d.report["split_shift"]).to_numpy()
     for p, dp in enumerate(drawpoints):
         ax = fig.add_subplot(rows, cols, p + 1)
         for name, summary, colour in models:
@@ -46,8 +46,8 @@ def _along_column(d: Diagnosis, column: str, label: str, drawpoints: list[str]) 
             s = s.dropna(subset=["pct_column"]).sort_values("shift")
             ax.fill_between(s["pct_column"], s[lo], s[hi], color=colour, alpha=0.2, lw=0)
             ax.plot(s["pct_column"], s[column], color=colour, lw=0.9, label=name)
-        r = rec[rec["drawpoint"] == dp]
-        early = r["shift"] <= split
+        at = (rec["drawpoint"] == dp).to_numpy()
+        r, early = rec[at], ~held[at]
         ax.plot(r.loc[early, "pct_column"], r.loc[early, column], ".", color=MEASURED, ms=2, label="measured")
         ax.plot(r.loc[~early, "pct_column"], r.loc[~early, column], "o", mfc="none", color=MEASURED, ms=2, mew=0.5,
                 label="measured, held out")
@@ -59,6 +59,11 @@ def _along_column(d: Diagnosis, column: str, label: str, drawpoints: list[str]) 
                  f"the mechanism (blue); bands {BAND[0]}-{BAND[1]} % of the realisations", fontsize=8)
     fig.tight_layout()
     return png(fig)
+
+
+def _held_text(r: dict) -> str:
+    """The held-out shifts in words (reports written before the split had a choice: in time)."""
+    return r.get("hold_out", {}).get("text") or f"the shifts after {r['split_shift']}"
 
 
 def _maps(d: Diagnosis) -> str:
@@ -132,7 +137,7 @@ def html_report(d: Diagnosis, case_name: str) -> str:
                      f"{base['deviance_as_given']:.1f}, refitted {base['deviance_refitted']:.1f}.</p>"),
     ]
     intro = (f"<p class='note'>Case {html.escape(case_name)}; {r['realisations']} realisations a configuration "
-             f"(common random numbers); fitted on shifts up to {r['split_shift']}, judged on the later ones "
+             f"(common random numbers); fitted on the calibration shifts, judged on {html.escape(_held_text(r))} "
              f"with {r.get('holdout_realisations', r['realisations'])} realisations of the baseline and the leaders; "
              f"{r['replays']} replays in {r['wall_s']:.0f} s. Residuals are binned by tenths of the column drawn "
              "and scaled by the ensemble spread and the measurement noise estimated from the recordings.</p>")

@@ -116,8 +116,10 @@ def main() -> None:
     ap.add_argument("--records", type=Path, default=None,
                     help="append each trial's record to this file (JSON lines) as it ends: a long run stopped "
                          "early keeps the trials it finished")
+    ap.add_argument("--hold-out", choices=("time", "drawpoint"), default="time",
+                    help="how the diagnosis holds recorded rows out (calibrate.split_recorded; default time)")
     a = ap.parse_args()
-    kw = dict(QUICK if a.quick else FULL)
+    kw = {**(QUICK if a.quick else FULL), "hold_out": a.hold_out}
     if a.reselect is not None:
         kw["reselect"] = a.reselect
     if a.realisations is not None:

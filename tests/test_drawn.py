@@ -137,6 +137,8 @@ def test_a_mismatch_that_ends_is_not_called_noise_when_a_candidate_explained_it(
     text = _narrative("none", loc, None, fit, None, [], None, lateral, 120)
     assert "verdict none" in text and "lateral dilution explains the calibration shifts (evidence 649.3)" in text
     assert "from shift 120" in text and "better than noise" not in text
+    by_drawpoint = _narrative("none", loc, None, fit, None, [], None, lateral, None)
+    assert "each drawpoint's last shifts" in by_drawpoint and "shift None" not in by_drawpoint
     assert "better than noise" in _narrative("none", loc, None, fit, None, [])
 
 

@@ -405,9 +405,10 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
                spent: Candidate | None = None, first_held: int | None = None) -> str:
     """The plain-language paragraph of the report. `spent`: with verdict `none`, the candidate
     of highest evidence when a mismatch was located but did not persist into the held-out
-    shifts (from `first_held` on, or, None, each drawpoint's last) and that candidate explained the calibration shifts
-    (evidence above EVIDENCE_MIN): then the report does not say that nothing explains more
-    than noise, but what was seen, and that the later shifts cannot confirm it."""
+    shifts (from shift `first_held` on; None: each drawpoint's last shifts were held out) and
+    that candidate explained the calibration shifts (evidence above EVIDENCE_MIN): then the
+    report does not say that nothing explains more than noise, but what was seen, and that
+    the later shifts cannot confirm it."""
     parts = []
     dil = [m for m in loc["mismatches"] if m["metric"] == "dilution_residual"]
     grd = [m for m in loc["mismatches"] if m["metric"] == "grade_residual"]

@@ -509,7 +509,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     fragment_name = "calibrated.toml" if improved else "not_improved.toml"
     record = {"case": str(case.path), "recorded": rec_name, "realisations": args.realisations,
               "improved": improved, "fragment": fragment_name,
-              "fit_shifts_to": cal.split_shift, "hold_out": {"by": args.hold_out, "text": cal.split.text()},
+              "fit_shifts_to": cal.split.fit_until, "hold_out": {"by": cal.split.by, "text": cal.split.text()},
               "evaluations": cal.evaluations,
               "parameters": [{"key": p.key, "before": p.value, "after": v, "lower": p.lower, "upper": p.upper}
                              for p, v in zip(cal.parameters, cal.fitted, strict=True)],

@@ -189,9 +189,8 @@ class Calibration:
     calibration: dict[str, dict[str, float]]   # before/after: misfit, grade_rmse, dilution_rmse
     holdout: dict[str, dict[str, float]]
     evaluations: int
+    split: Split                               # which recorded rows calibrated, which were held out
     history: list[dict[str, Any]] = field(default_factory=list)
-    split_shift: int = 0
-    split: Split | None = None
 
     def fragment(self) -> str:
         """The case.toml lines that set the fitted values."""
@@ -491,4 +490,4 @@ def calibrate(case: Case, recorded: pd.DataFrame, params: list[FitParameter], *,
         params, fitted,
         calibration={"before": errors_of(base_full, rec_cal, scales), "after": errors_of(fit_full, rec_cal, scales)},
         holdout={"before": errors_of(base_full, rec_held, scales), "after": errors_of(fit_full, rec_held, scales)},
-        evaluations=len(history), history=history, split_shift=split.fit_until, split=split)
+        evaluations=len(history), history=history, split=split)

@@ -191,7 +191,7 @@ class Diagnosis:
     selected: Ensemble | None
     recorded: pd.DataFrame
     drawpoints: pd.DataFrame
-    split: Split | None = None        # which recorded rows calibrated and which were held out
+    split: Split                      # which recorded rows calibrated and which were held out
 
 
 def candidate_rules(case: Case, registry) -> list[type]:

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..analysis.calibrate import Split, split_recorded
+from ..analysis.calibrate import Split
 from ..analysis.compare import measured_scales
 from ..analysis.ensemble import Ensemble, run_ensembles
 from ..analysis.executor import Executor
@@ -186,7 +186,7 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     d = diagnose(case, rec, realisations=realisations, executor=executor, max_evaluations=max_evaluations,
                  fit_fraction=FIT_FRACTION, fit_top=fit_top, reselect=reselect, hold_out=hold_out)
     r = d.report
-    split = split_recorded(rec, FIT_FRACTION, hold_out)
+    split = d.split  # on shifts and drawpoints alone: the same rows of `rec` as of the diagnosis's
     rec_cal = split.calibration(rec)
     scales = measured_scales(rec_cal)
     seed_case = int(case.config["seed"])

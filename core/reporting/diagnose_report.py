@@ -38,7 +38,7 @@ def _along_column(d: Diagnosis, column: str, label: str, drawpoints: list[str]) 
     pct = base.set_index(["shift", "drawpoint"])["pct_column"]
     rec = d.recorded.dropna(subset=[column]) if column in d.recorded else d.recorded.iloc[0:0]
     rec = rec.join(pct, on=["shift", "drawpoint"]).dropna(subset=["pct_column"])
-    held = d.split.held(rec) if d.split is not None else (rec["shift"] > d.report["split_shift"]).to_numpy()
+    held = d.split.held(rec)
     for p, dp in enumerate(drawpoints):
         ax = fig.add_subplot(rows, cols, p + 1)
         for name, summary, colour in models:
@@ -59,11 +59,6 @@ def _along_column(d: Diagnosis, column: str, label: str, drawpoints: list[str]) 
                  f"the mechanism (blue); bands {BAND[0]}-{BAND[1]} % of the realisations", fontsize=8)
     fig.tight_layout()
     return png(fig)
-
-
-def _held_text(r: dict) -> str:
-    """The held-out shifts in words (reports written before the split had a choice: in time)."""
-    return r.get("hold_out", {}).get("text") or f"the shifts after {r['split_shift']}"
 
 
 def _maps(d: Diagnosis) -> str:
@@ -137,7 +132,7 @@ def html_report(d: Diagnosis, case_name: str) -> str:
                      f"{base['deviance_as_given']:.1f}, refitted {base['deviance_refitted']:.1f}.</p>"),
     ]
     intro = (f"<p class='note'>Case {html.escape(case_name)}; {r['realisations']} realisations a configuration "
-             f"(common random numbers); fitted on the calibration shifts, judged on {html.escape(_held_text(r))} "
+             f"(common random numbers); fitted on the calibration shifts, judged on {html.escape(d.split.text())} "
              f"with {r.get('holdout_realisations', r['realisations'])} realisations of the baseline and the leaders; "
              f"{r['replays']} replays in {r['wall_s']:.0f} s. Residuals are binned by tenths of the column drawn "
              "and scaled by the ensemble spread and the measurement noise estimated from the recordings.</p>")

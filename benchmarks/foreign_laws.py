@@ -297,9 +297,9 @@ def run_foreign_trial(law: str, seed: int, folder: Path, executor: Executor, *, 
                                        for m, v in deviance.items()},
         gap_closed_se=held_err["gap_se"], holdout_deviance=deviance, eval_realisations=eval_realisations,
         holdout={"grade_rmse": g, "dilution_rmse": dl},
-        evidence={e["mechanism"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),
+        evidence={e["rule"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),
         wall_s=round(time.perf_counter() - t0, 1), seed=seed, warnings=list(r["warnings"]),
-        candidates=[{k: e.get(k) for k in ("mechanism", "options", "parameters", "evidence", "misfit_holdout", "pruned")}
+        candidates=[{k: e.get(k) for k in ("mechanism", "rule", "options", "parameters", "evidence", "misfit_holdout", "pruned")}
                     for e in r["explanations"]],
         holdout_misfit_baseline=r["holdout_misfit_baseline"])
     return trial

@@ -21,6 +21,9 @@ metre drawn) and fades as draw proceeds. The default `percolation` (0.18) makes 
 11-12 % faster than the coarse rock around them early in the draw, in the validation case
 (tests/validation/test_fingerprints.py): FlowSim's figure.
 Random numbers come from the run's seed and the shift (common random numbers).
+
+Its other form is `fines_entry` (fines reporting at the drawpoint from outside the modelled
+column, PCBC-style mixing): the diagnosis tries both and names either as fines migration.
 """
 
 from __future__ import annotations

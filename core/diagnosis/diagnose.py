@@ -148,7 +148,7 @@ RESELECT = 0
 
 @dataclass
 class Candidate:
-    mechanism: str
+    rule: str                          # the rule set fitted
     options: dict[str, Any]
     parameters: dict[str, float]
     overrides: tuple[str, ...]
@@ -169,9 +169,19 @@ class Candidate:
     rejected: str | None = None
     # why the whole fit was not run (step 4's successive halving), if it was not
     pruned: str | None = None
+    # the mechanism the rule set is a form of (`RuleSet.mechanism_name`): what a verdict names
+    mechanism: str = ""
+
+    def __post_init__(self) -> None:
+        self.mechanism = self.mechanism or self.rule
+
+    def label(self) -> str:
+        """The mechanism in words, with the form fitted when it is not the mechanism's own rule."""
+        name = self.mechanism.replace("_", " ")
+        return name if self.rule == self.mechanism else f"{name} (as {self.rule.replace('_', ' ')})"
 
     def row(self) -> dict[str, Any]:
-        return {"mechanism": self.mechanism, "drawpoints": self.drawpoints, "parameters": self.parameters,
+        return {"mechanism": self.mechanism, "rule": self.rule, "drawpoints": self.drawpoints, "parameters": self.parameters,
                 "options": self.options, "evidence": round(self.evidence, 2), "deviance_calibration": round(self.chi2, 2),
                 "fitted_parameters": self.k, "deviance_holdout": None if self.holdout_chi2 is None else
                 round(self.holdout_chi2, 2), "misfit_holdout": None if self.holdout_misfit is None else
@@ -426,7 +436,7 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
         parts.append("Refitting the base parameters removes it: this is miscalibration, not missing physics ("
                      + ", ".join(f"{k} = {v}" for k, v in miscal.items()) + ").")
     if verdict == "unexplained":
-        tried = ", ".join(t["mechanism"].replace("_", " ") for t in unexplained["tried"]) or "none"
+        tried = ", ".join((t.get("rule") or t["mechanism"]).replace("_", " ") for t in unexplained["tried"]) or "none"
         parts.append(f"No candidate explains it (tried: {tried}; why each was rejected is in diagnosis.json, "
                      "'unexplained'): verdict unexplained. The mismatch is real, beyond the model's spread and the "
                      "measurement noise, and its physics is none of the rules tried.")
@@ -435,7 +445,7 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
             when, after = ((f"from shift {first_held}", f"after shift {first_held}") if first_held is not None
                            else ("each drawpoint's last shifts", "after their calibration shifts"))
             parts.append(f"It does not show again in the held-out shifts ({when}): "
-                         f"{spent.mechanism.replace('_', ' ')} explains the calibration shifts (evidence "
+                         f"{spent.label()} explains the calibration shifts (evidence "
                          f"{spent.evidence:.1f}) but the held-out shifts give it nothing to confirm, so no mechanism "
                          "is named: verdict none. Either the mismatch was noise, or the held-out shifts hold too "
                          f"little of it to confirm: an effect that ended, or drawpoints that drew little {after}.")
@@ -448,7 +458,7 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
         g, d = fit["holdout"], fit["dilution_rmse"]["holdout"]
         better = all(v["before"] is None or v["after"] is None or v["after"] <= v["before"] for v in (g, d))
         lead = "explains it best" if better else "fits the binned residual best"
-        parts.append(f"{verdict.replace('_', ' ').capitalize()} {lead} ({where}; {values}"
+        parts.append(f"{sel.label()[0].upper()}{sel.label()[1:]} {lead} ({where}; {values}"
                      f"{'; ' + opts if opts else ''}; evidence {sel.evidence:.1f}). With it the held-out grade RMSE "
                      f"goes from {_num(g['before'], 3)} to {_num(g['after'], 3)} and the dilution RMSE from "
                      f"{_num(d['before'], 1)} to {_num(d['after'], 1)}"
@@ -634,7 +644,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         evidence, k = _candidate_evidence(chi_base, chi, len(params), n_choices, n_cal)
         c = Candidate(cls.name, chosen, {p.key: v for p, v in zip(params, values, strict=True)},
                       fixed + overrides_for(params, values), chi, k, evidence, evaluations=evals,
-                      alternatives=[{"options": a, "deviance": round(float(s), 2)} for a, s in zip(alts, scored, strict=True)])
+                      alternatives=[{"options": a, "deviance": round(float(s), 2)} for a, s in zip(alts, scored, strict=True)],
+                      mechanism=cls.mechanism_name())
         return c, runs
 
     memo = ReplayMemo(executor)
@@ -675,7 +686,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             chi = float(chi2_cal(ens))
             evidence, k = _candidate_evidence(chi_base, chi, len(params), n_alts, n_cal)
             c = Candidate(cls.name, alt, {p.key: v for p, v in zip(params, point, strict=True)}, conf, chi, k,
-                          evidence, evaluations=n_alts * len(probes(params)) + 1)
+                          evidence, evaluations=n_alts * len(probes(params)) + 1, mechanism=cls.mechanism_name())
             c.pruned = (f"tried at its probes only (successive halving): its evidence there on {K0} "
                         f"realisation(s), {evidence0:.1f}, was behind the {len(kept)} best")
             say(f"candidate {cls.name}: {c.pruned}")
@@ -690,7 +701,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     leaders = [c for c in cands if c.evidence > EVIDENCE_MIN]
     base_full, *full = run_ensembles(path, seed, KH, [()] + [c.overrides for c in leaders], executor)
     runs += KH * (1 + len(leaders))
-    full_of = {c.mechanism: e for c, e in zip(leaders, full, strict=True)}
+    full_of = {c.rule: e for c, e in zip(leaders, full, strict=True)}
     # split_recorded always holds some recorded rows out, so there are held-out rows to bin
     base_full_bins, ref_full = bin_residuals(base_full, recorded)
     base_held, ref_held = bin_residuals(base_full, rec_held, scale=base_full_bins)
@@ -701,7 +712,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     held_by_metric_base = chi2_held.by_metric(base_full)
 
     def check(c: Candidate) -> None:
-        ens = full_of[c.mechanism]
+        ens = full_of[c.rule]
         held_by_metric = chi2_held.by_metric(ens)
         c.holdout_chi2 = sum(held_by_metric.values())
         c.holdout_misfit = errors_of(ens, rec_held, scales)["misfit"]
@@ -720,17 +731,17 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         top = max((c for c in leaders if c.rejected is None), key=lambda c: c.evidence, default=None)
         if top is not None and top.pruned is None:
             break
-        cls, params = pending.pop(top.mechanism if top is not None else next(iter(pending)))
+        cls, params = pending.pop(top.rule if top is not None else next(iter(pending)))
         say(f"candidate {cls.name}: fitted whole after all, "
             f"{'it passes the held-out checks at its probe' if top is not None else 'no candidate passes them'}")
         c, n = fit_candidate(cls, params)
         runs += n
-        cands = [c if d.mechanism == c.mechanism else d for d in cands]
+        cands = [c if d.rule == c.rule else d for d in cands]
         if c.evidence > EVIDENCE_MIN:
-            (full_of[c.mechanism],) = run_ensembles(path, seed, KH, [c.overrides], executor)
+            (full_of[c.rule],) = run_ensembles(path, seed, KH, [c.overrides], executor)
             runs += KH
             check(c)
-            leaders = [d for d in leaders if d.mechanism != c.mechanism] + [c]
+            leaders = [d for d in leaders if d.rule != c.rule] + [c]
     runs -= memo.served
     memo.forget()
     cands.sort(key=lambda c: -c.evidence)
@@ -747,20 +758,22 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     passing = [c for c in leaders if c.rejected is None]
     sel = passing[0] if passing else None
     verdict = sel.mechanism if sel else "none"
-    confounded = [c.mechanism for c in passing[1:] if sel.evidence - c.evidence < CONFOUND_MARGIN] if sel else []
+    # two forms of one mechanism are not a confusion of mechanisms
+    confounded = list(dict.fromkeys(c.mechanism for c in passing[1:] if c.mechanism != sel.mechanism
+                                    and sel.evidence - c.evidence < CONFOUND_MARGIN)) if sel else []
     warnings = []
     if confounded:
         warnings.append(f"confounded: {', '.join([verdict] + confounded)} explain the residual within "
                         f"{CONFOUND_MARGIN} of each other in log-evidence")
     for c in leaders:
         if c.rejected:
-            warnings.append(f"{c.mechanism} fitted the calibration shifts (evidence {c.evidence:.1f}) but {c.rejected}: "
+            warnings.append(f"{c.rule} fitted the calibration shifts (evidence {c.evidence:.1f}) but {c.rejected}: "
                             "rejected")
 
     # miscalibration wins when the refit of the base parameters explains more than the best
     # mechanism and also passes the held-out checks
     miscal = None
-    sel_ens = full_of.get(verdict)
+    sel_ens = full_of[sel.rule] if sel else None
     base_overrides: tuple[str, ...] = ()  # the fragment's base parameters: the refit, if it wins
     refit_check: dict[str, Any] | None = None
     if miscal_evidence > EVIDENCE_MIN and (sel is None or miscal_evidence > sel.evidence):
@@ -773,7 +786,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         if why is None:
             miscal = {p.key: v for p, v in zip(base_params, fitted, strict=True)}
             if sel is not None:
-                warnings.append(f"{sel.mechanism} (evidence {sel.evidence:.1f}) explains less than refitting the base "
+                warnings.append(f"{sel.rule} (evidence {sel.evidence:.1f}) explains less than refitting the base "
                                 f"parameters (evidence {miscal_evidence:.1f})")
             sel, verdict, confounded, sel_ens = None, "none", [], refit_ens
             base_overrides = refit_overrides
@@ -789,7 +802,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     spent = None  # the best candidate of a mismatch that did not persist (the summary names it)
     if sel is None and miscal is None and loc["mismatches"]:
         persisting = _persisting(loc["mismatches"], base_cal.bins, base_held.bins)
-        tried = [{"mechanism": c.mechanism, "evidence": round(c.evidence, 2), "why_rejected": c.rejected}
+        tried = [{"mechanism": c.mechanism, "rule": c.rule, "evidence": round(c.evidence, 2), "why_rejected": c.rejected}
                  for c in cands]
         if refit_check is not None:
             tried.append({"mechanism": "base parameters refitted", "evidence": round(miscal_evidence, 2),
@@ -805,8 +818,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     if sel is not None:
         # a fitted value the replays do not tell from its neighbours is not a measurement:
         # say so, with the stretch that replays alike (`identifiability`)
-        params = fit_parameters(registry.rule_sets[sel.mechanism], case)
-        sel.unfixed, n_runs = unfixed(path, seed, K, executor, _option_overrides(sel.mechanism, sel.options),
+        params = fit_parameters(registry.rule_sets[sel.rule], case)
+        sel.unfixed, n_runs = unfixed(path, seed, K, executor, _option_overrides(sel.rule, sel.options),
                                       params, [sel.parameters[p.key] for p in params], sel_ens)
         runs += n_runs
         warnings += [describe(key, f) for key, f in sel.unfixed.items()]
@@ -830,6 +843,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     explanations = [dict(c.row(), selected=c is sel) for c in cands]
     report = {
         "verdict": verdict,
+        # the rule set fitted for the verdict (a form of the mechanism: `RuleSet.mechanism`)
+        "verdict_rule": sel.rule if sel else None,
         "mismatches": loc["mismatches"],
         "explanations": explanations,
         "fit": fit,
@@ -868,7 +883,7 @@ def _fragment(base_overrides: tuple[str, ...], sel: Candidate | None) -> str:
         section, name = key.rsplit(".", 1)
         sections.setdefault(section, []).append(f"{name} = {value}")
     lines = ["# written by caveflow diagnose: the baseline's refitted parameters and the mechanism it found",
-             f"# verdict: {sel.mechanism if sel else 'none'} (evidence and held-out errors in diagnosis.json)"]
+             f"# verdict: {sel.label() if sel else 'none'} (evidence and held-out errors in diagnosis.json)"]
     for key, f in (sel.unfixed if sel else {}).items():
         lo, hi = f["same_over"]
         lines.append(f"# {key.split('.')[-1]}: any value from {lo:g} to {hi:g} replays alike; the value below is "

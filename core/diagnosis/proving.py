@@ -45,6 +45,7 @@ from ..analysis.executor import Executor
 from ..analysis.residuals import Deviance, bin_residuals
 from ..inputs.case import load_case
 from ..inputs.layouts import caving_case
+from ..plugin.registry import load_registry
 from .diagnose import EVIDENCE_MIN, FIT_TOP, HOLDOUT_MIN, RESELECT, _bic, diagnose
 from .diagnose import _errors as errors
 from .synth import concealable, random_concealment, synthesize
@@ -97,6 +98,9 @@ class Trial:
     warnings: list[str] = field(default_factory=list)
     candidates: list[dict[str, Any]] = field(default_factory=list)
     holdout_misfit_baseline: float | None = None
+    # the rule set that concealed it, when it is a form of `concealed` other than that
+    # mechanism's own rule (`RuleSet.mechanism`)
+    concealed_rule: str | None = None
     eval_realisations: int = EVAL_REALISATIONS  # realisations a model's held-out errors were measured on
 
     @property
@@ -213,8 +217,9 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
     dl = {"before": rmse["baseline"].get("dilution_rmse"), "after": rmse["fitted"].get("dilution_rmse")}
     floor = rmse["true"]
     sel = next((e for e in r["explanations"] if e["selected"]), None)
+    named = mechanism if mechanism == "none" else load_registry().rule_sets[mechanism].mechanism_name()
     return Trial(
-        concealed=mechanism, verdict=r["verdict"], true_drawpoints=list(conc.drawpoints),
+        concealed=named, concealed_rule=None if named == mechanism else mechanism, verdict=r["verdict"], true_drawpoints=list(conc.drawpoints),
         located=list(r["locate"]["flagged"]), explained=sel["drawpoints"] if sel else [],
         true_settings=conc.settings, fitted={**(sel["parameters"] if sel else {}), **(sel["options"] if sel else {})},
         gap_closed_grade=_gap(g["before"], g["after"], floor.get("grade_rmse")),
@@ -231,9 +236,9 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
         eval_realisations=eval_realisations,
         holdout={"grade_rmse": {"baseline": g["before"], "fitted": g["after"], "true": floor.get("grade_rmse")},
                  "dilution_rmse": {"baseline": dl["before"], "fitted": dl["after"], "true": floor.get("dilution_rmse")}},
-        evidence={e["mechanism"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),
+        evidence={e["rule"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),
         wall_s=round(time.perf_counter() - t0, 1), seed=seed, warnings=list(r["warnings"]),
-        candidates=[{k: e.get(k) for k in ("mechanism", "options", "parameters", "evidence", "misfit_holdout", "pruned")}
+        candidates=[{k: e.get(k) for k in ("mechanism", "rule", "options", "parameters", "evidence", "misfit_holdout", "pruned")}
                     for e in r["explanations"]],
         holdout_misfit_baseline=r["holdout_misfit_baseline"])
 

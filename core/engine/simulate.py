@@ -343,6 +343,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
 
     # no observer of shifts (a replay in a worker, a diagnosis): no tally is made for it
     observed = bool(registry.manager.hook.caveflow_shift_finished.get_hookimpls())
+    reporters = [r for r in rules if type(r).report_draw is not RuleSet.report_draw]
     rows = loop.rows
     events = ctx.events
     ext_shift, ext_dp, ext_origin = loop.ext_shift, loop.ext_dp, loop.ext_origin
@@ -380,6 +381,12 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
 
         drew, tonnes, metal, dil_t, shift_grade, shift_dil, pct = _tally_shift(
             d_log, o_log, mass, grade, material, is_dilution, ore_col, cum)  # cum in place: ctx.cum_tonnes
+        if reporters:  # rules that alter what a shift's draw reports (metal, dilution tonnes)
+            for r in reporters:
+                _call(r, "report_draw", ctx, shift, tonnes, metal, dil_t, pct, timing=timing)
+            safe = np.where(drew, tonnes, 1.0)
+            shift_grade = np.where(drew, metal / safe, np.nan)
+            shift_dil = np.where(drew, 100 * dil_t / safe, np.nan)
 
         hung = blocked == 1
         any_hung = hung.any()

@@ -29,6 +29,7 @@ BUILTIN_MODULES = (
     "caveflow.plugins.cave_direction",
     "caveflow.plugins.fines_migration",
     "caveflow.plugins.lateral_dilution",
+    "caveflow.plugins.fines_entry",
     "caveflow.plugins.foreign_truths",  # truths for proving the diagnosis; declare nothing fittable
 )
 

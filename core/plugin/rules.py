@@ -6,9 +6,10 @@ a doc line, and whether calibration and diagnosis may fit it), the grid fields i
 and `writes` (names from `grid.FIELDS`), and optionally a `kernel_gate`: the import path
 ("package.module:function") of a numba function compiled into the void walk, and `gate_releasable`: whether blasting a hang-up may override that gate.
 
-Rules act at four points: `setup` (once, after the grid is laid), `before_shift`,
-`after_shift` (whole-array work between shifts, e.g. surface flow) and inside the kernel via
-the gate, which decides whether a void may climb:
+Rules act at five points: `setup` (once, after the grid is laid), `before_shift`,
+`after_shift` (whole-array work between shifts, e.g. surface flow), `report_draw` (what a
+shift's draw reports at the drawpoints, before dilution entry and shut-off are decided from
+it) and inside the kernel via the gate, which decides whether a void may climb:
 
     @numba.njit(cache=True)
     def gate(state, origin, i, j, k, params) -> bool
@@ -155,6 +156,10 @@ class RuleSet:
     # the grid is not compared with a copy every shift to find what changed
     keeps_void_counts: ClassVar[bool] = False
     enabled_by_default: ClassVar[bool] = False
+    # the left-out mechanism this rule set is a form of, when the diagnosis names it (e.g. fine
+    # dilution moving through the grid and fine dilution reporting at the drawpoint are both
+    # fines migration); empty: the rule set's own name
+    mechanism: ClassVar[str] = ""
     # how `caveflow diagnose` fits this rule as a candidate left-out mechanism
     diagnosis: ClassVar[DiagnosisHints] = DiagnosisHints()
 
@@ -175,6 +180,11 @@ class RuleSet:
                 raise ValueError(f"{o.name}: {exc}") from exc
         # the options as given (TOML values), for run.json and case fragments
         self.option_values = {o.name: values.get(o.name, o.default) for o in self.options}
+
+    @classmethod
+    def mechanism_name(cls) -> str:
+        """The mechanism the diagnosis names when it selects this rule set."""
+        return cls.mechanism or cls.name
 
     def __getitem__(self, name: str) -> Any:
         """A parameter's value, or an option's parsed setting."""
@@ -239,6 +249,14 @@ class RuleSet:
     def after_shift(self, run: RunContext, shift: int) -> None:
         """Called after the draw of each shift (whole-array rules act here)."""
 
+    def report_draw(self, run: RunContext, shift: int, tonnes: np.ndarray, metal: np.ndarray,
+                    dilution_t: np.ndarray, pct_column: np.ndarray) -> None:
+        """Called after a shift's draw is tallied and before dilution entry and shut-off are
+        decided from it: per drawpoint the tonnes drawn (t), metal (t x grade) and dilution
+        tonnes (t), and % of ore column drawn. A rule may alter `metal` and `dilution_t` in
+        place (material reported at the drawpoint that did not come from the grid); the
+        tonnes stay the grid's."""
+
 
 def resolve_gate(path: str) -> Any:
     """Import "package.module:function" and return the function."""
@@ -271,6 +289,8 @@ def check_rule_set(cls: Any) -> RuleCheck:
         p.append("does not state the source of its physics")
     if not (cls.__doc__ or "").strip():
         p.append("has no docstring")
+    if not isinstance(cls.mechanism, str) or (cls.mechanism and not cls.mechanism.isidentifier()):
+        p.append(f"mechanism {cls.mechanism!r} must be empty (the rule's own name) or an identifier")
     seen = set()
     for par in cls.parameters:
         if not isinstance(par, Parameter):

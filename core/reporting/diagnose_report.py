@@ -84,7 +84,7 @@ def _maps(d: Diagnosis) -> str:
 
 def html_report(d: Diagnosis, case_name: str) -> str:
     r = d.report
-    cands = pd.DataFrame([{"mechanism": e["mechanism"], "selected": "yes" if e["selected"] else "",
+    cands = pd.DataFrame([{"mechanism": e["mechanism"], "rule": e["rule"], "selected": "yes" if e["selected"] else "",
                            "evidence": e["evidence"], "deviance calibration": e["deviance_calibration"],
                            "deviance held out": e["deviance_holdout"], "fitted": e["fitted_parameters"],
                            "parameters": parameters_text(e["parameters"], e.get("unfixed") or {}),
@@ -172,16 +172,17 @@ def write_diagnosis(d: Diagnosis, case_name: str, out: Path) -> list[str]:
 
 def print_diagnosis(d: Diagnosis, stream: TextIO) -> None:
     r = d.report
-    print(f"verdict: {r['verdict']}", file=stream)
+    form = r.get("verdict_rule")
+    print(f"verdict: {r['verdict']}{f' (as {form})' if form and form != r['verdict'] else ''}", file=stream)
     print(r["summary"], file=stream)
     for w in r["warnings"]:
         print(f"warning: {w}", file=stream)
-    print(f"{'mechanism':>18} {'evidence':>9} {'dev. cal':>9} {'dev. held':>9}  parameters", file=stream)
+    print(f"{'rule':>18} {'evidence':>9} {'dev. cal':>9} {'dev. held':>9}  parameters", file=stream)
     for e in r["explanations"]:
         mark = "*" if e["selected"] else " "
         held = "-" if e["deviance_holdout"] is None else f"{e['deviance_holdout']:.1f}"
         params = parameters_text(e["parameters"], e.get("unfixed") or {})
         opts = ", ".join(f"{k}={v}" for k, v in e["options"].items())
         probes_only = " (probes only)" if e.get("pruned") else ""
-        print(f"{mark}{e['mechanism']:>17} {e['evidence']:9.1f} {e['deviance_calibration']:9.1f} {held:>9}  {params}"
+        print(f"{mark}{e['rule']:>17} {e['evidence']:9.1f} {e['deviance_calibration']:9.1f} {held:>9}  {params}"
               f"{'; ' + opts if opts else ''}{probes_only}", file=stream)

@@ -652,7 +652,8 @@ def cmd_plugins(args: argparse.Namespace) -> int:
         state = "on by default" if cls.enabled_by_default else "off by default"
         where = " (in the void kernel)" if cls.kernel_gate else ""
         roles = (["base model, refitted by diagnose"] if cls.diagnosis.baseline else
-                 ["a diagnose candidate"] if is_candidate(cls) else [])
+                 [("a diagnose candidate" if cls.mechanism_name() == name else
+                   f"a diagnose candidate, a form of {cls.mechanism_name()}")] if is_candidate(cls) else [])
         roles += ["synth can conceal it"] if name in hidden else []
         role = f"; {', '.join(roles)}" if roles else ""
         print(f"{name}  [{registry.origins[name]}, {state}{role}]{where}\n    {cls.summary}\n    source: {cls.source}")

@@ -64,3 +64,11 @@ def test_a_mechanism_that_is_not_a_name_is_refused(bad):
         name, summary, source, mechanism = "bad_form", "x", "y", bad
 
     assert any("mechanism" in p for p in check_rule_set(Bad).problems)
+
+
+def test_caveflow_plugins_says_whose_form_it_is(capsys):
+    from caveflow.core.cli import main as caveflow
+
+    assert caveflow(["plugins"]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("fines_entry "))
+    assert "a diagnose candidate, a form of fines_migration" in line

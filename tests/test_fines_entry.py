@@ -72,3 +72,11 @@ def test_caveflow_plugins_says_whose_form_it_is(capsys):
     assert caveflow(["plugins"]) == 0
     line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("fines_entry "))
     assert "a diagnose candidate, a form of fines_migration" in line
+
+
+def test_the_report_names_the_form_beside_the_mechanism():
+    from caveflow.core.reporting.diagnose_report import _verdict
+
+    assert _verdict({"verdict": "fines_migration", "verdict_rule": "fines_entry"}) == "fines_migration (as fines_entry)"
+    assert _verdict({"verdict": "fines_migration", "verdict_rule": "fines_migration"}) == "fines_migration"
+    assert _verdict({"verdict": "unexplained", "verdict_rule": None}) == "unexplained"

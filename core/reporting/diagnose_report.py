@@ -82,6 +82,12 @@ def _maps(d: Diagnosis) -> str:
     return "".join(out)
 
 
+def _verdict(r: dict) -> str:
+    """diagnosis.json's verdict, with the form fitted when it is not the mechanism's own rule."""
+    form = r.get("verdict_rule")
+    return f"{r['verdict']} (as {form})" if form and form != r["verdict"] else r["verdict"]
+
+
 def html_report(d: Diagnosis, case_name: str) -> str:
     r = d.report
     cands = pd.DataFrame([{"mechanism": e["mechanism"], "rule": e["rule"], "selected": "yes" if e["selected"] else "",
@@ -116,7 +122,7 @@ def html_report(d: Diagnosis, case_name: str) -> str:
                  f"kept as given; their refit ({refit}) has evidence {base['refit_evidence']:.1f}, less than "
                  "the verdict's or than the threshold")
     sections = [
-        ("Verdict", f"<p><b>{html.escape(r['verdict'])}</b></p><p>{html.escape(r['summary'])}</p>"
+        ("Verdict", f"<p><b>{html.escape(_verdict(r))}</b></p><p>{html.escape(r['summary'])}</p>"
                     + "".join(f"<p class='note'>{html.escape(w)}</p>" for w in r["warnings"])),
         ("Where and when the model is out of bounds", table_html(mism) if len(mism) else "<p>nowhere</p>"),
         *([("Unexplained: what was tried", table_html(pd.DataFrame(r["unexplained"]["tried"])))]
@@ -172,8 +178,7 @@ def write_diagnosis(d: Diagnosis, case_name: str, out: Path) -> list[str]:
 
 def print_diagnosis(d: Diagnosis, stream: TextIO) -> None:
     r = d.report
-    form = r.get("verdict_rule")
-    print(f"verdict: {r['verdict']}{f' (as {form})' if form and form != r['verdict'] else ''}", file=stream)
+    print(f"verdict: {_verdict(r)}", file=stream)
     print(r["summary"], file=stream)
     for w in r["warnings"]:
         print(f"warning: {w}", file=stream)

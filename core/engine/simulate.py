@@ -180,16 +180,26 @@ def _tally_shift(d_log, o_log, mass, grade, material, is_dilution, ore_col, cum)
         metal[d] += m * np.float64(grade[o])
         dil_t[d] += m * (1.0 if is_dilution[material[o]] else 0.0)
     drew = tonnes > 0
-    shift_grade = np.full(n_dp, np.nan)
-    shift_dil = np.full(n_dp, np.nan)
     pct = np.empty(n_dp)
     for d in range(n_dp):
         cum[d] += tonnes[d]
         pct[d] = 100 * cum[d] / ore_col[d]
+    shift_grade, shift_dil = _reported(drew, tonnes, metal, dil_t)
+    return drew, tonnes, metal, dil_t, shift_grade, shift_dil, pct
+
+
+@numba.njit(cache=True)
+def _reported(drew, tonnes, metal, dil_t):
+    """Per drawpoint the grade and dilution % a shift reports from its tonnes (t), metal
+    (t x grade) and dilution tonnes (t); NaN where it drew nothing."""
+    n_dp = tonnes.shape[0]
+    shift_grade = np.full(n_dp, np.nan)
+    shift_dil = np.full(n_dp, np.nan)
+    for d in range(n_dp):
         if drew[d]:
             shift_grade[d] = metal[d] / tonnes[d]
             shift_dil[d] = 100 * dil_t[d] / tonnes[d]
-    return drew, tonnes, metal, dil_t, shift_grade, shift_dil, pct
+    return shift_grade, shift_dil
 
 
 def _call(rule: RuleSet, hook: str, *args: Any, timing: dict[str, float] | None = None) -> None:
@@ -384,9 +394,7 @@ def simulate(case: Case, *, seed: int | None = None, registry: Registry | None =
         if reporters:  # rules that alter what a shift's draw reports (metal, dilution tonnes)
             for r in reporters:
                 _call(r, "report_draw", ctx, shift, tonnes, metal, dil_t, pct, timing=timing)
-            safe = np.where(drew, tonnes, 1.0)
-            shift_grade = np.where(drew, metal / safe, np.nan)
-            shift_dil = np.where(drew, 100 * dil_t / safe, np.nan)
+            shift_grade, shift_dil = _reported(drew, tonnes, metal, dil_t)
 
         hung = blocked == 1
         any_hung = hung.any()

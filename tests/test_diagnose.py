@@ -541,6 +541,21 @@ def test_successive_halving_fits_the_better_half_at_the_probes_whole(tmp_path, m
     assert fitted == [("base", 2), ("lateral_dilution", 2)]
 
 
+def test_successive_halving_keeps_one_form_of_each_of_the_better_half_of_the_mechanisms():
+    """The first cut counts mechanisms, not rule sets: two forms of fines migration compete for
+    one place, and the better half of the mechanisms (rounded up) each keep their best form."""
+    from caveflow.core.diagnosis.diagnose import _halve_over_mechanisms
+
+    ranked = [("fines_migration", "fines_migration"), ("fines_entry", "fines_migration"),
+              ("lateral_dilution", "lateral_dilution"), ("cave_direction", "cave_direction"),
+              ("brow_wear", "brow_wear")]
+    assert _halve_over_mechanisms(ranked) == {"fines_migration", "lateral_dilution"}
+    assert _halve_over_mechanisms(ranked[1:]) == {"fines_entry", "lateral_dilution"}
+    assert _halve_over_mechanisms([ranked[2], ranked[1], ranked[0]]) == {"lateral_dilution"}
+    assert _halve_over_mechanisms([("a", "a")]) == {"a"}
+    assert _halve_over_mechanisms([]) == set()
+
+
 def test_a_rule_set_registered_in_this_process_only_is_refused_before_any_replay(small_case):
     """The replays load plugins from the installed entry points; a candidate registered inline
     would be proposed and then be unknown to them, so it is refused at once."""

@@ -384,6 +384,20 @@ def _rejection(short: dict[str, Any], base_short: dict[str, Any], held: dict[str
     return None
 
 
+def _halve_over_mechanisms(ranked: list[tuple[str, str]]) -> set[str]:
+    """Successive halving's first cut, over mechanisms: of the rule sets `ranked` best first
+    as (rule, mechanism), the best form of each of the better half of the mechanisms (half
+    rounded up) is kept to be fitted whole. The diagnosis names a mechanism, so its forms
+    compete for one place: counting each form as an arm of its own would fit a second form of
+    a mechanism already kept before a mechanism not yet tried."""
+    n_keep = math.ceil(len({m for _, m in ranked}) / 2)
+    kept: dict[str, str] = {}
+    for rule, mechanism in ranked:
+        if len(kept) < n_keep and mechanism not in kept:
+            kept[mechanism] = rule
+    return set(kept.values())
+
+
 def _bic(chi2_base: float, chi2: float, k: int, n: int) -> float:
     return (chi2_base - chi2) / 2 - k * math.log(max(n, 2)) / 2
 
@@ -562,10 +576,11 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     # 4. every candidate: its discrete alternatives, then its parameters, by successive
     # halving with realisations as the budget (Karnin, Koren & Somekh 2013; Li et al. 2018's
     # Hyperband): every candidate's alternatives at the probes on K0 = K / 2 realisations (2 at least)
-    # first, then the better half of the candidates by that evidence fitted whole on K. The
-    # first rung's replays are the first K0 of the whole fit's probes (`ReplayMemo`), and
-    # the whole fit does not depend on them, so a candidate kept is fitted to the bit as it
-    # would be alone; one dropped keeps its best probe, replayed on K, and says so
+    # first, then the best form of each of the better half of the mechanisms by that
+    # evidence fitted whole on K (`_halve_over_mechanisms`). The first rung's replays are the
+    # first K0 of the whole fit's probes (`ReplayMemo`), and the whole fit does not depend on
+    # them, so a candidate kept is fitted to the bit as it would be alone; one dropped keeps
+    # its best probe, replayed on K, and says so
     def at_probes(cls, params: list[FitParameter], k: int) -> tuple[list[dict], list[list[float]], np.ndarray, int, int]:
         """Each alternative of `cls` at the same few points spread over the parameters' ranges
         (one point may show no effect; a point on one axis can pick the wrong alternative when
@@ -670,7 +685,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         first.append((cls, params, evidence0, alts[best // len(points)], points[best % len(points)], len(alts)))
     memo.keeping = False
     ranked = sorted(first, key=lambda t: -t[2])
-    kept = {t[0].name for t in ranked[:math.ceil(len(ranked) / 2)]}
+    kept = _halve_over_mechanisms([(t[0].name, t[0].mechanism_name()) for t in ranked])
     cands: list[Candidate] = []
     pending = {}  # the candidates dropped, best first: fitted whole if step 5 would otherwise name none or one of them
     for cls, params, evidence0, alt, point, n_alts in ranked:
@@ -688,7 +703,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             c = Candidate(cls.name, alt, {p.key: v for p, v in zip(params, point, strict=True)}, conf, chi, k,
                           evidence, evaluations=n_alts * len(probes(params)) + 1, mechanism=cls.mechanism_name())
             c.pruned = (f"tried at its probes only (successive halving): its evidence there on {K0} "
-                        f"realisation(s), {evidence0:.1f}, was behind the {len(kept)} best")
+                        f"realisation(s), {evidence0:.1f}, was behind the {len(kept)} best "
+                        f"(one form a mechanism)")
             say(f"candidate {cls.name}: {c.pruned}")
             pending[cls.name] = (cls, params)
         cands.append(c)

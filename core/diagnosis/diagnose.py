@@ -41,6 +41,10 @@ random numbers, so configurations differ by their physics, not their luck):
    log-likelihood gained over the baseline less a BIC penalty, (D_base - D) / 2 - k ln(N) / 2,
    with k the parameters fitted plus one for a discrete choice and N the calibration bins,
    less ln A for the choice among A alternatives (the scope moves tried count among them).
+   By successive halving, every candidate is first tried at its points on half the
+   realisations, and only the best form of each of the better half of the mechanisms is
+   fitted whole (`_halve_over_mechanisms`); the others keep their best point unless step 5
+   needs them fitted.
 5. **Select**: the candidate of highest evidence, if that exceeds `EVIDENCE_MIN` and it
    passes the held-out checks (`_rejection`) on full replays of `HOLDOUT_REALISATIONS`
    realisations (the fit's K and more: the check is a decision, and on K = 4 a weak

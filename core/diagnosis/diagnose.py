@@ -707,8 +707,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             c = Candidate(cls.name, alt, {p.key: v for p, v in zip(params, point, strict=True)}, conf, chi, k,
                           evidence, evaluations=n_alts * len(probes(params)) + 1, mechanism=cls.mechanism_name())
             c.pruned = (f"tried at its probes only (successive halving): its evidence there on {K0} "
-                        f"realisation(s), {evidence0:.1f}, was behind the {len(kept)} best "
-                        f"(one form a mechanism)")
+                        f"realisation(s), {evidence0:.1f}, was behind the {len(kept)} kept (the best form of "
+                        f"each of the better half of the mechanisms)")
             say(f"candidate {cls.name}: {c.pruned}")
             pending[cls.name] = (cls, params)
         cands.append(c)

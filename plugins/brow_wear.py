@@ -22,8 +22,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from caveflow.core.inputs.tables import first_shifts
 from caveflow.core.model.grid import GRANULAR, SOLID
-from caveflow.core.model.openings import square_cells
+from caveflow.core.model.openings import opening_widths, square_cells, widens
 from caveflow.core.plugin.hookspecs import hookimpl
 from caveflow.core.plugin.rules import DiagnosisHints, Parameter, RuleSet
 from caveflow.core.plugin.scope import nearest_drawpoints, scope_option
@@ -62,6 +63,29 @@ class BrowWear(RuleSet):
                 "max_width_m": round(float(rng.uniform(6.0, 9.0)), 1), "scope": chosen}
     reads = ("state",)
     writes = ("state",)
+
+    def replay_key(self, case, n_shifts):
+        """None where no opening in scope can gain a cell in the shifts replayed: then the
+        rule changes nothing. With the draw as scheduled a drawpoint draws at most its
+        scheduled tonnes and half a cell more (what it owes carries over, and a cell is drawn
+        while it owes half of one), so its width stays below w0 + rate x that / 1000 t; an
+        opening gains a cell only when the square of that width takes a cell centre beyond
+        the opening as laid. Otherwise the settings as given."""
+        if case.config["draw_control"]["mode"] != "scheduled":
+            return super().replay_key(case, n_shifts)
+        dps = case.drawpoints
+        schedule = case.schedule if n_shifts is None else first_shifts(case.schedule, n_shifts)
+        tonnes = schedule.groupby("drawpoint")["tonnes"].sum()
+        geom = case.block_model.geometry
+        half_cell_t = 0.5 * float(np.max(case.block_model.mass))
+        w0 = opening_widths(dps, case.config["flow"]["drawpoint_width"], geom.cell_size)
+        cap = self["max_width_m"]
+        for d in np.flatnonzero(self.settings["scope"].drawpoints_of(case, self.name)):
+            drawn_t = float(tonnes.get(dps["id"].iloc[d], 0.0)) + half_cell_t
+            widest = min(w0[d] + self["rate_m_per_kt"] * drawn_t / 1000.0, max(cap, w0[d]))
+            if widens(geom, float(dps["x"].iloc[d]), float(dps["y"].iloc[d]), w0[d], widest):
+                return super().replay_key(case, n_shifts)
+        return None
 
     def setup(self, run) -> None:
         fp = run.footprint

@@ -195,6 +195,18 @@ class LateralDilution(RuleSet):
                                     float(self["grade"])))
         return tuple(pads) or None
 
+    def replay_key(self, case, n_shifts):
+        """The cells the sector takes, not the reach that names them: beyond the grid, the
+        padding (whole cells); in it, the columns within the reach, from which level, of what
+        material and grade. Reaches that take the same cells replay alike."""
+        material = self._material_of(case, case.block_model.materials)
+        if self.settings["sector"] == "outside" and self.settings["polygon"] is None:
+            return (self.name, "outside", self.grid_padding(case))
+        geom = case.block_model.geometry
+        cols = sector_columns(geom, self.settings["side"], self["reach_m"], self.settings["polygon"])
+        return (self.name, "inside", cols.tobytes(), cols.shape, int(round(self["floor_m"] / geom.cell_size[2])),
+                material, float(np.float32(self["grade"])))
+
     def setup(self, run) -> None:
         grid = run.grid
         material = self._material_of(run.case, grid.materials)

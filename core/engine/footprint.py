@@ -21,7 +21,7 @@ import numpy as np
 from ..inputs.case import Case
 from ..model.columns import ore_columns
 from ..model.grid import GridState
-from ..model.openings import opening_cells
+from ..model.openings import opening_cells, opening_widths
 
 
 @dataclass
@@ -45,11 +45,10 @@ class Footprint:
 def build_footprint(case: Case, grid: GridState, dilution_codes: np.ndarray) -> Footprint:
     geom = grid.geometry
     nx, ny, nz = geom.shape
-    dx, dy, dz = geom.cell_size
+    dz = geom.cell_size[2]
     dps = case.drawpoints
     n_dp = len(dps)
-    default_width = case.config["flow"]["drawpoint_width"] or min(dx, dy)
-    widths = dps["width"].to_numpy(float) if "width" in dps else np.full(n_dp, default_width)
+    widths = opening_widths(dps, case.config["flow"]["drawpoint_width"], geom.cell_size)
     xs, ys, zs = (dps[c].to_numpy(float) for c in ("x", "y", "z"))
     cx, cy = geom.centres(0), geom.centres(1)
     level = np.clip(np.round((zs - geom.lower_edge(2)) / dz).astype(np.int64), 0, nz - 1)

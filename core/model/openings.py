@@ -17,6 +17,14 @@ def _span(lower_edge: float, d: float, n_cells: int, position: float, width: flo
     return np.arange(start, start + n)
 
 
+def opening_widths(drawpoints, drawpoint_width: float | None, cell_size) -> np.ndarray:
+    """Each drawpoint's opening width as laid (m): the drawpoints table's `width`, else
+    `flow.drawpoint_width`, else one cell (the smaller of its sides in plan)."""
+    if "width" in drawpoints:
+        return drawpoints["width"].to_numpy(float)
+    return np.full(len(drawpoints), float(drawpoint_width or min(cell_size[0], cell_size[1])))
+
+
 def opening_cells(geom, x: float, y: float, width: float, level: int) -> np.ndarray:
     """Flat indices of the opening of a drawpoint at (x, y) m, `width` m wide, at level k:
     along each axis the round(width / cell) cells (at least one) whose span is centred nearest
@@ -64,3 +72,25 @@ def rectangle_cells(geom, x: float, y: float, length_x: float, width_y: float, l
         jj = np.array([np.clip(int(np.floor((y - geom.lower_edge(1)) / dy)), 0, ny - 1)])
     gi, gj = np.meshgrid(ii, jj, indexing="ij")
     return geom.flat_index(gi.ravel(), gj.ravel(), np.full(gi.size, level))
+
+
+def widens(geom, x: float, y: float, laid_width: float, width: float) -> bool:
+    """Whether the opening of a drawpoint at (x, y) m, laid `laid_width` m wide
+    (`opening_cells`), gains a cell when worn evenly to `width` m (`square_cells`, the union
+    with the opening as laid). Worked along each axis over the grid's cells continued past its
+    sides, so the answer holds on the grid extended there too (a rule's padding); True where
+    the grid's side cut the opening as laid (then it cannot tell)."""
+    tolerance = 1e-6 * min(geom.cell_size[0], geom.cell_size[1])
+    for axis, pos in ((0, x), (1, y)):
+        d, lower, n_cells = geom.cell_size[axis], geom.lower_edge(axis), geom.shape[axis]
+        n = int(max(1, np.floor(laid_width / d + 0.5)))
+        start = int(np.floor((pos - lower) / d - n / 2 + 0.5))
+        if start < 0 or start + n > n_cells:
+            return True
+        near = np.arange(int(np.floor((pos - lower) / d - width / d)) - 1, int(np.ceil((pos - lower) / d + width / d)) + 2)
+        taken = near[np.abs(lower + (near + 0.5) * d - pos) <= 0.5 * width + tolerance]
+        if len(taken) == 0:
+            taken = np.array([int(np.floor((pos - lower) / d))])
+        if taken.min() < start or taken.max() >= start + n:
+            return True
+    return False

@@ -28,7 +28,8 @@ contract test runs it over every registered rule set.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable, Mapping
+import json
+from collections.abc import Callable, Hashable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -191,6 +192,18 @@ class RuleSet:
         if name in self.values:
             return self.values[name]
         return self.settings[name]
+
+    def replay_key(self, case, n_shifts: int | None) -> Hashable | None:
+        """What this rule with these settings does to a replay of `case`'s first `n_shifts`
+        shifts (all of them for None), as a key: settings with equal keys replay alike, bit
+        for bit (every draw, so grades, dilution and tonnes), and `caveflow diagnose`
+        replays one of them for all. None: the rule changes nothing in those shifts (the
+        replay is the case's without it). The default is the settings as given. A rule whose
+        effect the grid resolves coarser than its settings (a reach taken in whole columns)
+        overrides it; a key that merges settings which replay differently makes the
+        diagnosis wrong, so when in doubt keep the default."""
+        return (self.name, json.dumps({"values": self.values, "options": self.option_values}, sort_keys=True,
+                                      default=repr))
 
     def kernel_params(self) -> np.ndarray:
         """Parameter values in declared order, as passed to the kernel gate."""

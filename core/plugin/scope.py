@@ -83,16 +83,21 @@ class Scope:
 
     def drawpoints(self, run: RunContext, rule: str = "") -> np.ndarray:
         """Mask over the run's drawpoints (index-aligned with `run.footprint.ids`)."""
-        ids = run.footprint.ids
+        return self.drawpoints_of(run.case, rule)
+
+    def drawpoints_of(self, case, rule: str = "") -> np.ndarray:
+        """Mask over `case`'s drawpoints, in the order of its drawpoints table (a run's
+        footprint keeps that order)."""
+        dps = case.drawpoints
+        ids = [str(i) for i in dps["id"]]
         if self.kind == "all":
             return np.ones(len(ids), bool)
         if self.kind == "drawpoints":
             unknown = sorted(set(self.names) - set(ids))
             if unknown:
-                raise CaseError(run.case.path, f"rule '{rule}': scope names unknown drawpoint(s) {unknown}",
+                raise CaseError(case.path, f"rule '{rule}': scope names unknown drawpoint(s) {unknown}",
                                 column=f"rules.{rule}.scope")
             return np.isin(np.array(ids, dtype=object), np.array(self.names, dtype=object))
-        dps = run.case.drawpoints
         return points_in_polygon(dps["x"].to_numpy(float), dps["y"].to_numpy(float), self.polygon)
 
     def columns(self, run: RunContext, rule: str = "") -> np.ndarray:

@@ -439,7 +439,7 @@ def test_probe_points_spread_over_every_parameter():
     assert all((pts[:, d] < mid[d]).any() and (pts[:, d] > mid[d]).any() for d in range(3))
 
 
-def test_refine_scope_takes_the_best_single_move_while_it_gains(monkeypatch):
+def test_refine_scope_takes_the_best_single_move_while_it_gains():
     """`refine_scope` on a 4 x 3 grid, against a deviance that counts the drawpoints a scope
     gets wrong against a true {D10, D11, D20, D21} (10 a drawpoint): from {D00, D10} it adds
     or removes one drawpoint a round, the best move each time, and stops where no move gains
@@ -452,25 +452,24 @@ def test_refine_scope_takes_the_best_single_move_while_it_gains(monkeypatch):
     truth = {"D10", "D11", "D20", "D21"}
     seen = []
 
-    def replay(path, seed, K, confs, executor, n_shifts):  # a configuration stands for its ensemble
-        seen.extend(confs)
-        return list(confs)
-
     def deviance(conf):
         (scope,) = [json.loads(kv.split("=", 1)[1]) for kv in conf if kv.startswith("rules.bw.scope=")]
         return 10.0 * len(truth.symmetric_difference(scope))
 
-    monkeypatch.setattr(dg, "run_ensembles", replay)
+    def deviances(confs):  # 4 realisations a configuration, each replayed
+        seen.extend(confs)
+        return [deviance(c) for c in confs], 4 * len(confs)
+
     params = ("rules.bw.rate=2.0",)
     start = {"scope": ["D00", "D10"]}
     chosen, chi, tried, runs = dg.refine_scope("bw", start, deviance(dg._option_overrides("bw", start) + params),
-                                               params, dps, deviance, ("case", 1, 4, None, 50), lambda _m: None)
+                                               params, dps, deviances, lambda _m: None)
     rounds = min(dg.SCOPE_ROUNDS, 4)  # three additions and one removal reach the truth
     assert chi == 10.0 * max(0, 4 - rounds) and set(chosen["scope"]) <= truth | {"D00"}
     assert tried == len(seen) and runs == 4 * tried and all(c[-1] == params[0] for c in seen)
     if dg.SCOPE_ROUNDS >= 4:
         assert chosen["scope"] == sorted(truth)
-    assert dg.refine_scope("bw", {"side": "west"}, 5.0, params, dps, deviance, ("case", 1, 4, None, 50),
+    assert dg.refine_scope("bw", {"side": "west"}, 5.0, params, dps, deviances,
                            lambda _m: None) == ({"side": "west"}, 5.0, 0, 0)
 
 

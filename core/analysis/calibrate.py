@@ -33,7 +33,7 @@ did not see.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -43,6 +43,9 @@ from .compare import _rmse, align, measured_scales, misfit
 from .drawn import with_scheduled_tonnes
 from .ensemble import Ensemble, run_ensembles
 from .executor import Executor, SerialExecutor
+
+if TYPE_CHECKING:
+    from .alike import AlikeReplays
 
 
 @dataclass(frozen=True)
@@ -233,7 +236,7 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
            objective, *, n_shifts: int | None = None, base_overrides: tuple[str, ...] = (),
            max_evaluations: int = 60, popsize: int | None = None, start: list[float] | None = None,
            sigma: float = 0.3, smooth: bool = False, polish_evaluations: int = 0, polish_min_gain: float = 0.0,
-           reselect: int = 0, reselect_realisations: int = 0,
+           reselect: int = 0, reselect_realisations: int = 0, alike: AlikeReplays | None = None,
            log=None) -> tuple[list[float], float, list[dict[str, Any]]]:
     """Minimise `objective(ensemble)` over `params` (see the module docstring for the
     search), each candidate an ensemble of `realisations` replays of the first `n_shifts`
@@ -250,7 +253,10 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
     `polish_min_gain`. With `reselect` (2 or more) and `reselect_realisations`, the values
     returned are chosen among the `reselect` best configurations evaluated (and the values
     found) by their objective on that many fresh realisations (`reselect_elite`); the
-    objective returned is still the one on the search's own realisations."""
+    objective returned is still the one on the search's own realisations. With `alike` (the
+    same case, seed, shifts, executor and objective), a configuration that replays as one
+    evaluated before is not replayed again (`alike.AlikeReplays`): the same search, the
+    history's `realisations` 0 for it."""
     import cma
 
     cache: dict[tuple[str, ...], float] = {}
@@ -261,13 +267,18 @@ def search(case_path: str, seed: int, realisations: int, executor: Executor, par
         confs = [tuple(base_overrides) + overrides_for(params, c) for c in candidates]
         todo = list(dict.fromkeys(c for c in confs if c not in cache))
         if todo:
-            for conf, ens in zip(todo, run_ensembles(case_path, seed, realisations, list(todo), executor, n_shifts),
-                                 strict=True):
-                cache[conf] = float(objective(ens))
-                history.append({"overrides": list(conf[len(base_overrides):]), "objective": cache[conf],
-                                "realisations": realisations})
+            if alike is not None:
+                done = alike.evaluate(todo, realisations)
+            else:
+                ensembles = run_ensembles(case_path, seed, realisations, list(todo), executor, n_shifts)
+                done = [(float(objective(ens)), True) for ens in ensembles]
+            for conf, (value, replayed) in zip(todo, done, strict=True):
+                cache[conf] = value
+                history.append({"overrides": list(conf[len(base_overrides):]), "objective": value,
+                                "realisations": realisations if replayed else 0})
                 if log:
-                    log(f"  {' '.join(conf[len(base_overrides):])}: {cache[conf]:.4f}")
+                    log(f"  {' '.join(conf[len(base_overrides):])}: {value:.4f}"
+                        + ("" if replayed else " (replays as one before)"))
         return [cache[c] for c in confs]
 
     evaluate([start])

@@ -91,6 +91,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ..analysis.alike import AlikeReplays, ReplayKey
 from ..analysis.calibrate import (
     FitParameter,
     Split,
@@ -291,23 +292,22 @@ def scope_moves(scope: list[str], drawpoints: pd.DataFrame) -> list[list[str]]:
 
 
 def refine_scope(mechanism: str, chosen: dict[str, Any], chi: float, values: tuple[str, ...],
-                 drawpoints: pd.DataFrame, deviance: Callable[[Ensemble], float], replay: tuple,
+                 drawpoints: pd.DataFrame, deviances: Callable[[list[tuple[str, ...]]], tuple[list[float], int]],
                  say: Callable[[str], None]) -> tuple[dict[str, Any], float, int, int]:
     """Refine `chosen`'s scope list by single moves (`scope_moves`), its parameters held at
     the overrides `values`, while the best move lowers the calibration deviance `chi` by more
-    than `SCOPE_MIN_GAIN`, at most `SCOPE_ROUNDS` times. `replay` is (case path, seed,
-    realisations, executor, shifts replayed). Returns the options, their deviance, the moves
-    tried (they count among the choices the evidence pays for) and the replays run. Options
-    without a scope list come back as they are."""
-    path, seed, K, executor, n_fit = replay
+    than `SCOPE_MIN_GAIN`, at most `SCOPE_ROUNDS` times. `deviances(configurations)` gives
+    their calibration deviances and the replays it ran. Returns the options, their deviance,
+    the moves tried (they count among the choices the evidence pays for) and the replays
+    run. Options without a scope list come back as they are."""
     tried = runs = 0
     for _ in range(SCOPE_ROUNDS if isinstance(chosen.get("scope"), list) else 0):
         moves = scope_moves(chosen["scope"], drawpoints)
         if not moves:
             break
         confs = [_option_overrides(mechanism, {**chosen, "scope": m}) + values for m in moves]
-        chis = [deviance(e) for e in run_ensembles(path, seed, K, confs, executor, n_fit)]
-        tried, runs = tried + len(moves), runs + K * len(moves)
+        chis, n = deviances(confs)
+        tried, runs = tried + len(moves), runs + n
         if min(chis) >= chi - SCOPE_MIN_GAIN:
             break
         i = int(np.argmin(chis))
@@ -557,17 +557,28 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     # candidates get (started from the case's values alone, on recordings made with an arching
     # threshold of 7 for a case that says 4, it explained less than fines migration did)
     base_start = [p.value for p in base_params]
+    # the fits' replays (the first n_fit shifts, deviance chi2_cal): a configuration that
+    # replays as one replayed before, bit for bit (`RuleSet.replay_key`: a reach that takes
+    # the same columns, a wear rate that widens no opening), takes its deviance unreplayed.
+    # The successive halving's first rung keeps its replays in `memo` for the whole fits
+    memo = ReplayMemo(executor)
+    alike = AlikeReplays(path, seed, memo, n_fit, chi2_cal, ReplayKey(case, registry, n_fit))
+
+    def deviances(confs: list[tuple[str, ...]], k: int) -> tuple[list[float], int]:
+        """The calibration deviance of each configuration on k realisations, and the replays run."""
+        done = alike.evaluate(confs, k)
+        return [v for v, _ in done], k * sum(replayed for _, replayed in done)
+
     if base_params:
         base_probes = probes(base_params)
-        chis = [chi2_cal(e) for e in run_ensembles(path, seed, K, [overrides_for(base_params, v) for v in base_probes],
-                                                   executor, n_fit)]
-        runs += K * len(base_probes)
+        chis, n = deviances([overrides_for(base_params, v) for v in base_probes], K)
+        runs += n
         if min(chis) < chi_base:
             base_start = base_probes[int(np.argmin(chis))]
-    fitted, chi_fit, hist = search(path, seed, K, executor, base_params, chi2_cal, n_shifts=n_fit, start=base_start,
+    fitted, chi_fit, hist = search(path, seed, K, memo, base_params, chi2_cal, n_shifts=n_fit, start=base_start,
                                    max_evaluations=max_evaluations, smooth=SMOOTH, polish_evaluations=max_evaluations,
                                    polish_min_gain=POLISH_MIN_GAIN, reselect=reselect, reselect_realisations=2 * K,
-                                   log=say)
+                                   alike=alike, log=say)
     runs += sum(h["realisations"] for h in hist)
     # miscalibration is an explanation like the mechanisms, on the same footing: its
     # evidence is the refit's gain over the case as given (on which the mechanisms are fitted)
@@ -592,22 +603,24 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         caved south fitted best caving east), then those the rule proposes from the first
         (`RuleSet.diagnosis_alternatives`, last in the list), on `k` realisations:
         (alternatives, probes, deviance by alternative and probe, how many the rule proposed,
-        replays asked for)."""
+        replays run)."""
         alts, points = alternatives(cls, scopes), probes(params)
+        runs = 0
 
-        def deviances(some: list[dict]) -> np.ndarray:
-            confs = [_option_overrides(cls.name, a) + overrides_for(params, v) for a in some for v in points]
-            return np.array([chi2_cal(e) for e in run_ensembles(path, seed, k, confs, memo, n_fit)]).reshape(
-                len(some), len(points))
+        def at_points(some: list[dict]) -> np.ndarray:
+            nonlocal runs
+            chis, n = deviances([_option_overrides(cls.name, a) + overrides_for(params, v) for a in some for v in points], k)
+            runs += n
+            return np.array(chis).reshape(len(some), len(points))
 
-        by_alt = deviances(alts)
+        by_alt = at_points(alts)
         order = np.argsort(by_alt.min(axis=1), kind="stable")
         more = [a for a in cls.diagnosis_alternatives([(alts[i], float(by_alt[i].min())) for i in order])
                 if a not in alts]
         if more:
-            by_alt = np.vstack([by_alt, deviances(more)])
+            by_alt = np.vstack([by_alt, at_points(more)])
             alts = alts + more
-        return alts, points, by_alt, len(more), k * len(alts) * len(points)
+        return alts, points, by_alt, len(more), runs
 
     def fit_candidate(cls, params: list[FitParameter]) -> tuple[Candidate, int]:
         """Step 4 for rule set `cls`: its alternatives at the probes, the best `fit_top`
@@ -630,7 +643,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             # (the located ones are those out of bounds, the mechanism's edge often is not),
             # at the probe values, then its parameters fitted on that scope
             chosen, chosen_chi, tried, n_runs = refine_scope(cls.name, chosen, chosen_chi, overrides_for(params, start),
-                                                             dps, chi2_cal, (path, seed, K, memo, n_fit), say)
+                                                             dps, lambda confs: deviances(confs, K), say)
             n_choices, evals, runs = n_choices + tried, evals + tried, runs + n_runs
             say(f"candidate {cls.name}: {len(alts)} alternative(s); fitting {chosen or 'defaults'}: "
                 f"{', '.join(p.key.split('.')[-1] for p in params)}")
@@ -640,13 +653,13 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
                                     max_evaluations=budget, start=start, sigma=cls.diagnosis.step,
                                     smooth=SMOOTH, polish_evaluations=budget,
                                     polish_min_gain=POLISH_MIN_GAIN, reselect=reselect,
-                                    reselect_realisations=2 * K, log=say)
+                                    reselect_realisations=2 * K, alike=alike, log=say)
             runs += sum(e["realisations"] for e in h)
             evals += len(h)
             # 4c. and refined again at the fitted values: the probe's rate and width are not
             # the fit's, and a scope right for one is not for the other
             chosen, chi, tried, n_runs = refine_scope(cls.name, chosen, chi, overrides_for(params, values),
-                                                      dps, chi2_cal, (path, seed, K, memo, n_fit), say)
+                                                      dps, lambda confs: deviances(confs, K), say)
             n_choices, evals, runs = n_choices + tried, evals + tried, runs + n_runs
             fits.append((chi, chosen, values))
         # the better fit on 2K fresh realisations: on the fit's own K, each fit's deviance is
@@ -667,14 +680,12 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
                       mechanism=cls.mechanism_name())
         return c, runs
 
-    memo = ReplayMemo(executor)
     # at least two realisations: on one, a probe's deviance is the luck of a single walk, and
     # the mechanism at work can rank below one that is not
     K0 = min(K, max(2, K // 2))
     memo.keeping = True
-    (base0,) = run_ensembles(path, seed, K0, [()], memo, n_fit)
-    chi_base0 = chi2_cal(base0)
-    runs += K0
+    (chi_base0,), n = deviances([()], K0)
+    runs += n
     first = []  # (rule set, its parameters, evidence at the probes on K0, best alternative, best probe, alternatives)
     for cls in candidate_rules(case, registry):
         params = fit_parameters(cls, case)
@@ -700,9 +711,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
             runs += n
         else:
             conf = _option_overrides(cls.name, alt) + overrides_for(params, point)
-            (ens,) = run_ensembles(path, seed, K, [conf], memo, n_fit)
-            runs += K
-            chi = float(chi2_cal(ens))
+            (chi,), n = deviances([conf], K)
+            runs += n
             evidence, k = _candidate_evidence(chi_base, chi, len(params), n_alts, n_cal)
             c = Candidate(cls.name, alt, {p.key: v for p, v in zip(params, point, strict=True)}, conf, chi, k,
                           evidence, evaluations=n_alts * len(probes(params)) + 1, mechanism=cls.mechanism_name())

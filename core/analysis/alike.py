@@ -51,8 +51,7 @@ class ReplayKey:
 class AlikeReplays:
     """`objective` of the ensembles of configurations of the case at `case_path` (the first
     `n_shifts` shifts, the case's `seed`), one replay of K realisations per `key` and K: a
-    configuration whose key was replayed on K before takes that value. `known(key, k, v)`
-    records a value replayed elsewhere (the baseline's)."""
+    configuration whose key was replayed on K before takes that value."""
 
     def __init__(self, case_path: str, seed: int, executor: Executor, n_shifts: int | None,
                  objective: Callable[[Any], float], key: Callable[[tuple[str, ...]], Hashable]) -> None:
@@ -60,9 +59,6 @@ class AlikeReplays:
         self.objective, self.key = objective, key
         self.values: dict[tuple[Hashable, int], float] = {}
         self.alike = 0  # configurations served without a replay
-
-    def known(self, overrides: tuple[str, ...], k: int, value: float) -> None:
-        self.values[(self.key(overrides), k)] = float(value)
 
     def evaluate(self, configurations: list[tuple[str, ...]], k: int) -> list[tuple[float, bool]]:
         """(value, whether it was replayed here) per configuration, in order; configurations

@@ -77,20 +77,20 @@ def rectangle_cells(geom, x: float, y: float, length_x: float, width_y: float, l
 def widens(geom, x: float, y: float, laid_width: float, width: float) -> bool:
     """Whether the opening of a drawpoint at (x, y) m, laid `laid_width` m wide
     (`opening_cells`), gains a cell when worn evenly to `width` m (`square_cells`, the union
-    with the opening as laid). Worked along each axis over the grid's cells continued past its
-    sides, so the answer holds on the grid extended there too (a rule's padding); True where
-    the grid's side cut the opening as laid (then it cannot tell)."""
+    with the opening as laid). The square's cells are counted over the grid continued past
+    its sides, so the answer holds on the grid extended there too (a rule's padding); True
+    where the opening as laid touches a side of the grid (then it cannot tell)."""
     tolerance = 1e-6 * min(geom.cell_size[0], geom.cell_size[1])
     for axis, pos in ((0, x), (1, y)):
         d, lower, n_cells = geom.cell_size[axis], geom.lower_edge(axis), geom.shape[axis]
-        n = int(max(1, np.floor(laid_width / d + 0.5)))
-        start = int(np.floor((pos - lower) / d - n / 2 + 0.5))
-        if start < 0 or start + n > n_cells:
+        laid = _span(lower, d, n_cells, pos, laid_width)
+        if laid[0] == 0 or laid[-1] == n_cells - 1:
             return True
-        near = np.arange(int(np.floor((pos - lower) / d - width / d)) - 1, int(np.ceil((pos - lower) / d + width / d)) + 2)
+        c = (pos - lower) / d
+        near = np.arange(int(np.floor(c - width / d)) - 1, int(np.ceil(c + width / d)) + 2)
         taken = near[np.abs(lower + (near + 0.5) * d - pos) <= 0.5 * width + tolerance]
-        if len(taken) == 0:
-            taken = np.array([int(np.floor((pos - lower) / d))])
-        if taken.min() < start or taken.max() >= start + n:
+        if len(taken) == 0:  # narrower than a cell: the cell under the drawpoint
+            taken = np.array([int(np.floor(c))])
+        if taken.min() < laid[0] or taken.max() > laid[-1]:
             return True
     return False

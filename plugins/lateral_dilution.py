@@ -199,9 +199,9 @@ class LateralDilution(RuleSet):
         """The cells the sector takes, not the reach that names them: beyond the grid, the
         padding (whole cells); in it, the columns within the reach, from which level, of what
         material and grade. Reaches that take the same cells replay alike."""
-        material = self._material_of(case, case.block_model.materials)
         if self.settings["sector"] == "outside" and self.settings["polygon"] is None:
-            return (self.name, "outside", self.grid_padding(case))
+            return (self.name, "outside", self.grid_padding(case))  # the padding names its material
+        material = self._material_of(case, case.block_model.materials)
         geom = case.block_model.geometry
         cols = sector_columns(geom, self.settings["side"], self["reach_m"], self.settings["polygon"])
         return (self.name, "inside", cols.tobytes(), cols.shape, int(round(self["floor_m"] / geom.cell_size[2])),

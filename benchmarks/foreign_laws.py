@@ -50,6 +50,7 @@ from caveflow.core.diagnosis.proving import (
     HOLDOUT_MIN,
     Trial,
     _gap,
+    candidate_rows,
     held_out_errors,
 )
 from caveflow.core.diagnosis.synth import TRUTH_SEED, Sampling, sample_recordings
@@ -299,7 +300,6 @@ def run_foreign_trial(law: str, seed: int, folder: Path, executor: Executor, *, 
         holdout={"grade_rmse": g, "dilution_rmse": dl},
         evidence={e["rule"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),
         wall_s=round(time.perf_counter() - t0, 1), seed=seed, warnings=list(r["warnings"]),
-        candidates=[{k: e.get(k) for k in ("mechanism", "rule", "options", "parameters", "evidence", "misfit_holdout", "pruned")}
-                    for e in r["explanations"]],
-        holdout_misfit_baseline=r["holdout_misfit_baseline"])
+        candidates=candidate_rows(r), holdout_misfit_baseline=r["holdout_misfit_baseline"],
+        confirmed=r.get("verdict_confirmed"))
     return trial

@@ -252,19 +252,46 @@ class Deviance:
         (indices, repeats allowed: a bootstrap resample), as if it had been built of them."""
         out = {}
         for (metric, _col, _keys, m, groups, var, noise), real in zip(self.parts, values, strict=True):
-            if pick is not None:
-                real = real[pick]
-            k = real.shape[0]
-            finite = np.isfinite(real)
-            present = finite.sum(axis=0)
-            keep = present >= 2
-            mean = np.where(finite, real, 0.0).sum(axis=0)[keep] / present[keep]
-            e = m[keep] - mean
-            g = groups[keep]
-            n = np.bincount(g, minlength=len(var))
-            s = np.bincount(g, weights=e, minlength=len(var))
-            used = n > 0
-            resid = s[used] / n[used]
-            sigma2 = var[used] * (1 + 1 / k) + noise / n[used]
-            out[metric] = float(np.sum(resid ** 2 / sigma2))
+            out[metric] = _chi2(m, real if pick is None else real[pick], groups, var, noise)
         return out
+
+    def held_out_power(self, baseline: Ensemble, model: Ensemble, min_gain: float) -> float:
+        """How often these rows could confirm `model` against `baseline` if `model` were right:
+        the share of `model`'s realisations on which, each taken as the recordings (its values
+        at the recorded rows it drew), `model`'s other realisations score a deviance lower than
+        `baseline`'s by more than `min_gain`, on these bins and this scale. Near 0 where the two
+        predict nearly the same values on these rows: then no recordings there could tell them
+        apart (docs/diagnosis.md, the held-out check)."""
+        vb, vm = self.values(baseline), self.values(model)
+        k = vm[0].shape[0] if vm else 0
+        if k < 3:
+            return float("nan")
+        wins = 0
+        for r in range(k):
+            others = np.arange(k) != r
+            gain = 0.0
+            for (_metric, _col, _keys, _m, groups, var, noise), b, a in zip(self.parts, vb, vm, strict=True):
+                y = a[r]
+                gain += _chi2(y, b, groups, var, noise) - _chi2(y, a[others], groups, var, noise)
+            wins += gain > min_gain
+        return wins / k
+
+
+def _chi2(m: np.ndarray, real: np.ndarray, groups: np.ndarray, var: np.ndarray, noise: float) -> float:
+    """The chi-square of measured values `m` (NaN: not measured) against the realisations
+    `real` (k, rows; NaN where one did not draw) over the bins `groups` of the rows, with the
+    bins' model variance `var` and the measurement noise `noise` (Deviance's scale): rows
+    two or more realisations drew count."""
+    k = real.shape[0]
+    finite = np.isfinite(real)
+    present = finite.sum(axis=0)
+    keep = (present >= 2) & np.isfinite(m)
+    mean = np.where(finite, real, 0.0).sum(axis=0)[keep] / present[keep]
+    e = m[keep] - mean
+    g = groups[keep]
+    n = np.bincount(g, minlength=len(var))
+    s = np.bincount(g, weights=e, minlength=len(var))
+    used = n > 0
+    resid = s[used] / n[used]
+    sigma2 = var[used] * (1 + 1 / k) + noise / n[used]
+    return float(np.sum(resid ** 2 / sigma2))

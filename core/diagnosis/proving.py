@@ -102,6 +102,9 @@ class Trial:
     # mechanism's own rule (`RuleSet.mechanism`)
     concealed_rule: str | None = None
     eval_realisations: int = EVAL_REALISATIONS  # realisations a model's held-out errors were measured on
+    # False where the verdict was named on the calibration shifts alone (diagnosis.json's
+    # verdict_confirmed: the held-out shifts could not test it); None for none / unexplained
+    confirmed: bool | None = None
 
     @property
     def detectable(self) -> bool:
@@ -238,9 +241,8 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
                  "dilution_rmse": {"baseline": dl["before"], "fitted": dl["after"], "true": floor.get("dilution_rmse")}},
         evidence={e["rule"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),
         wall_s=round(time.perf_counter() - t0, 1), seed=seed, warnings=list(r["warnings"]),
-        candidates=[{k: e.get(k) for k in ("mechanism", "rule", "options", "parameters", "evidence", "misfit_holdout", "pruned")}
-                    for e in r["explanations"]],
-        holdout_misfit_baseline=r["holdout_misfit_baseline"])
+        candidates=candidate_rows(r), holdout_misfit_baseline=r["holdout_misfit_baseline"],
+        confirmed=r.get("verdict_confirmed"))
 
 
 def confusion(trials: list[Trial], classes: tuple[str, ...] | None = None) -> pd.DataFrame:
@@ -259,6 +261,13 @@ def markdown(matrix: pd.DataFrame) -> str:
     for name, row in matrix.iterrows():
         lines.append(f"| {name} | " + " | ".join(f"**{v}**" if c == name else str(v) for c, v in row.items()) + " |")
     return "\n".join(lines)
+
+
+def candidate_rows(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """What a trial keeps of each candidate of a diagnosis's report: why a verdict fell as it did."""
+    keys = ("mechanism", "rule", "options", "parameters", "evidence", "misfit_holdout", "holdout_power", "rejected",
+            "pruned")
+    return [{k: e.get(k) for k in keys} for e in report["explanations"]]
 
 
 def trial_record(t: Trial) -> dict[str, Any]:

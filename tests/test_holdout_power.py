@@ -55,6 +55,8 @@ def test_power_is_high_where_the_held_out_rows_separate_the_models_and_low_where
     # another draw of the baseline's own law, as a model: nothing on these rows tells them
     # apart, whatever the mine recorded
     assert dev.held_out_power(base, _ensemble(rng, 0.0), HOLDOUT_MIN) < POWER_MIN
+    # the baseline as its own model: every stand-in recording is scored alike by both
+    assert dev.held_out_power(base, base, HOLDOUT_MIN) == 0.0
     # the same lift at a drawpoint these rows do not hold is as untestable
     held = rec[rec["drawpoint"] != "A"]
     assert _deviance(base, held).held_out_power(base, _ensemble(rng, 0.15), HOLDOUT_MIN) < POWER_MIN

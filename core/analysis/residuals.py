@@ -259,11 +259,14 @@ class Deviance:
         """How often these rows could confirm `model` against `baseline` if `model` were right:
         the share of `model`'s realisations on which, each taken as the recordings (its values
         at the recorded rows it drew), `model`'s other realisations score a deviance lower than
-        `baseline`'s by more than `min_gain`, on these bins and this scale. Near 0 where the two
-        predict nearly the same values on these rows: then no recordings there could tell them
-        apart (docs/diagnosis.md, the held-out check)."""
+        `baseline`'s other realisations by more than `min_gain`, on these bins and this scale.
+        Near 0 where the two predict nearly the same values on these rows: then no recordings
+        there could tell them apart (docs/diagnosis.md, the held-out check). The two ensembles
+        share their random streams realisation by realisation (common random numbers), so the
+        baseline's realisation of the same stream is left out with the model's: it would
+        stand closer to the stand-in recordings than any mine's baseline replay does."""
         vb, vm = self.values(baseline), self.values(model)
-        k = vm[0].shape[0] if vm else 0
+        k = min(vm[0].shape[0], vb[0].shape[0]) if vm else 0
         if k < 3:
             return float("nan")
         wins = 0
@@ -272,7 +275,7 @@ class Deviance:
             gain = 0.0
             for (_metric, _col, _keys, _m, groups, var, noise), b, a in zip(self.parts, vb, vm, strict=True):
                 y = a[r]
-                gain += _chi2(y, b, groups, var, noise) - _chi2(y, a[others], groups, var, noise)
+                gain += _chi2(y, b[:k][others], groups, var, noise) - _chi2(y, a[:k][others], groups, var, noise)
             wins += gain > min_gain
         return wins / k
 

@@ -85,7 +85,9 @@ def _maps(d: Diagnosis) -> str:
 def _verdict(r: dict) -> str:
     """diagnosis.json's verdict, with the form fitted when it is not the mechanism's own rule."""
     form = r.get("verdict_rule")
-    return f"{r['verdict']} (as {form})" if form and form != r["verdict"] else r["verdict"]
+    text = f"{r['verdict']} (as {form})" if form and form != r["verdict"] else r["verdict"]
+    # named on the calibration shifts alone: the held-out shifts could not test it
+    return text + ", unconfirmed" if r.get("verdict_confirmed") is False else text
 
 
 def html_report(d: Diagnosis, case_name: str) -> str:

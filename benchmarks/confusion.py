@@ -74,8 +74,6 @@ def summarise(trials) -> dict:
             (g := t.gap_closed_deviance_by_metric.get(m)) is not None
             and g + (t.gap_closed_se.get(m) or 0.0) < BAR for m in BAR_METRICS)]
         per[cls] = {"correct": sum(t.correct for t in ts), "of": len(ts),
-                    # of them named on the calibration shifts alone (the held-out shifts could not test them)
-                    "correct_unconfirmed": sum(t.correct and t.confirmed is False for t in ts),
                     "located_overlap": f"{sum(ov)} of {len(ov)}" if ov else None,
                     "median_gap_closed_grade": float(np.median(g)) if g else None,
                     "median_gap_closed_dilution": float(np.median(d)) if d else None,
@@ -143,9 +141,7 @@ def main() -> None:
                     if a.records:
                         with a.records.open("a") as f:
                             f.write(json.dumps(trial_record(trial), default=str) + "\n")
-                    print(f"{cls} seed {seed}: verdict {trial.verdict}"
-                          f"{' (unconfirmed)' if trial.confirmed is False else ''} ({trial.wall_s:.0f} s)",
-                          file=sys.stderr)
+                    print(f"{cls} seed {seed}: verdict {trial.verdict} ({trial.wall_s:.0f} s)", file=sys.stderr)
     finally:
         ex.close()
     out = summarise(trials)

@@ -75,7 +75,6 @@ def summarise(records: list[dict]) -> dict:
                 verdicts[r["verdict"]] = verdicts.get(r["verdict"], 0) + 1
             winnable = [r for r in rs if r["concealed"] != "none" and truth_opens_holdout_gap(r)]
             table[name] = {"right": f"{len(right)} of {len(rs)}", "verdicts": verdicts,
-                           "right_unconfirmed": sum(r.get("confirmed") is False for r in right),
                            "right_where_the_truth_opens_the_holdout_gap":
                                f"{sum(r['correct'] for r in winnable)} of {len(winnable)}",
                            "half_gap_closed_grade_and_dilution": f"{len(half)} of {len(right)}",
@@ -85,8 +84,6 @@ def summarise(records: list[dict]) -> dict:
     mech = [r for r in records if r["concealed"] != "none"]
     if mech:
         out["right_over_the_mechanisms"] = f"{sum(r['correct'] for r in mech)} of {len(mech)}"
-        # of them named on the calibration shifts alone (the held-out shifts could not test them)
-        out["right_unconfirmed"] = sum(bool(r["correct"]) and r.get("confirmed") is False for r in mech)
         winnable = [r for r in mech if truth_opens_holdout_gap(r)]
         out["right_where_the_truth_opens_the_holdout_gap"] = f"{sum(r['correct'] for r in winnable)} of {len(winnable)}"
     noise = [r for r in records if r["concealed"] == "none"]
@@ -127,7 +124,7 @@ def main() -> None:
             if a.records:
                 with a.records.open("a") as fh:
                     fh.write(json.dumps(r, default=str) + "\n")
-            print(f"{r['law']} seed {r['seed']}{' (base off)' if r['base_off'] else ''}: verdict {r['verdict']}{' (unconfirmed)' if r.get('confirmed') is False else ''} "
+            print(f"{r['law']} seed {r['seed']}{' (base off)' if r['base_off'] else ''}: verdict {r['verdict']} "
                   f"(grade gap {r['gap_closed_grade']}, dilution gap {r['gap_closed_dilution']}; {r['wall_s']:.0f} s)",
                   file=sys.stderr, flush=True)
     out = summarise(records)

@@ -300,6 +300,5 @@ def run_foreign_trial(law: str, seed: int, folder: Path, executor: Executor, *, 
         holdout={"grade_rmse": g, "dilution_rmse": dl},
         evidence={e["rule"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),
         wall_s=round(time.perf_counter() - t0, 1), seed=seed, warnings=list(r["warnings"]),
-        candidates=candidate_rows(r), holdout_misfit_baseline=r["holdout_misfit_baseline"],
-        confirmed=r.get("verdict_confirmed"))
+        candidates=candidate_rows(r), holdout_misfit_baseline=r["holdout_misfit_baseline"])
     return trial

@@ -72,8 +72,8 @@ def test_a_replay_that_hangs_up_used_to_win_and_now_never_beats_the_baseline(lat
     assert short_h["short_pct"] > 30 and short_b["short_t"] < short_h["short_t"]
     assert falls_short(short_h, short_b) and not falls_short(short_b, short_b)
     # even a held-out grade and dilution deviance that fell does not save it, when the tonnes rise
-    kind, why = _rejection(short_h, short_b, {"grade": 0.0, "tonnes": 100.0}, {"grade": 1e9, "tonnes": 10.0}, {})
-    assert kind == "shortfall" and "undrawn" in why and "the recorded tonnes contradict it" in why
+    why = _rejection(short_h, short_b, {"grade": 0.0, "tonnes": 100.0}, {"grade": 1e9, "tonnes": 10.0}, {})
+    assert why is not None and "undrawn" in why and "the recorded tonnes contradict it" in why
     # where the recorded tonnes show the same shortfall (the mine's drawpoints hung up too), it stands
     assert _rejection(short_h, short_b, {"grade": 0.0, "tonnes": 10.0}, {"grade": 1e9, "tonnes": 10.0}, {}) is None
 

@@ -1,6 +1,6 @@
-"""Held-out shifts that cannot test a candidate (diagnosis step 5): the check's power from the
-candidate's own realisations (`Deviance.held_out_power`), and when a leader is named
-unconfirmed (`diagnose._untested_leader`)."""
+"""Could the held-out shifts test a candidate? (diagnosis step 5): the check's power from the
+candidate's own realisations (`Deviance.held_out_power`), and what the summary and warnings
+say of it."""
 
 from __future__ import annotations
 
@@ -11,12 +11,11 @@ from caveflow.core.analysis.ensemble import Ensemble
 from caveflow.core.analysis.executor import RunTask, TaskResult
 from caveflow.core.analysis.residuals import Deviance, bin_residuals
 from caveflow.core.diagnosis.diagnose import (
-    EVIDENCE_UNCONFIRMED,
     HOLDOUT_MIN,
     POWER_MIN,
     Candidate,
     _narrative,
-    _untested_leader,
+    _power_text,
 )
 
 SHIFTS, DRAWPOINTS, K = 60, ["A", "B", "C"], 12
@@ -73,36 +72,27 @@ def test_power_does_not_read_the_recorded_values():
     assert powers[0] == powers[1]
 
 
-def _leader(**kw) -> Candidate:
+def _spent(power) -> Candidate:
     c = Candidate("lateral_dilution", {"side": "east"}, {"rules.lateral_dilution.reach_m": 4.0}, (), 100.0, 2,
-                  evidence=kw.pop("evidence", 120.0), drawpoints=["A"])
-    c.rejected_by, c.rejected = "deviance", "did not lower the held-out deviance by more than 6 (20.0 vs 21.0)"
-    c.holdout_power, c.holdout_gain = 0.1, 1.0
-    for key, value in kw.items():
-        setattr(c, key, value)
+                  evidence=120.0, drawpoints=["A"])
+    c.holdout_power = power
     return c
 
 
-def test_a_leader_is_named_unconfirmed_only_where_the_held_out_shifts_cannot_test_it():
-    assert _untested_leader([_leader()]) is not None
-    # each condition on its own keeps the verdict as it was (none or unexplained)
-    assert _untested_leader([_leader(holdout_power=POWER_MIN)]) is None          # they could test it
-    assert _untested_leader([_leader(holdout_gain=-0.5)]) is None                # they contradict it
-    assert _untested_leader([_leader(evidence=EVIDENCE_UNCONFIRMED - 1)]) is None  # calibration too weak
-    assert _untested_leader([_leader(rejected_by="rmse")]) is None               # an RMSE made worse
-    assert _untested_leader([_leader(rejected_by="shortfall")]) is None          # a replay that hangs up
-    assert _untested_leader([_leader(pruned="tried at its probes only")]) is None
-    # the best that qualifies, in the leaders' order
-    first, second = _leader(holdout_power=0.9), _leader(evidence=80.0)
-    assert _untested_leader([first, second]) is second
-
-
-def test_the_summary_of_an_unconfirmed_verdict_says_so_and_never_that_it_explains_it_best():
-    sel = _leader()
-    sel.confirmed = False
+def test_the_summary_of_a_mismatch_that_did_not_persist_says_whether_the_held_out_shifts_could_test_it():
     loc = {"mismatches": [{"metric": "dilution_residual", "drawpoints": ["A"], "value": 12.0,
                            "shift_from": 10, "shift_to": 90}]}
-    fit = {"holdout": {"before": 0.30, "after": 0.29}, "dilution_rmse": {"holdout": {"before": 20.0, "after": 19.0}},
-           "deviance": {"holdout": {"before": 21.0, "after": 20.0}}}
-    text = _narrative("lateral_dilution", loc, sel, fit, None, [])
-    assert "explains it best" not in text and "Unconfirmed" in text and "10%" in text
+    fit = {"holdout": {"before": 0.30, "after": 0.30}, "dilution_rmse": {"holdout": {"before": 20.0, "after": 20.0}}}
+
+    def summary(power):
+        return _narrative("none", loc, None, fit, None, [], spent=_spent(power), first_held=70)
+
+    assert "hold too little of its effect to test it (held-out power 0.08" in summary(1 / 12)
+    could = summary(0.92)
+    assert "could test it (held-out power 0.92" in could and "do not bear it out" in could
+    assert "too little" not in could
+    # a candidate the check never replayed (no power): the reading stays open
+    assert "give it nothing to confirm" in summary(None)
+    # and a rejected leader's warning says the same
+    assert "could test it" in _power_text(_spent(0.5)) and "too little" in _power_text(_spent(0.49))
+    assert _power_text(_spent(None)) == ""

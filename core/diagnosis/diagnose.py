@@ -53,14 +53,11 @@ random numbers, so configurations differ by their physics, not their luck):
    baseline's scale, as in 4) falls by more than `HOLDOUT_MIN`; and neither the grade nor
    the dilution RMSE of the held-out shifts, the figures the summary shows, rises beyond its
    Monte Carlo spread (`rmse_check`). Candidates within `CONFOUND_MARGIN` of the best are
-   reported as confounded with it: the data cannot tell them apart. Where no candidate
-   passes (nor a refit of the base parameters), the held-out shifts may be unable to test
-   the best: its power (`Deviance.held_out_power`, how often its own realisations, each
-   taken as the mine, would pass the deviance check) is below `POWER_MIN`. Then the best
-   candidate rejected by the deviance check alone is named **unconfirmed**
-   (`verdict_confirmed` false) if its held-out deviance is below the baseline's (the
-   held-out shifts do not contradict it) and its calibration evidence is at least
-   `EVIDENCE_UNCONFIRMED`. Else, if no candidate passes:
+   reported as confounded with it: the data cannot tell them apart. Each leader's held-out
+   power (`Deviance.held_out_power`: how often its own realisations, each taken as the
+   mine, would pass the deviance check) says whether the held-out shifts could test it at
+   all; the warnings and the summary say which (below `POWER_MIN`: they could not). If no
+   candidate passes:
    `unexplained` where a mismatch was located and it persists, with its sign, in the
    calibration and in the held-out shifts' bins of its drawpoints (`_persisting`: where,
    when, what was tried and why each was rejected, in the report's `unexplained`), a
@@ -127,14 +124,9 @@ CONFOUND_MARGIN = 3.0  # candidates this close in log-evidence to the best are n
 # the held-out check: a candidate must lower the held-out bins' deviance by more than this
 # (twice the log-likelihood ratio; 6 is "strong" on Kass & Raftery's scale)
 HOLDOUT_MIN = 6.0
-# held-out shifts that cannot test a candidate: where its own realisations, each taken as the
-# mine, would pass the deviance check less often than POWER_MIN (`Deviance.held_out_power`),
-# a candidate rejected by that check alone may still be named, unconfirmed, if no candidate
-# passes, the held-out shifts do not contradict it (their deviance falls) and its calibration
-# evidence is at least EVIDENCE_UNCONFIRMED: without a held-out test it must stand against
-# noise on the calibration shifts alone (docs/diagnosis.md, step 5)
+# a leader whose held-out power (`Deviance.held_out_power`) is below this is one the held-out
+# shifts could not test: were it right, the check would fail it more often than pass it
 POWER_MIN = 0.5
-EVIDENCE_UNCONFIRMED = 50.0
 # a scoped candidate's best scope is refined by single moves (one drawpoint added from its
 # ring of neighbours, or one taken out) while a move lowers the calibration deviance by
 # more than SCOPE_MIN_GAIN, at most SCOPE_ROUNDS times: the drawpoints located out of
@@ -187,14 +179,8 @@ class Candidate:
     shortfall: dict[str, Any] | None = None
     rmse_holdout: dict[str, dict[str, Any]] | None = None
     rejected: str | None = None
-    # which held-out check rejected it (`_rejection`: "shortfall", "deviance" or "rmse")
-    rejected_by: str | None = None
-    # the held-out check's power for it (`Deviance.held_out_power`), and its held-out
-    # deviance's fall from the baseline's
+    # how often the held-out check would pass it were it right (`Deviance.held_out_power`)
     holdout_power: float | None = None
-    holdout_gain: float | None = None
-    # False when named on the calibration shifts alone (step 5: held-out shifts that cannot test it)
-    confirmed: bool = True
     # why the whole fit was not run (step 4's successive halving), if it was not
     pruned: str | None = None
     # the mechanism the rule set is a form of (`RuleSet.mechanism_name`): what a verdict names
@@ -385,9 +371,8 @@ def _persisting(mismatches: list[dict[str, Any]], cal_bins: pd.DataFrame, held_b
 
 
 def _rejection(short: dict[str, Any], base_short: dict[str, Any], held: dict[str, float], held_base: dict[str, float],
-               rmse: dict[str, dict[str, Any]]) -> tuple[str, str] | None:
-    """Which held-out check a fitted model fails and why, ("shortfall" | "deviance" | "rmse",
-    text), or None if it passes. `held`, `held_base`:
+               rmse: dict[str, dict[str, Any]]) -> str | None:
+    """Why a fitted model fails the held-out checks (None if it passes). `held`, `held_base`:
     the held-out bins' deviance by metric (`Deviance.by_metric`) of the model and of the
     baseline. It fails if its replays leave more of the schedule undrawn than the baseline's
     beyond the grid's rounding (`drawn`) while the tonnes the mine recorded (the schedule's,
@@ -397,31 +382,30 @@ def _rejection(short: dict[str, Any], base_short: dict[str, Any], held: dict[str
     HOLDOUT_MIN; or if a held-out RMSE rises beyond its Monte Carlo spread (`rmse_check`)."""
     tonnes_rise = held.get("tonnes", 0.0) - held_base.get("tonnes", 0.0)
     if falls_short(short, base_short) and tonnes_rise > HOLDOUT_MIN:
-        return "shortfall", (f"its replays leave {short['short_t']:,.0f} t ({short['short_pct']:.1f} %) of the schedule undrawn, "
+        return (f"its replays leave {short['short_t']:,.0f} t ({short['short_pct']:.1f} %) of the schedule undrawn, "
                 f"against {max(0.0, base_short['short_t']):,.0f} t for the baseline and the grid's rounding of "
                 f"{short['rounding_t']:,.0f} t, and the recorded tonnes contradict it (their held-out deviance "
                 f"{held_base.get('tonnes', 0.0):.1f} -> {held.get('tonnes', 0.0):.1f}): a replay that cannot draw what "
                 "the mine drew")
     total, total_base = sum(held.values()), sum(held_base.values())
     if total_base - total <= HOLDOUT_MIN:
-        return "deviance", (f"did not lower the held-out deviance by more than {HOLDOUT_MIN:g} ({total:.1f} vs "
-                            f"{total_base:.1f})")
+        return (f"did not lower the held-out deviance by more than {HOLDOUT_MIN:g} ({total:.1f} vs "
+                f"{total_base:.1f})")
     worse = [f"{m} RMSE {v['before']:g} -> {v['after']:g} (s.e. {v['se']:g})" for m, v in rmse.items() if v["worse"]]
     if worse:
-        return "rmse", (f"made the held-out {' and '.join(worse)} worse by more than {WORSE_SE:g} standard errors "
-                        "of their Monte Carlo spread")
+        return (f"made the held-out {' and '.join(worse)} worse by more than {WORSE_SE:g} standard errors of "
+                "their Monte Carlo spread")
     return None
 
 
-def _untested_leader(leaders: list[Candidate]) -> Candidate | None:
-    """Of `leaders` (best first), none of which passed the held-out checks, the one to name
-    unconfirmed (step 5), or None: the best fitted whole that failed the deviance check alone,
-    whose held-out power is below POWER_MIN (the held-out shifts cannot test it), whose
-    held-out deviance fell (they do not contradict it), with calibration evidence of at least
-    EVIDENCE_UNCONFIRMED."""
-    return next((c for c in leaders if c.rejected_by == "deviance" and c.pruned is None
-                 and c.evidence >= EVIDENCE_UNCONFIRMED and c.holdout_power is not None
-                 and c.holdout_power < POWER_MIN and c.holdout_gain is not None and c.holdout_gain > 0.0), None)
+def _power_text(c: Candidate) -> str:
+    """What a leader's held-out power says of its held-out check, as a clause."""
+    if c.holdout_power is None or not np.isfinite(c.holdout_power):
+        return ""
+    if c.holdout_power < POWER_MIN:
+        return (f" (held-out power {c.holdout_power:.2f}: the held-out shifts hold too little of its effect to test "
+                "it)")
+    return f" (held-out power {c.holdout_power:.2f}: the held-out shifts could test it)"
 
 
 def _halve_over_mechanisms(ranked: list[tuple[str, str]]) -> set[str]:
@@ -498,11 +482,29 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
         if spent is not None:
             when, after = ((f"from shift {first_held}", f"after shift {first_held}") if first_held is not None
                            else ("each drawpoint's last shifts", "after their calibration shifts"))
-            parts.append(f"It does not show again in the held-out shifts ({when}): "
-                         f"{spent.label()} explains the calibration shifts (evidence "
-                         f"{spent.evidence:.1f}) but the held-out shifts give it nothing to confirm, so no mechanism "
-                         "is named: verdict none. Either the mismatch was noise, or the held-out shifts hold too "
-                         f"little of it to confirm: an effect that ended, or drawpoints that drew little {after}.")
+            power = spent.holdout_power
+            if power is not None and np.isfinite(power) and power >= POWER_MIN:
+                parts.append(f"It does not show again in the held-out shifts ({when}): "
+                             f"{spent.label()} explains the calibration shifts (evidence {spent.evidence:.1f}), "
+                             f"and the held-out shifts could test it (held-out power {power:.2f}: were it right, "
+                             f"they would confirm it on {power:.0%} of its own realisations) but do not bear it out, "
+                             "so no mechanism is named: verdict none. Either the mismatch was noise, or its physics "
+                             f"takes a form that {spent.label()} does not follow into the later shifts.")
+            elif power is not None and np.isfinite(power):
+                parts.append(f"It does not show again in the held-out shifts ({when}): "
+                             f"{spent.label()} explains the calibration shifts (evidence "
+                             f"{spent.evidence:.1f}) but the held-out shifts hold too little of its effect to test "
+                             f"it (held-out power {power:.2f}: were it right, they would confirm it on {power:.0%} "
+                             "of its own realisations), so no mechanism is named: verdict none. Either the mismatch "
+                             f"was noise, or an effect that ended, or drawpoints that drew little {after}: shifts "
+                             "recorded from now on can tell.")
+            else:
+                parts.append(f"It does not show again in the held-out shifts ({when}): "
+                             f"{spent.label()} explains the calibration shifts (evidence "
+                             f"{spent.evidence:.1f}) but the held-out shifts give it nothing to confirm, so no "
+                             "mechanism is named: verdict none. Either the mismatch was noise, or the held-out shifts "
+                             f"hold too little of it to confirm: an effect that ended, or drawpoints that drew little "
+                             f"{after}.")
         elif not miscal:
             parts.append("No candidate mechanism explains the residual better than noise does: verdict none.")
     else:
@@ -512,20 +514,12 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
         g, d = fit["holdout"], fit["dilution_rmse"]["holdout"]
         better = all(v["before"] is None or v["after"] is None or v["after"] <= v["before"] for v in (g, d))
         lead = "explains it best" if better else "fits the binned residual best"
-        if not sel.confirmed:
-            lead = "explains the calibration shifts best"
         parts.append(f"{sel.label()[0].upper()}{sel.label()[1:]} {lead} ({where}; {values}"
                      f"{'; ' + opts if opts else ''}; evidence {sel.evidence:.1f}). With it the held-out grade RMSE "
                      f"goes from {_num(g['before'], 3)} to {_num(g['after'], 3)} and the dilution RMSE from "
                      f"{_num(d['before'], 1)} to {_num(d['after'], 1)}"
                      + ("." if better else ": not better, though within the Monte Carlo spread of the replays "
                         "(diagnosis.json, rmse_holdout)."))
-        if not sel.confirmed:
-            parts.append(f"Unconfirmed: the held-out shifts hold too little of its effect to test it (were it "
-                         f"right, they would confirm it on {sel.holdout_power:.0%} of its own realisations); they do "
-                         f"not contradict it (held-out deviance {fit['deviance']['holdout']['before']:.1f} -> "
-                         f"{fit['deviance']['holdout']['after']:.1f}), but it rests on the calibration shifts "
-                         "alone: test it on shifts recorded from now on.")
         if confounded:
             parts.append("Warning: " + ", ".join(c.replace("_", " ") for c in confounded)
                          + " explain(s) the residual almost as well; the data do not tell them apart.")
@@ -792,10 +786,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         c.holdout_misfit = errors_of(ens, rec_held, scales)["misfit"]
         c.shortfall = shortfall(ens)
         c.rmse_holdout = rmse_change(base_full, ens, rec_held)
-        c.holdout_gain = sum(held_by_metric_base.values()) - c.holdout_chi2
         c.holdout_power = chi2_held.held_out_power(base_full, ens, HOLDOUT_MIN)
-        why = _rejection(c.shortfall, base_short, held_by_metric, held_by_metric_base, c.rmse_holdout)
-        c.rejected_by, c.rejected = why if why is not None else (None, None)
+        c.rejected = _rejection(c.shortfall, base_short, held_by_metric, held_by_metric_base, c.rmse_holdout)
 
     for c in leaders:
         check(c)
@@ -845,7 +837,7 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     for c in leaders:
         if c.rejected:
             warnings.append(f"{c.rule} fitted the calibration shifts (evidence {c.evidence:.1f}) but {c.rejected}: "
-                            "rejected")
+                            f"rejected{_power_text(c)}")
 
     # miscalibration wins when the refit of the base parameters explains more than the best
     # mechanism and also passes the held-out checks
@@ -859,7 +851,6 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         refit_rmse = rmse_change(base_full, refit_ens, rec_held)
         why = _rejection(shortfall(refit_ens), base_short, chi2_held.by_metric(refit_ens), held_by_metric_base,
                          refit_rmse)
-        why = why[1] if why is not None else None
         refit_check = {"rmse_holdout": refit_rmse, "rejected": why}
         if why is None:
             miscal = {p.key: v for p, v in zip(base_params, fitted, strict=True)}
@@ -871,20 +862,6 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         else:
             warnings.append(f"refitting the base parameters fitted the calibration shifts (evidence "
                             f"{miscal_evidence:.1f}) but {why}: rejected")
-    # held-out shifts that cannot test the leader: where no candidate (nor a refit) passes,
-    # the best one that failed the deviance check alone, whose held-out power is below
-    # POWER_MIN, is named unconfirmed if the held-out shifts do not contradict it and its
-    # calibration evidence is EVIDENCE_UNCONFIRMED or more
-    if sel is None and miscal is None:
-        sel = _untested_leader(leaders)
-        if sel is not None:
-            warnings = [w for w in warnings if not w.startswith(f"{sel.rule} fitted the calibration shifts")]
-            warnings.append(f"{sel.rule} named unconfirmed: it fitted the calibration shifts (evidence "
-                            f"{sel.evidence:.1f}) but {sel.rejected}, and the held-out shifts hold too little of "
-                            f"its effect to test it (were it right, they would confirm it on "
-                            f"{sel.holdout_power:.0%} of its own realisations)")
-            sel.confirmed, sel.rejected, sel.rejected_by = False, None, None
-            verdict, sel_ens = sel.mechanism, full_of[sel.rule]
     # a mismatch located where no candidate (nor a refit) passes is not noise: say so, with
     # where, when, what was tried and why each failed
     # The mismatch must be there on the calibration shifts and again on the held-out ones:
@@ -937,8 +914,6 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
         "verdict": verdict,
         # the rule set fitted for the verdict (a form of the mechanism: `RuleSet.mechanism`)
         "verdict_rule": sel.rule if sel else None,
-        # False: named on the calibration shifts alone, the held-out shifts unable to test it (step 5)
-        "verdict_confirmed": sel.confirmed if sel else None,
         "mismatches": loc["mismatches"],
         "explanations": explanations,
         "fit": fit,
@@ -978,8 +953,6 @@ def _fragment(base_overrides: tuple[str, ...], sel: Candidate | None) -> str:
         sections.setdefault(section, []).append(f"{name} = {value}")
     lines = ["# written by caveflow diagnose: the baseline's refitted parameters and the mechanism it found",
              f"# verdict: {sel.label() if sel else 'none'} (evidence and held-out errors in diagnosis.json)"]
-    if sel is not None and not sel.confirmed:
-        lines.append("# unconfirmed: named on the calibration shifts alone, the held-out shifts could not test it")
     for key, f in (sel.unfixed if sel else {}).items():
         lo, hi = f["same_over"]
         lines.append(f"# {key.split('.')[-1]}: any value from {lo:g} to {hi:g} replays alike; the value below is "

@@ -102,9 +102,6 @@ class Trial:
     # mechanism's own rule (`RuleSet.mechanism`)
     concealed_rule: str | None = None
     eval_realisations: int = EVAL_REALISATIONS  # realisations a model's held-out errors were measured on
-    # False where the verdict was named on the calibration shifts alone (diagnosis.json's
-    # verdict_confirmed: the held-out shifts could not test it); None for none / unexplained
-    confirmed: bool | None = None
 
     @property
     def detectable(self) -> bool:
@@ -241,8 +238,7 @@ def run_trial(mechanism: str, seed: int, folder: Path, executor: Executor, *, re
                  "dilution_rmse": {"baseline": dl["before"], "fitted": dl["after"], "true": floor.get("dilution_rmse")}},
         evidence={e["rule"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),
         wall_s=round(time.perf_counter() - t0, 1), seed=seed, warnings=list(r["warnings"]),
-        candidates=candidate_rows(r), holdout_misfit_baseline=r["holdout_misfit_baseline"],
-        confirmed=r.get("verdict_confirmed"))
+        candidates=candidate_rows(r), holdout_misfit_baseline=r["holdout_misfit_baseline"])
 
 
 def confusion(trials: list[Trial], classes: tuple[str, ...] | None = None) -> pd.DataFrame:

@@ -85,16 +85,15 @@ def _maps(d: Diagnosis) -> str:
 def _verdict(r: dict) -> str:
     """diagnosis.json's verdict, with the form fitted when it is not the mechanism's own rule."""
     form = r.get("verdict_rule")
-    text = f"{r['verdict']} (as {form})" if form and form != r["verdict"] else r["verdict"]
-    # named on the calibration shifts alone: the held-out shifts could not test it
-    return text + ", unconfirmed" if r.get("verdict_confirmed") is False else text
+    return f"{r['verdict']} (as {form})" if form and form != r["verdict"] else r["verdict"]
 
 
 def html_report(d: Diagnosis, case_name: str) -> str:
     r = d.report
     cands = pd.DataFrame([{"mechanism": e["mechanism"], "rule": e["rule"], "selected": "yes" if e["selected"] else "",
                            "evidence": e["evidence"], "deviance calibration": e["deviance_calibration"],
-                           "deviance held out": e["deviance_holdout"], "fitted": e["fitted_parameters"],
+                           "deviance held out": e["deviance_holdout"],
+                           "held-out power": e.get("holdout_power"), "fitted": e["fitted_parameters"],
                            "parameters": parameters_text(e["parameters"], e.get("unfixed") or {}),
                            "options": ", ".join(f"{k}={v}" for k, v in e["options"].items()),
                            "drawpoints": e["drawpoints"] if isinstance(e["drawpoints"], str)
@@ -184,12 +183,14 @@ def print_diagnosis(d: Diagnosis, stream: TextIO) -> None:
     print(r["summary"], file=stream)
     for w in r["warnings"]:
         print(f"warning: {w}", file=stream)
-    print(f"{'rule':>18} {'evidence':>9} {'dev. cal':>9} {'dev. held':>9}  parameters", file=stream)
+    # power: how often the held-out check would confirm the candidate were it right (step 5)
+    print(f"{'rule':>18} {'evidence':>9} {'dev. cal':>9} {'dev. held':>9} {'power':>5}  parameters", file=stream)
     for e in r["explanations"]:
         mark = "*" if e["selected"] else " "
         held = "-" if e["deviance_holdout"] is None else f"{e['deviance_holdout']:.1f}"
+        power = "-" if e.get("holdout_power") is None else f"{e['holdout_power']:.2f}"
         params = parameters_text(e["parameters"], e.get("unfixed") or {})
         opts = ", ".join(f"{k}={v}" for k, v in e["options"].items())
         probes_only = " (probes only)" if e.get("pruned") else ""
-        print(f"{mark}{e['rule']:>17} {e['evidence']:9.1f} {e['deviance_calibration']:9.1f} {held:>9}  {params}"
+        print(f"{mark}{e['rule']:>17} {e['evidence']:9.1f} {e['deviance_calibration']:9.1f} {held:>9} {power:>5}  {params}"
               f"{'; ' + opts if opts else ''}{probes_only}", file=stream)

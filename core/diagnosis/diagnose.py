@@ -202,7 +202,8 @@ class Candidate:
                 round(self.holdout_misfit, 4), "evaluations": self.evaluations,
                 "alternatives": self.alternatives, "unfixed": self.unfixed, "shortfall": self.shortfall,
                 "rmse_holdout": self.rmse_holdout, "rejected": self.rejected,
-                "holdout_power": None if self.holdout_power is None else round(self.holdout_power, 3),
+                "holdout_power": None if self.holdout_power is None or not np.isfinite(self.holdout_power)
+                else round(self.holdout_power, 3),
                 "pruned": self.pruned}
 
 
@@ -483,28 +484,21 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
             when, after = ((f"from shift {first_held}", f"after shift {first_held}") if first_held is not None
                            else ("each drawpoint's last shifts", "after their calibration shifts"))
             power = spent.holdout_power
-            if power is not None and np.isfinite(power) and power >= POWER_MIN:
-                parts.append(f"It does not show again in the held-out shifts ({when}): "
-                             f"{spent.label()} explains the calibration shifts (evidence {spent.evidence:.1f}), "
-                             f"and the held-out shifts could test it (held-out power {power:.2f}: were it right, "
-                             f"they would confirm it on {power:.0%} of its own realisations) but do not bear it out, "
-                             "so no mechanism is named: verdict none. Either the mismatch was noise, or its physics "
-                             f"takes a form that {spent.label()} does not follow into the later shifts.")
-            elif power is not None and np.isfinite(power):
-                parts.append(f"It does not show again in the held-out shifts ({when}): "
-                             f"{spent.label()} explains the calibration shifts (evidence "
-                             f"{spent.evidence:.1f}) but the held-out shifts hold too little of its effect to test "
-                             f"it (held-out power {power:.2f}: were it right, they would confirm it on {power:.0%} "
-                             "of its own realisations), so no mechanism is named: verdict none. Either the mismatch "
-                             f"was noise, or an effect that ended, or drawpoints that drew little {after}: shifts "
-                             "recorded from now on can tell.")
+            named = "so no mechanism is named: verdict none"
+            if power is None or not np.isfinite(power):
+                reading = (f" but the held-out shifts give it nothing to confirm, {named}. Either the mismatch was "
+                           "noise, or the held-out shifts hold too little of it to confirm: an effect that ended, "
+                           f"or drawpoints that drew little {after}.")
             else:
-                parts.append(f"It does not show again in the held-out shifts ({when}): "
-                             f"{spent.label()} explains the calibration shifts (evidence "
-                             f"{spent.evidence:.1f}) but the held-out shifts give it nothing to confirm, so no "
-                             "mechanism is named: verdict none. Either the mismatch was noise, or the held-out shifts "
-                             f"hold too little of it to confirm: an effect that ended, or drawpoints that drew little "
-                             f"{after}.")
+                odds = f"held-out power {power:.2f}: were it right, they would confirm it on {power:.0%} of its own realisations"
+                reading = (f", and the held-out shifts could test it ({odds}) but do not bear it out, {named}. Either "
+                           f"the mismatch was noise, or its physics takes a form that {spent.label()} does not follow "
+                           "into the later shifts." if power >= POWER_MIN else
+                           f" but the held-out shifts hold too little of its effect to test it ({odds}), {named}. "
+                           f"Either the mismatch was noise, or an effect that ended, or drawpoints that drew little "
+                           f"{after}: shifts recorded from now on can tell.")
+            parts.append(f"It does not show again in the held-out shifts ({when}): {spent.label()} explains the "
+                         f"calibration shifts (evidence {spent.evidence:.1f}){reading}")
         elif not miscal:
             parts.append("No candidate mechanism explains the residual better than noise does: verdict none.")
     else:

@@ -194,6 +194,11 @@ class Candidate:
         name = self.mechanism.replace("_", " ")
         return name if self.rule == self.mechanism else f"{name} (as {self.rule.replace('_', ' ')})"
 
+    def power(self) -> float | None:
+        """The held-out power as reported (None where the check did not replay it)."""
+        p = self.holdout_power
+        return None if p is None or not np.isfinite(p) else round(p, 3)
+
     def row(self) -> dict[str, Any]:
         return {"mechanism": self.mechanism, "rule": self.rule, "drawpoints": self.drawpoints, "parameters": self.parameters,
                 "options": self.options, "evidence": round(self.evidence, 2), "deviance_calibration": round(self.chi2, 2),
@@ -202,8 +207,7 @@ class Candidate:
                 round(self.holdout_misfit, 4), "evaluations": self.evaluations,
                 "alternatives": self.alternatives, "unfixed": self.unfixed, "shortfall": self.shortfall,
                 "rmse_holdout": self.rmse_holdout, "rejected": self.rejected,
-                "holdout_power": None if self.holdout_power is None or not np.isfinite(self.holdout_power)
-                else round(self.holdout_power, 3),
+                "holdout_power": self.power(),
                 "pruned": self.pruned}
 
 
@@ -865,8 +869,8 @@ def diagnose(case: Case, recorded: pd.DataFrame, *, realisations: int = 4, seed:
     spent = None  # the best candidate of a mismatch that did not persist (the summary names it)
     if sel is None and miscal is None and loc["mismatches"]:
         persisting = _persisting(loc["mismatches"], base_cal.bins, base_held.bins)
-        tried = [{"mechanism": c.mechanism, "rule": c.rule, "evidence": round(c.evidence, 2), "why_rejected": c.rejected}
-                 for c in cands]
+        tried = [{"mechanism": c.mechanism, "rule": c.rule, "evidence": round(c.evidence, 2), "why_rejected": c.rejected,
+                  "holdout_power": c.power()} for c in cands]
         if refit_check is not None:
             tried.append({"mechanism": "base parameters refitted", "evidence": round(miscal_evidence, 2),
                           "why_rejected": refit_check["rejected"]})

@@ -405,12 +405,12 @@ def _rejection(short: dict[str, Any], base_short: dict[str, Any], held: dict[str
 
 def _power_text(c: Candidate) -> str:
     """What a leader's held-out power says of its held-out check, as a clause."""
-    if c.holdout_power is None or not np.isfinite(c.holdout_power):
+    power = c.power()
+    if power is None:
         return ""
-    if c.holdout_power < POWER_MIN:
-        return (f" (held-out power {c.holdout_power:.2f}: the held-out shifts hold too little of its effect to test "
-                "it)")
-    return f" (held-out power {c.holdout_power:.2f}: the held-out shifts could test it)"
+    if power < POWER_MIN:
+        return f" (held-out power {power:.2f}: the held-out shifts hold too little of its effect to test it)"
+    return f" (held-out power {power:.2f}: the held-out shifts could test it)"
 
 
 def _halve_over_mechanisms(ranked: list[tuple[str, str]]) -> set[str]:
@@ -487,9 +487,9 @@ def _narrative(verdict: str, loc: dict[str, Any], sel: Candidate | None, fit: di
         if spent is not None:
             when, after = ((f"from shift {first_held}", f"after shift {first_held}") if first_held is not None
                            else ("each drawpoint's last shifts", "after their calibration shifts"))
-            power = spent.holdout_power
+            power = spent.power()
             named = "so no mechanism is named: verdict none"
-            if power is None or not np.isfinite(power):
+            if power is None:
                 reading = (f" but the held-out shifts give it nothing to confirm, {named}. Either the mismatch was "
                            "noise, or the held-out shifts hold too little of it to confirm: an effect that ended, "
                            f"or drawpoints that drew little {after}.")

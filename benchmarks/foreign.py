@@ -15,7 +15,7 @@ right verdicts. `--summarise FILE.jsonl`
 prints the summary of trials recorded earlier (`--records`) without running any.
 
 Usage: python benchmarks/foreign.py [--quick] [--jobs 2] [--laws a,b] [--seeds 41,42] [--summarise F.jsonl]
-       [--records trials.jsonl] [--hold-out time|drawpoint]
+       [--records trials.jsonl] [--hold-out time|drawpoint] [--fit-fraction 0.7]
 `--quick`: the CI-sized sector and search (3 x 3 drawpoints, 3 realisations, 6 evaluations).
 """
 
@@ -34,7 +34,7 @@ from foreign_laws import LAWS, run_foreign_trial
 
 from caveflow.core.analysis.executor import SerialExecutor
 from caveflow.core.diagnosis.diagnose import HOLDOUT_MIN
-from caveflow.core.diagnosis.proving import SMALL_SECTOR, trial_record
+from caveflow.core.diagnosis.proving import FIT_FRACTION, SMALL_SECTOR, trial_record
 
 QUICK = {"realisations": 3, "max_evaluations": 6, "case_kw": SMALL_SECTOR, "fit_top": 1, "eval_realisations": 8}
 FULL: dict = {}
@@ -104,12 +104,14 @@ def main() -> None:
     ap.add_argument("--summarise", type=Path, default=None, help="only summarise the trials recorded in this file")
     ap.add_argument("--hold-out", choices=("time", "drawpoint"), default="time",
                     help="how the diagnosis holds recorded rows out (calibrate.split_recorded; default time)")
+    ap.add_argument("--fit-fraction", type=float, default=FIT_FRACTION,
+                    help=f"the share of recorded shifts the diagnosis fits on (default {FIT_FRACTION})")
     a = ap.parse_args()
     if a.summarise:
         print(json.dumps(summarise([json.loads(line) for line in a.summarise.read_text().splitlines() if line]),
                          indent=2, default=str))
         return
-    kw = {**(QUICK if a.quick else FULL), "hold_out": a.hold_out}
+    kw = {**(QUICK if a.quick else FULL), "hold_out": a.hold_out, "fit_fraction": a.fit_fraction}
     laws = [w for w in a.laws.split(",") if w]
     given = [int(s) for s in a.seeds.split(",")] if a.seeds else None
     jobs = [(law, s, law != "none" and s >= a.base_off_from) for law in laws
@@ -119,7 +121,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(a.jobs) as pool:
         futures = {pool.submit(one, law, s, off, tmp, kw): (law, s) for law, s, off in jobs}
         for f in as_completed(futures):
-            r = {**f.result(), "hold_out": a.hold_out}
+            r = {**f.result(), "hold_out": a.hold_out, "fit_fraction": a.fit_fraction}
             records.append(r)
             if a.records:
                 with a.records.open("a") as fh:

@@ -249,10 +249,11 @@ def true_ensemble(truth: ForeignTruth, truth_case: Path, seed: int, k: int, exec
 def run_foreign_trial(law: str, seed: int, folder: Path, executor: Executor, *, base_off: bool = False,
                       realisations: int = 4, max_evaluations: int = 12, case_kw: dict[str, Any] | None = None,
                       fit_top: int = FIT_TOP, eval_realisations: int = EVAL_REALISATIONS,
-                      reselect: int = RESELECT, hold_out: str = "time") -> Trial:
+                      reselect: int = RESELECT, hold_out: str = "time",
+                      fit_fraction: float = FIT_FRACTION) -> Trial:
     """One foreign-form trial: a sector (`layouts.caving_case`, seed 1000 + `seed`), `law`
-    concealed at random (`draw_truth`), the diagnosis blind (rows held out by `hold_out`:
-    `calibrate.split_recorded`), then scored as `proving.run_trial` scores (the true model
+    concealed at random (`draw_truth`), the diagnosis blind (rows held out by `hold_out`
+    beyond the first `fit_fraction` of the recorded shifts: `calibrate.split_recorded`), then scored as `proving.run_trial` scores (the true model
     here is the law's own replay) on the rows the diagnosis held out."""
     t0 = time.perf_counter()
     sector = caving_case(folder / "sector", seed=1000 + seed, **(case_kw or {}))
@@ -261,7 +262,7 @@ def run_foreign_trial(law: str, seed: int, folder: Path, executor: Executor, *, 
     case = load_case(case_dir, ['tables.recorded="recorded.csv"'])
     rec = case.recorded
     d = diagnose(case, rec, realisations=realisations, executor=executor, max_evaluations=max_evaluations,
-                 fit_fraction=FIT_FRACTION, fit_top=fit_top, reselect=reselect, hold_out=hold_out)
+                 fit_fraction=fit_fraction, fit_top=fit_top, reselect=reselect, hold_out=hold_out)
     r = d.report
     full = d.recorded  # with the schedule's tonnes, as the diagnosis scored them
     rec_cal = d.split.calibration(full)

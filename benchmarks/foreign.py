@@ -10,7 +10,8 @@ flow exponent, arching threshold and repose angle differ from the case's as well
 replays in that process. Prints each trial as it ends (stderr), then one JSON summary: per
 mechanism and per law the verdicts, the right share, the right share among the trials whose
 concealed law itself lowers the held-out deviance by the check's margin
-(`truth_opens_holdout_gap`), and the held-out gap closed in grade and in dilution RMSE of the
+(`truth_opens_holdout_gap`) and among those where it would also pass the evidence bar
+(`truth_would_pass`), and the held-out gap closed in grade and in dilution RMSE of the
 right verdicts. `--summarise FILE.jsonl`
 prints the summary of trials recorded earlier (`--records`) without running any.
 
@@ -33,7 +34,7 @@ import numpy as np
 from foreign_laws import LAWS, run_foreign_trial
 
 from caveflow.core.analysis.executor import SerialExecutor
-from caveflow.core.diagnosis.diagnose import HOLDOUT_MIN
+from caveflow.core.diagnosis.diagnose import EVIDENCE_MIN, HOLDOUT_MIN
 from caveflow.core.diagnosis.proving import FIT_FRACTION, SMALL_SECTOR, trial_record
 
 QUICK = {"realisations": 3, "max_evaluations": 6, "case_kw": SMALL_SECTOR, "fit_top": 1, "eval_realisations": 8}
@@ -59,6 +60,19 @@ def truth_opens_holdout_gap(r: dict) -> bool:
     return sum(v["baseline"] for v in dev.values()) - sum(v["true"] for v in dev.values()) > HOLDOUT_MIN
 
 
+def truth_would_pass(r: dict) -> bool:
+    """Would the concealed law itself, offered to the diagnosis as a candidate, pass both of the
+    checks a named mechanism must pass: calibration evidence above EVIDENCE_MIN (on the fit's
+    own realisations, its parameters counted) and a held-out gain above the margin
+    (`truth_opens_holdout_gap`)? The share of trials where it would is the most a diagnosis
+    that names only what the recordings support can get right, short of luck."""
+    return r["true_evidence"] > EVIDENCE_MIN and truth_opens_holdout_gap(r)
+
+
+def _right_of(rs: list[dict]) -> str:
+    return f"{sum(bool(r['correct']) for r in rs)} of {len(rs)}"
+
+
 def summarise(records: list[dict]) -> dict:
     out: dict = {"trials": len(records)}
     for key in ("concealed", "law"):
@@ -75,17 +89,19 @@ def summarise(records: list[dict]) -> dict:
                 verdicts[r["verdict"]] = verdicts.get(r["verdict"], 0) + 1
             winnable = [r for r in rs if r["concealed"] != "none" and truth_opens_holdout_gap(r)]
             table[name] = {"right": f"{len(right)} of {len(rs)}", "verdicts": verdicts,
-                           "right_where_the_truth_opens_the_holdout_gap":
-                               f"{sum(r['correct'] for r in winnable)} of {len(winnable)}",
+                           "right_where_the_truth_opens_the_holdout_gap": _right_of(winnable),
+                           "right_where_the_truth_itself_would_pass":
+                               _right_of([r for r in winnable if truth_would_pass(r)]),
                            "half_gap_closed_grade_and_dilution": f"{len(half)} of {len(right)}",
                            "gaps_closed_grade_dilution": [[None if v is None else round(v, 2) for v in g] for g in gaps],
                            "median_wall_s": float(np.median([r["wall_s"] for r in rs]))}
         out[f"by_{key}"] = table
     mech = [r for r in records if r["concealed"] != "none"]
     if mech:
-        out["right_over_the_mechanisms"] = f"{sum(r['correct'] for r in mech)} of {len(mech)}"
+        out["right_over_the_mechanisms"] = _right_of(mech)
         winnable = [r for r in mech if truth_opens_holdout_gap(r)]
-        out["right_where_the_truth_opens_the_holdout_gap"] = f"{sum(r['correct'] for r in winnable)} of {len(winnable)}"
+        out["right_where_the_truth_opens_the_holdout_gap"] = _right_of(winnable)
+        out["right_where_the_truth_itself_would_pass"] = _right_of([r for r in winnable if truth_would_pass(r)])
     noise = [r for r in records if r["concealed"] == "none"]
     if noise:
         out["none_on_pure_noise"] = f"{sum(r['correct'] for r in noise)} of {len(noise)}"

@@ -121,19 +121,23 @@ def test_a_foreign_case_replays_the_history_and_records_as_a_mine(tmp_path, sect
 def test_the_summary_counts_right_verdicts_where_the_truth_opens_a_holdout_gap():
     from foreign import summarise
 
-    def record(law, verdict, concealed, base, true):
+    def record(law, verdict, concealed, base, true, true_evidence=50.0):
         return {"law": law, "concealed": concealed, "verdict": verdict, "correct": verdict == concealed,
-                "gap_closed_grade": 0.6, "gap_closed_dilution": 0.7, "wall_s": 1.0,
+                "gap_closed_grade": 0.6, "gap_closed_dilution": 0.7, "wall_s": 1.0, "true_evidence": true_evidence,
                 "holdout_deviance": {"grade": {"baseline": base, "fitted": base, "true": true},
                                      "dilution": {"baseline": base, "fitted": base, "true": true}}}
 
     # the truth lowers the held-out deviance by 2 x 10 (a gap) in the first two, by 2 x 2 in
-    # the third (within the check's margin of 6: it gives even the truth no margin there)
+    # the third (within the check's margin of 6: it gives even the truth no margin there); in
+    # the fourth it opens a gap but its calibration evidence is below the bar of 10
     out = summarise([record("brow_steps", "brow_wear", "brow_wear", 30.0, 20.0),
                      record("brow_steps", "none", "brow_wear", 30.0, 20.0),
                      record("brow_drift", "none", "brow_wear", 30.0, 28.0),
+                     record("brow_drift", "brow_wear", "brow_wear", 30.0, 20.0, true_evidence=4.0),
                      record("none", "none", "none", 30.0, 30.0)])
-    assert out["right_over_the_mechanisms"] == "1 of 3"
-    assert out["right_where_the_truth_opens_the_holdout_gap"] == "1 of 2"
-    assert out["by_law"]["brow_drift"]["right_where_the_truth_opens_the_holdout_gap"] == "0 of 0"
+    assert out["right_over_the_mechanisms"] == "2 of 4"
+    assert out["right_where_the_truth_opens_the_holdout_gap"] == "2 of 3"
+    assert out["right_where_the_truth_itself_would_pass"] == "1 of 2"
+    assert out["by_law"]["brow_drift"]["right_where_the_truth_opens_the_holdout_gap"] == "1 of 1"
+    assert out["by_law"]["brow_drift"]["right_where_the_truth_itself_would_pass"] == "0 of 0"
     assert out["none_on_pure_noise"] == "1 of 1"

@@ -108,6 +108,17 @@ def summarise(records: list[dict]) -> dict:
     return out
 
 
+def _fraction(text: str) -> float:
+    """A share of the recorded shifts to fit on, as `caveflow diagnose --fit-fraction` takes it."""
+    try:
+        f = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number from 0.2 to 0.95") from None
+    if not 0.2 <= f <= 0.95:
+        raise argparse.ArgumentTypeError(f"{f}: expected 0.2 to 0.95")
+    return f
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the CI-sized sector and search")
@@ -120,7 +131,7 @@ def main() -> None:
     ap.add_argument("--summarise", type=Path, default=None, help="only summarise the trials recorded in this file")
     ap.add_argument("--hold-out", choices=("time", "drawpoint"), default="time",
                     help="how the diagnosis holds recorded rows out (calibrate.split_recorded; default time)")
-    ap.add_argument("--fit-fraction", type=float, default=FIT_FRACTION,
+    ap.add_argument("--fit-fraction", type=_fraction, default=FIT_FRACTION,
                     help=f"the share of recorded shifts the diagnosis fits on (default {FIT_FRACTION})")
     a = ap.parse_args()
     if a.summarise:

@@ -63,9 +63,9 @@ def truth_opens_holdout_gap(r: dict) -> bool:
 def truth_would_pass(r: dict) -> bool:
     """Would the concealed law itself, offered to the diagnosis as a candidate, pass both of the
     checks a named mechanism must pass: calibration evidence above EVIDENCE_MIN (on the fit's
-    own realisations, its parameters counted) and a held-out gain above the margin
-    (`truth_opens_holdout_gap`)? The share of trials where it would is the most a diagnosis
-    that names only what the recordings support can get right, short of luck."""
+    own realisations, its parameters counted, the base parameters it changed among them) and
+    a held-out gain above the margin (`truth_opens_holdout_gap`)? Where it would not, a right
+    verdict needs a fitted model that the recordings support better than the truth itself."""
     return r["true_evidence"] > EVIDENCE_MIN and truth_opens_holdout_gap(r)
 
 

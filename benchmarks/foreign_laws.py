@@ -253,8 +253,9 @@ def run_foreign_trial(law: str, seed: int, folder: Path, executor: Executor, *, 
                       fit_fraction: float = FIT_FRACTION) -> Trial:
     """One foreign-form trial: a sector (`layouts.caving_case`, seed 1000 + `seed`), `law`
     concealed at random (`draw_truth`), the diagnosis blind (rows held out by `hold_out`
-    beyond the first `fit_fraction` of the recorded shifts: `calibrate.split_recorded`), then scored as `proving.run_trial` scores (the true model
-    here is the law's own replay) on the rows the diagnosis held out."""
+    beyond the first `fit_fraction` of the recorded shifts: `calibrate.split_recorded`), then
+    scored as `proving.run_trial` scores (the true model here is the law's own replay) on the
+    rows the diagnosis held out."""
     t0 = time.perf_counter()
     sector = caving_case(folder / "sector", seed=1000 + seed, **(case_kw or {}))
     truth = draw_truth(sector, law, np.random.default_rng(seed), base_off)

@@ -63,9 +63,14 @@ def truth_opens_holdout_gap(r: dict) -> bool:
 def truth_would_pass(r: dict) -> bool:
     """Would the concealed law itself, offered to the diagnosis as a candidate, pass both of the
     checks a named mechanism must pass: calibration evidence above EVIDENCE_MIN (on the fit's
-    own realisations, its parameters counted, the base parameters it changed among them) and
-    a held-out gain above the margin (`truth_opens_holdout_gap`)? Where it would not, a right
-    verdict needs a fitted model that the recordings support better than the truth itself."""
+    own realisations, its parameters counted) and a held-out gain above the margin? Where the
+    truth's base parameters are off the case's, the law is taken alone, on the case's base
+    parameters, as a candidate is fitted (`true_law_alone`; a record without it, the whole
+    truth). Where it would not pass, a right verdict needs a fitted model that the recordings
+    support better than the truth itself."""
+    alone = r.get("true_law_alone")
+    if alone:
+        return alone["evidence"] > EVIDENCE_MIN and alone["holdout_gain"] > HOLDOUT_MIN
     return r["true_evidence"] > EVIDENCE_MIN and truth_opens_holdout_gap(r)
 
 
@@ -91,7 +96,7 @@ def summarise(records: list[dict]) -> dict:
             table[name] = {"right": f"{len(right)} of {len(rs)}", "verdicts": verdicts,
                            "right_where_the_truth_opens_the_holdout_gap": _right_of(winnable),
                            "right_where_the_truth_itself_would_pass":
-                               _right_of([r for r in winnable if truth_would_pass(r)]),
+                               _right_of([r for r in rs if r["concealed"] != "none" and truth_would_pass(r)]),
                            "half_gap_closed_grade_and_dilution": f"{len(half)} of {len(right)}",
                            "gaps_closed_grade_dilution": [[None if v is None else round(v, 2) for v in g] for g in gaps],
                            "median_wall_s": float(np.median([r["wall_s"] for r in rs]))}
@@ -101,7 +106,7 @@ def summarise(records: list[dict]) -> dict:
         out["right_over_the_mechanisms"] = _right_of(mech)
         winnable = [r for r in mech if truth_opens_holdout_gap(r)]
         out["right_where_the_truth_opens_the_holdout_gap"] = _right_of(winnable)
-        out["right_where_the_truth_itself_would_pass"] = _right_of([r for r in winnable if truth_would_pass(r)])
+        out["right_where_the_truth_itself_would_pass"] = _right_of([r for r in mech if truth_would_pass(r)])
     noise = [r for r in records if r["concealed"] == "none"]
     if noise:
         out["none_on_pure_noise"] = f"{sum(r['correct'] for r in noise)} of {len(noise)}"

@@ -282,6 +282,20 @@ def run_foreign_trial(law: str, seed: int, folder: Path, executor: Executor, *, 
     true_e = true_ensemble(truth, truth_dir, seed_case + EVAL_SEED_OFFSET, eval_realisations, executor)
     held_err = held_out_errors({"baseline": base_e, "fitted": fit_e, "true": true_e}, full, d.split, scales)
     dev_of = held_err["deviance"]
+    law_alone = None
+    if truth.base_off:
+        # the concealed effect without the truth's base parameters: what a mechanism candidate,
+        # fitted on the case's, could at best show
+        alone = replace(truth, overrides=[o for o in truth.overrides if o.split("=")[0] not in truth.base_off],
+                        base_off={})
+        ev_alone = _bic(base_cal.chi2(), Deviance(rec_cal, ref_cal, base_cal)(
+            true_ensemble(alone, truth_dir, seed_case, realisations, executor)), k_true - len(truth.base_off),
+            len(base_cal.bins))
+        alone_e = true_ensemble(alone, truth_dir, seed_case + EVAL_SEED_OFFSET, eval_realisations, executor)
+        alone_dev = held_out_errors({"baseline": base_e, "fitted": fit_e, "true": alone_e}, full, d.split, scales,
+                                    resamples=0)["deviance"]
+        law_alone = {"evidence": round(float(ev_alone), 2),
+                     "holdout_gain": round(sum(alone_dev["baseline"].values()) - sum(alone_dev["true"].values()), 2)}
     deviance = {m: {k: round(v[m], 2) for k, v in dev_of.items()} for m in dev_of["baseline"]}
     rmse = held_err["rmse"]
     g = {k: rmse[k].get("grade_rmse") for k in ("baseline", "fitted", "true")}
@@ -302,5 +316,6 @@ def run_foreign_trial(law: str, seed: int, folder: Path, executor: Executor, *, 
         holdout={"grade_rmse": g, "dilution_rmse": dl},
         evidence={e["rule"]: e["evidence"] for e in r["explanations"]}, true_evidence=round(true_evidence, 2),
         wall_s=round(time.perf_counter() - t0, 1), seed=seed, warnings=list(r["warnings"]),
-        candidates=candidate_rows(r), holdout_misfit_baseline=r["holdout_misfit_baseline"])
+        candidates=candidate_rows(r), holdout_misfit_baseline=r["holdout_misfit_baseline"],
+        true_law_alone=law_alone)
     return trial

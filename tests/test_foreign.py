@@ -140,4 +140,13 @@ def test_the_summary_counts_right_verdicts_where_the_truth_opens_a_holdout_gap()
     assert out["right_where_the_truth_itself_would_pass"] == "1 of 2"
     assert out["by_law"]["brow_drift"]["right_where_the_truth_opens_the_holdout_gap"] == "1 of 1"
     assert out["by_law"]["brow_drift"]["right_where_the_truth_itself_would_pass"] == "0 of 0"
+    # with the truth's base parameters off the case's, the law alone is what a candidate faces:
+    # here the whole truth opens a gap and the law alone does not, then the other way round
+    base_carried = {**record("fines_front", "none", "fines_migration", 30.0, 20.0),
+                    "true_law_alone": {"evidence": 50.0, "holdout_gain": 1.0}}
+    law_carried = {**record("fines_front", "fines_migration", "fines_migration", 30.0, 29.0, true_evidence=4.0),
+                   "true_law_alone": {"evidence": 40.0, "holdout_gain": 12.0}}
+    alone = summarise([base_carried, law_carried])
+    assert alone["right_where_the_truth_opens_the_holdout_gap"] == "0 of 1"
+    assert alone["right_where_the_truth_itself_would_pass"] == "1 of 1"
     assert out["none_on_pure_noise"] == "1 of 1"

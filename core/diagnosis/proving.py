@@ -102,6 +102,10 @@ class Trial:
     # mechanism's own rule (`RuleSet.mechanism`)
     concealed_rule: str | None = None
     eval_realisations: int = EVAL_REALISATIONS  # realisations a model's held-out errors were measured on
+    # where the truth's base parameters are off the case's: the concealed effect alone, on the
+    # case's base parameters (as a mechanism candidate is fitted), its `evidence` and its
+    # `holdout_gain` (the baseline's held-out deviance less its own)
+    true_law_alone: dict[str, float] | None = None
 
     @property
     def detectable(self) -> bool:

@@ -80,6 +80,17 @@ class ForeignTruth:
     mixing: dict[str, float] | None = None      # the fines laws' mixing of the drawn tonnes
     block_model: str = ""                        # "extend" or "corner": the law rewrites the block model
 
+    @property
+    def parameters(self) -> int:
+        """How many numbers the truth sets: the law's, and the base parameters it changed."""
+        return sum(isinstance(v, int | float) for v in {**self.settings, **(self.mixing or {})}.values()) \
+            + len(self.base_off)
+
+    def law_alone(self) -> ForeignTruth:
+        """The concealed law on the case's base parameters, as a mechanism candidate is fitted."""
+        return replace(self, overrides=[o for o in self.overrides if o.split("=")[0] not in self.base_off],
+                       base_off={})
+
 
 def _u(rng: np.random.Generator, lo: float, hi: float, digits: int = 2) -> float:
     return round(float(rng.uniform(lo, hi)), digits)
@@ -272,10 +283,12 @@ def run_foreign_trial(law: str, seed: int, folder: Path, executor: Executor, *, 
     true_fit = true_ensemble(truth, truth_dir, seed_case, realisations, executor)
     fit_base = Ensemble(d.baseline.case_path, d.baseline.overrides, d.baseline.results[:realisations])
     base_cal, ref_cal = bin_residuals(fit_base, rec_cal)
-    # the true model's parameters: the law's numbers, and the base parameters it changed
-    k_true = sum(isinstance(v, int | float) for v in {**truth.settings, **(truth.mixing or {})}.values()) \
-        + len(truth.base_off)
-    true_evidence = _bic(base_cal.chi2(), Deviance(rec_cal, ref_cal, base_cal)(true_fit), k_true, len(base_cal.bins))
+    chi2_cal = Deviance(rec_cal, ref_cal, base_cal)
+
+    def evidence(ens: Ensemble, parameters: int) -> float:
+        return _bic(base_cal.chi2(), chi2_cal(ens), parameters, len(base_cal.bins))
+
+    true_evidence = evidence(true_fit, truth.parameters)
     fitted_overrides = d.selected.overrides if d.selected is not None else ()
     base_e, fit_e = run_ensembles(str(case.path), seed_case + EVAL_SEED_OFFSET, eval_realisations,
                                   [(), tuple(fitted_overrides)], executor)
@@ -286,15 +299,12 @@ def run_foreign_trial(law: str, seed: int, folder: Path, executor: Executor, *, 
     if truth.base_off:
         # the concealed effect without the truth's base parameters: what a mechanism candidate,
         # fitted on the case's, could at best show
-        alone = replace(truth, overrides=[o for o in truth.overrides if o.split("=")[0] not in truth.base_off],
-                        base_off={})
-        ev_alone = _bic(base_cal.chi2(), Deviance(rec_cal, ref_cal, base_cal)(
-            true_ensemble(alone, truth_dir, seed_case, realisations, executor)), k_true - len(truth.base_off),
-            len(base_cal.bins))
+        alone = truth.law_alone()
         alone_e = true_ensemble(alone, truth_dir, seed_case + EVAL_SEED_OFFSET, eval_realisations, executor)
         alone_dev = held_out_errors({"baseline": base_e, "fitted": fit_e, "true": alone_e}, full, d.split, scales,
                                     resamples=0)["deviance"]
-        law_alone = {"evidence": round(float(ev_alone), 2),
+        alone_fit = true_ensemble(alone, truth_dir, seed_case, realisations, executor)
+        law_alone = {"evidence": round(float(evidence(alone_fit, alone.parameters)), 2),
                      "holdout_gain": round(sum(alone_dev["baseline"].values()) - sum(alone_dev["true"].values()), 2)}
     deviance = {m: {k: round(v[m], 2) for k, v in dev_of.items()} for m in dev_of["baseline"]}
     rmse = held_err["rmse"]

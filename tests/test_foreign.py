@@ -118,6 +118,17 @@ def test_a_foreign_case_replays_the_history_and_records_as_a_mine(tmp_path, sect
     assert bool(t.base_off) == (law == "fines_front")
 
 
+def test_the_law_alone_keeps_the_law_and_drops_the_base_parameters_it_changed(sector):
+    t = draw_truth(sector, "brow_steps", np.random.default_rng(7), base_off=True)
+    alone = t.law_alone()
+    assert set(t.base_off) == {"flow.n", "rules.arching.threshold", "rules.surface_flow.repose_angle"}
+    assert not alone.base_off and alone.parameters == t.parameters - 3 == 3  # step, kt a step, steps
+    assert alone.overrides == [o for o in t.overrides if not o.startswith(tuple(t.base_off))]
+    assert any(o.startswith("rules.brow_steps.") for o in alone.overrides)
+    assert all(any(o.startswith(k + "=") for o in t.overrides) for k in t.base_off)
+    assert not any(o.startswith(k + "=") for o in alone.overrides for k in t.base_off)
+
+
 def test_the_summary_counts_right_verdicts_where_the_truth_opens_a_holdout_gap():
     from foreign import summarise
 
